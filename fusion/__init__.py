@@ -1,0 +1,1 @@
+"""Fusion of semantic VLM tokens with spatial tokens (cross-attention and baselines)."""

@@ -1,0 +1,1 @@
+"""G3T: the Geometry-Guided Gated Transformer (cross-view alignment, gating, refinement)."""

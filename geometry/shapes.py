@@ -1,0 +1,75 @@
+"""Shape checks at module boundaries.
+
+Every public layer in this distribution validates its inputs with :func:`check_shape`, so a
+wrongly shaped tensor fails with a message that names the argument, the expected and the actual
+shape instead of being silently broadcast.
+
+A spec is a tuple whose entries are an ``int`` (that exact size), a ``str`` (a symbolic size that
+must agree everywhere it appears in one call, e.g. ``"B"``) or ``None`` (any size).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+__all__ = ["check_mask", "check_shape"]
+
+Spec = Sequence[int | str | None]
+
+
+def _fmt_spec(spec: Spec) -> str:
+    return "[" + ", ".join("*" if s is None else str(s) for s in spec) + "]"
+
+
+def check_shape(
+    name: str, x: object, spec: Spec, dims: dict[str, int] | None = None
+) -> dict[str, int]:
+    """Check ``x`` against ``spec`` and bind its symbolic sizes into ``dims``.
+
+    Args:
+        name: the argument's name, used in the error message.
+        x: the value to check; must be a ``torch.Tensor``.
+        spec: expected shape, e.g. ``("B", "H", 7)``.
+        dims: symbolic sizes bound so far (updated in place and returned).
+
+    Returns:
+        ``dims`` with the symbols of ``spec`` bound.
+
+    Raises:
+        ValueError: when the rank or a size differs, naming ``name``, the expected and the
+            actual shape.
+    """
+    dims = {} if dims is None else dims
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor of shape {_fmt_spec(spec)}; got {type(x)}")
+    shape = tuple(x.shape)
+    bound = {k: v for k, v in dims.items()}
+    ok = len(shape) == len(spec)
+    if ok:
+        for size, s in zip(shape, spec):
+            if s is None:
+                continue
+            if isinstance(s, int):
+                ok = size == s
+            elif s in bound:
+                ok = size == bound[s]
+            else:
+                bound[s] = size
+            if not ok:
+                break
+    if not ok:
+        known = ", ".join(f"{k}={v}" for k, v in dims.items() if k in spec)
+        extra = f" with {known}" if known else ""
+        raise ValueError(f"{name} must be {_fmt_spec(spec)}{extra}; got {shape}")
+    dims.update(bound)
+    return dims
+
+
+def check_mask(name: str, mask: object, spec: Spec, dims: dict[str, int]) -> None:
+    """Check a boolean mask (True = valid) against ``spec``."""
+    check_shape(name, mask, spec, dims)
+    assert isinstance(mask, torch.Tensor)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"{name} must be a bool tensor (True = valid); got dtype {mask.dtype}")

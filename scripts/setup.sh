@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Create (or refresh) the project's virtual environment in .venv.
+# Idempotent: re-installs only when pyproject.toml or constraints.txt changed.
+# Usage: bash scripts/setup.sh [extra,extra,...]   (default extras: dev)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+extras="${1:-dev}"
+py="${PYTHON:-python3}"
+if [ ! -x .venv/bin/python ]; then
+  "$py" -m venv .venv
+fi
+stamp=".venv/.installed-$(cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)-${extras//,/_}"
+if [ ! -f "$stamp" ]; then
+  .venv/bin/python -m pip install -q --upgrade pip
+  # torch and torchvision first, pinned, so that nothing later swaps them.
+  .venv/bin/python -m pip install -q -c constraints.txt torch torchvision
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[${extras}]"
+  rm -f .venv/.installed-*
+  touch "$stamp"
+fi
