@@ -1,0 +1,1 @@
+"""Examples: the full policy and the benchmark studies."""

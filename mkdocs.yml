@@ -1,0 +1,49 @@
+site_name: aml-g3t
+site_description: Multi-view latent priors and action-manifold learning for robot policies
+repo_name: aml-g3t
+strict: true
+theme:
+  name: material
+  features:
+    - content.code.copy
+    - navigation.sections
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: [docs]
+      check_paths: true
+extra_javascript:
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: google
+            show_source: false
+            show_root_heading: true
+            members_order: source
+            separate_signature: true
+            show_signature_annotations: true
+nav:
+  - Home: index.md
+  - Guides:
+      - AML action head: aml.md
+      - G3T: g3t.md
+      - Fusion: fusion.md
+      - Geometry adapters: geometry.md
+  - API:
+      - aml: api/aml.md
+      - g3t: api/g3t.md
+      - fusion: api/fusion.md
+      - geometry: api/geometry.md
