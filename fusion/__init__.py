@@ -1,1 +1,20 @@
-"""Fusion of semantic VLM tokens with spatial tokens (cross-attention and baselines)."""
+"""Fusion of semantic VLM tokens with spatial tokens (cross-attention and baselines).
+
+Imports only torch, einops and the shared ``geometry`` helpers; Hugging Face models are the
+caller's (see :func:`fusion.select_hidden_states`).
+"""
+
+from fusion.baselines import ConcatFusion, QFormerFusion, concat_masks
+from fusion.cross_attention import CrossAttentionFusion, zero_invalid_rows
+from fusion.layers import ActionQueries, HiddenStateSelector, select_hidden_states
+
+__all__ = [
+    "ActionQueries",
+    "ConcatFusion",
+    "CrossAttentionFusion",
+    "HiddenStateSelector",
+    "QFormerFusion",
+    "concat_masks",
+    "select_hidden_states",
+    "zero_invalid_rows",
+]

@@ -126,7 +126,7 @@ class MultiHeadAttention(nn.Module):
             kv: keys and values from :meth:`project_kv`, instead of ``context``.
 
         Returns:
-            ``[B, n, out_dim]``.
+            ``[B, n, out_dim]``; zeros for a sample whose keys are all masked.
         """
         dims = check_shape("x", x, ("B", "n", self.dim))
         if kv is not None and context is not None:
@@ -137,4 +137,7 @@ class MultiHeadAttention(nn.Module):
         check_shape("kv[0]", k, ("B", self.num_heads, "m", None), dims)
         q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.num_heads)
         out = attention(q, k, v, key_mask=key_mask, fused=self.fused_attn)
-        return self.to_out(rearrange(out, "b h n d -> b n (h d)"))
+        out = self.to_out(rearrange(out, "b h n d -> b n (h d)"))
+        if key_mask is not None:  # no valid key: zeros, not the output bias
+            out = torch.where(key_mask.any(dim=-1)[:, None, None], out, torch.zeros_like(out))
+        return out

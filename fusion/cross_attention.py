@@ -1,0 +1,148 @@
+"""Cross-attention fusion: semantic VLM tokens query the spatial (geometry) tokens.
+
+Glossary: B batch, L semantic tokens, S spatial tokens, Cs semantic channels, Cg spatial
+channels, C inner (Q, K, V) channels, h heads, out output channels.
+
+The paper's fusion is plain multi-head cross-attention with no residual and no norm,
+
+    phi = W_O softmax(Q K^T / sqrt(d)) V,  Q = W_Q phi_sem,  K = W_K phi_geo,  V = W_V phi_geo,
+
+and is the default (``variant="paper"``). ``variant="residual"`` is a pre-norm residual block,
+``phi = phi_sem + W_O attn(LN(phi_sem), LN(phi_geo))``, an option that deviates from the paper.
+
+Masks are bool with True = valid. Padded semantic queries (``semantic_mask`` False) give zero
+rows. A sample whose spatial keys are all masked has no geometry to read: its attention term is
+zero (not NaN and not the output bias), so the paper form gives zero rows and the residual form
+passes ``phi_sem`` through.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from geometry.attention import MultiHeadAttention
+from geometry.checkpoint import PretrainedMixin
+from geometry.shapes import check_mask, check_shape
+
+__all__ = ["CrossAttentionFusion", "zero_invalid_rows"]
+
+Variant = Literal["paper", "residual"]
+
+
+def zero_invalid_rows(x: Tensor, valid: Tensor | None) -> Tensor:
+    """Zero the rows of ``x [B, n, c]`` where ``valid [B, n]`` (bool) is False."""
+    if valid is None:
+        return x
+    return torch.where(valid[..., None], x, torch.zeros((), dtype=x.dtype, device=x.device))
+
+
+class CrossAttentionFusion(PretrainedMixin, nn.Module):
+    """Semantic tokens attend to spatial tokens: ``[B, L, Cs] x [B, S, Cg] -> [B, L, out]``.
+
+    Args:
+        semantic_dim: channels ``Cs`` of the semantic (VLM) tokens, the queries.
+        spatial_dim: channels ``Cg`` of the spatial (G3T / VGGT) tokens, keys and values.
+        dim: inner channels ``C`` of Q, K and V (defaults to ``semantic_dim``); must divide by
+            ``num_heads``.
+        num_heads: attention heads ``h``.
+        out_dim: output channels (defaults to ``semantic_dim``). The residual variant needs
+            ``out_dim == semantic_dim``.
+        variant: ``"paper"`` (default) is ``W_O softmax(QK^T/sqrt(d)) V`` alone;
+            ``"residual"`` is ``phi_sem + W_O attn(LN(phi_sem), LN(phi_geo))``.
+        qkv_bias: bias in the Q, K and V projections.
+        fused_attn: SDPA (True) or the plain-math reference path.
+        norm_layer: norm class for the residual variant, called as ``norm_layer(channels)``.
+    """
+
+    def __init__(
+        self,
+        semantic_dim: int,
+        spatial_dim: int,
+        *,
+        dim: int | None = None,
+        num_heads: int = 8,
+        out_dim: int | None = None,
+        variant: Variant = "paper",
+        qkv_bias: bool = True,
+        fused_attn: bool = True,
+        norm_layer: type[nn.Module] = nn.LayerNorm,
+    ) -> None:
+        super().__init__()
+        dim = semantic_dim if dim is None else dim
+        out_dim = semantic_dim if out_dim is None else out_dim
+        if variant not in ("paper", "residual"):
+            raise ValueError(f"variant must be 'paper' or 'residual'; got {variant!r}")
+        if variant == "residual" and out_dim != semantic_dim:
+            raise ValueError(
+                f"variant='residual' adds the input back, so out_dim ({out_dim}) must equal "
+                f"semantic_dim ({semantic_dim}); leave out_dim unset or use variant='paper'"
+            )
+        self.config = dict(
+            semantic_dim=semantic_dim,
+            spatial_dim=spatial_dim,
+            dim=dim,
+            num_heads=num_heads,
+            out_dim=out_dim,
+            variant=variant,
+            qkv_bias=qkv_bias,
+            fused_attn=fused_attn,
+        )
+        self.semantic_dim, self.spatial_dim, self.out_dim = semantic_dim, spatial_dim, out_dim
+        self.residual = variant == "residual"
+        self.norm_semantic = norm_layer(semantic_dim) if self.residual else nn.Identity()
+        self.norm_spatial = norm_layer(spatial_dim) if self.residual else nn.Identity()
+        self.attn = MultiHeadAttention(
+            semantic_dim,
+            kv_dim=spatial_dim,
+            num_heads=num_heads,
+            inner_dim=dim,
+            out_dim=out_dim,
+            qkv_bias=qkv_bias,
+            fused_attn=fused_attn,
+        )
+
+    @property
+    def fused_attn(self) -> bool:
+        return self.attn.fused_attn
+
+    @fused_attn.setter
+    def fused_attn(self, value: bool) -> None:
+        self.attn.fused_attn = value
+
+    def forward(
+        self,
+        semantic: Tensor,
+        spatial: Tensor,
+        *,
+        semantic_mask: Tensor | None = None,
+        spatial_mask: Tensor | None = None,
+    ) -> Tensor:
+        """Fuse ``semantic [B, L, Cs]`` with ``spatial [B, S, Cg]``.
+
+        Args:
+            semantic: ``[B, L, Cs]`` semantic tokens (queries).
+            spatial: ``[B, S, Cg]`` spatial tokens (keys and values).
+            semantic_mask: ``[B, L]`` bool, True = valid query; padded rows come out zero.
+            spatial_mask: ``[B, S]`` bool, True = valid key; masked keys get zero weight.
+
+        Returns:
+            ``[B, L, out]`` fused tokens.
+        """
+        dims = check_shape("semantic", semantic, ("B", "L", self.semantic_dim))
+        check_shape("spatial", spatial, ("B", "S", self.spatial_dim), dims)
+        if semantic_mask is not None:
+            check_mask("semantic_mask", semantic_mask, ("B", "L"), dims)
+        has_keys = None
+        if spatial_mask is not None:
+            check_mask("spatial_mask", spatial_mask, ("B", "S"), dims)
+            has_keys = spatial_mask.any(dim=-1, keepdim=True).expand(-1, semantic.shape[1])
+        delta = self.attn(
+            self.norm_semantic(semantic), self.norm_spatial(spatial), key_mask=spatial_mask
+        )
+        # Attention over no valid key is zero; keep the output bias from leaking into it.
+        delta = zero_invalid_rows(delta, has_keys)
+        out = semantic + delta if self.residual else delta
+        return zero_invalid_rows(out, semantic_mask)
