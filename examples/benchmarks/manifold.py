@@ -78,7 +78,15 @@ def nearest_distance(a: Tensor, b: Tensor, chunk: int = 1024) -> Tensor:
 
 
 def run_one(
-    dim: int, prediction: str, seed: int, *, steps: int, batch: int, num_eval: int, lr: float
+    dim: int,
+    prediction: str,
+    seed: int,
+    *,
+    steps: int,
+    batch: int,
+    num_eval: int,
+    lr: float,
+    eval_steps: tuple[int, ...] = (4,),
 ) -> dict[str, float]:
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
@@ -100,25 +108,26 @@ def run_one(
         sched.step()
     train_s = time.perf_counter() - t0
     model.eval()
+    out: dict = {"final_loss": loss.item(), "train_seconds": train_s}
     with torch.no_grad():
         noise = torch.randn(num_eval, dim, generator=g)
-        x = euler_sample(model, noise, 4, prediction=prediction)
         data = sample_latent(4 * num_eval, g) @ p.T
-        off = (x - (x @ p) @ p.T).norm(dim=-1)
-        to_data = nearest_distance(x, data)
-        coverage = nearest_distance(data, x)
-    return {
-        "off_manifold": off.mean().item(),
-        "to_data": to_data.mean().item(),
-        "coverage": coverage.mean().item(),
-        "final_loss": loss.item(),
-        "train_seconds": train_s,
-        "samples_2d": (x @ p)[:400].tolist(),
-    }
+        for n in eval_steps:
+            x = euler_sample(model, noise, n, prediction=prediction)
+            suffix = "" if n == 4 else f"@{n}"
+            out["off_manifold" + suffix] = (x - (x @ p) @ p.T).norm(dim=-1).mean().item()
+            out["to_data" + suffix] = nearest_distance(x, data).mean().item()
+            out["coverage" + suffix] = nearest_distance(data, x).mean().item()
+            out["samples_2d" + suffix] = (x @ p)[:400].tolist()
+    return out
 
 
 def markdown_table(
-    results: dict, dims, metric_names=("off_manifold", "to_data", "coverage")
+    results: dict,
+    dims,
+    metric_names=("off_manifold", "to_data", "coverage"),
+    *,
+    floor: float | None = None,
 ) -> str:
     head = "| D | prediction | " + " | ".join(metric_names) + " |"
     lines = [head, "|" + "---|" * (2 + len(metric_names))]
@@ -127,10 +136,12 @@ def markdown_table(
             r = results[str(d)][pred]
             cells = [f"{r[m]['mean']:.3f} ± {r[m]['std']:.3f}" for m in metric_names]
             lines.append(f"| {d} | {pred} | " + " | ".join(cells) + " |")
+    if floor is not None:
+        lines.append(f"| data | (fresh samples of the data) | 0 | {floor:.3f} | {floor:.3f} |")
     return "\n".join(lines) + "\n"
 
 
-def plot(results: dict, dims, path: Path, data_2d: Tensor) -> None:
+def plot(results: dict, dims, path: Path, data_2d: Tensor, ref: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -142,8 +153,11 @@ def plot(results: dict, dims, path: Path, data_2d: Tensor) -> None:
     for i, pred in enumerate(PREDICTIONS):
         for j, d in enumerate(dims):
             ax = axes[i, j]
-            s = torch.tensor(results[str(d)][pred]["samples_2d"])
+            r = results[str(d)][pred]
             ax.scatter(data_2d[:, 0], data_2d[:, 1], s=1, c="0.8")
+            s_ref = torch.tensor(r["samples_2d" + ref])
+            ax.scatter(s_ref[:, 0], s_ref[:, 1], s=2, c="C1", alpha=0.6)
+            s = torch.tensor(r["samples_2d"])
             ax.scatter(s[:, 0], s[:, 1], s=2, c="C0")
             ax.set_xlim(-3, 3)
             ax.set_ylim(-3, 3)
@@ -155,13 +169,18 @@ def plot(results: dict, dims, path: Path, data_2d: Tensor) -> None:
                 ax.set_ylabel(f"{pred}-prediction")
         ax = axes[i, -1]
         for k, metric in enumerate(("off_manifold", "to_data")):
-            ys = [results[str(d)][pred][metric]["mean"] for d in dims]
-            ax.plot(dims, ys, marker="o", label=metric, color=f"C{k + 1}")
+            for suffix, style in (("", "-"), (ref, "--")):
+                ys = [results[str(d)][pred][metric + suffix]["mean"] for d in dims]
+                label = metric + (suffix or "@4")
+                ax.plot(dims, ys, style, marker="o", label=label, color=f"C{k + 2}")
         ax.set_xscale("log", base=2)
         ax.set_yscale("symlog", linthresh=0.01)
         ax.legend(fontsize=7)
         ax.set_xlabel("ambient dim D")
-    fig.suptitle("Samples (4 Euler steps) projected on the data plane; grey = data")
+    fig.suptitle(
+        f"Samples projected on the data plane: 4 Euler steps (blue), {ref[1:]} steps (orange); "
+        "grey = data"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
@@ -175,6 +194,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--num-eval", type=int, default=1000)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument(
+        "--reference-steps",
+        type=int,
+        default=50,
+        help="also sample with this many Euler steps, to separate the prediction target from "
+        "the few-step discretisation error",
+    )
     ap.add_argument("--out", type=Path, default=Path("outputs/manifold"))
     ap.add_argument("--quick", action="store_true", help="tiny smoke run")
     ap.add_argument("--no-plot", action="store_true")
@@ -197,15 +223,18 @@ def main(argv: list[str] | None = None) -> dict:
                     batch=args.batch,
                     num_eval=args.num_eval,
                     lr=args.lr,
+                    eval_steps=(4, args.reference_steps),
                 )
                 for s in range(args.seeds)
             ]
             entry = {}
-            for m in ("off_manifold", "to_data", "coverage", "final_loss", "train_seconds"):
+            for m, v0 in runs[0].items():
+                if m.startswith("samples_2d"):
+                    entry[m] = v0
+                    continue
                 v = torch.tensor([r[m] for r in runs])
                 std = v.std().item() if len(v) > 1 else 0.0
                 entry[m] = {"mean": v.mean().item(), "std": std, "runs": v.tolist()}
-            entry["samples_2d"] = runs[0]["samples_2d"]
             results[str(d)][pred] = entry
             print(
                 f"  D={d:4d} {pred:8s} off={entry['off_manifold']['mean']:.3f} "
@@ -213,23 +242,38 @@ def main(argv: list[str] | None = None) -> dict:
                 f"({entry['train_seconds']['mean']:.1f} s/run)",
                 flush=True,
             )
-    table = markdown_table(results, args.dims)
-    print()
-    print(table)
+    # the floor of to_data / coverage: fresh data against the same number of data points
+    g = torch.Generator().manual_seed(7)
+    floor = nearest_distance(sample_latent(args.num_eval, g), sample_latent(4 * args.num_eval, g))
+    data_floor = floor.mean().item()
+    print(f"data floor (fresh data to data): {data_floor:.3f}")
+    table = markdown_table(results, args.dims, floor=data_floor)
+    ref = f"@{args.reference_steps}"
+    table_ref = markdown_table(
+        results,
+        args.dims,
+        (f"off_manifold{ref}", f"to_data{ref}", f"coverage{ref}"),
+        floor=data_floor,
+    )
+    print("\n4 Euler steps:\n" + table)
+    print(f"{args.reference_steps} Euler steps:\n" + table_ref)
     args.out.mkdir(parents=True, exist_ok=True)
     report = {
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
         "euler_steps": 4,
         "total_seconds": time.perf_counter() - t0,
+        "data_floor": data_floor,
         "torch": torch.__version__,
         "results": results,
     }
     write_json(args.out / "results.json", report)
     (args.out / "table.md").write_text(table)
+    (args.out / "table_reference.md").write_text(table_ref)
     if not args.no_plot:
         data_2d = sample_latent(3000, torch.Generator().manual_seed(123))
-        plot(results, args.dims, args.out / "manifold.png", data_2d)
-    print(f"wrote {args.out}/results.json, table.md" + ("" if args.no_plot else ", manifold.png"))
+        plot(results, args.dims, args.out / "manifold.png", data_2d, ref)
+    print(f"wrote {args.out}/: results.json, table.md, table_reference.md", end="")
+    print("" if args.no_plot else ", manifold.png")
     return report
 
 
