@@ -1,0 +1,257 @@
+"""Small frozen encoders that stand in for VGGT and the diffusion VAE at CPU scale.
+
+Glossary: B batch, H x W image, h x w patch/latent grid, N = h*w tokens, C channels.
+
+* :class:`DepthViT` is the monocular geometry encoder (the VGGT stand-in): a timm
+  ``VisionTransformer`` trained from scratch on metric depth of the simulator's renders with a
+  :class:`geometry.dpt.DPTHead`, then frozen. Its last-layer patch tokens are ``phi_vggt``.
+* :class:`ImageAutoencoder` is the latent space of the views (the VAE stand-in): a small
+  convolutional autoencoder with a 16-channel latent at 1/8 resolution, trained to reconstruct
+  scene images, then frozen. Its latents are packed 2x2 into ``[B, hw/4, 64]`` tokens with
+  :func:`geometry.latents.pack_latents`, exactly as FLUX/LongCat latents are.
+
+Both train in a minute or two on 2 CPU cores (:func:`train_depth_encoder`,
+:func:`train_autoencoder`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+
+import torch
+import torch.nn.functional as F
+from timm.models.vision_transformer import VisionTransformer
+from torch import Tensor, nn
+
+from geometry.checkpoint import PretrainedMixin
+from geometry.dpt import DPTHead
+from geometry.latents import pack_latents
+from geometry.shapes import check_shape
+
+__all__ = [
+    "DepthViT",
+    "ImageAutoencoder",
+    "to_float_image",
+    "train_autoencoder",
+    "train_depth_encoder",
+]
+
+
+def to_float_image(images: Tensor) -> Tensor:
+    """uint8 ``[..., 3, H, W]`` in 0..255 (or float in [0, 1]) -> float32 in [-1, 1]."""
+    x = images.float()
+    if images.dtype == torch.uint8:
+        x = x / 255.0
+    return x * 2.0 - 1.0
+
+
+class DepthViT(PretrainedMixin, nn.Module):
+    """Monocular geometry encoder: ViT tokens plus a DPT depth head used for pre-training.
+
+    Args:
+        image_size: input side ``H = W``.
+        patch_size: ViT patch size; the grid is ``image_size // patch_size``.
+        dim: token channels ``Cv``.
+        depth: transformer blocks.
+        num_heads: attention heads.
+        max_depth: the DPT head's sigmoid bound in metres.
+    """
+
+    def __init__(
+        self,
+        *,
+        image_size: int = 96,
+        patch_size: int = 16,
+        dim: int = 128,
+        depth: int = 4,
+        num_heads: int = 4,
+        max_depth: float = 4.0,
+    ) -> None:
+        super().__init__()
+        self.config = dict(
+            image_size=image_size,
+            patch_size=patch_size,
+            dim=dim,
+            depth=depth,
+            num_heads=num_heads,
+            max_depth=max_depth,
+        )
+        self.image_size, self.dim = image_size, dim
+        self.grid = image_size // patch_size
+        self.vit = VisionTransformer(
+            img_size=image_size,
+            patch_size=patch_size,
+            embed_dim=dim,
+            depth=depth,
+            num_heads=num_heads,
+            num_classes=0,
+            global_pool="",
+            class_token=False,
+            qkv_bias=True,
+        )
+        self.depth_head = DPTHead(
+            dim,
+            features=32,
+            out_channels=(16, 32, 64, 64),
+            patch_size=patch_size,
+            activation="sigmoid",
+            max_depth=max_depth,
+        )
+
+    def tokens(self, images: Tensor) -> Tensor:
+        """``images [B, 3, H, W]`` (uint8 or float in [0, 1]) -> patch tokens ``[B, N, Cv]``."""
+        check_shape("images", images, ("B", 3, self.image_size, self.image_size))
+        return self.vit.forward_features(to_float_image(images))
+
+    def forward(self, images: Tensor) -> Tensor:
+        """Metric depth ``[B, 1, H, W]`` predicted from the last layer's tokens."""
+        tok = self.tokens(images)
+        return self.depth_head(
+            tok, grid=(self.grid, self.grid), image_size=(self.image_size, self.image_size)
+        )
+
+
+class ImageAutoencoder(PretrainedMixin, nn.Module):
+    """Convolutional autoencoder with a ``[16, H/8, W/8]`` latent (a VAE stand-in, no KL).
+
+    Args:
+        latent_channels: latent channels (16 as FLUX/LongCat's VAE).
+        width: channels of the first conv stage.
+    """
+
+    def __init__(self, *, latent_channels: int = 16, width: int = 32) -> None:
+        super().__init__()
+        self.config = dict(latent_channels=latent_channels, width=width)
+        self.latent_channels = latent_channels
+        w = width
+
+        def down(i: int, o: int) -> nn.Module:
+            return nn.Sequential(nn.Conv2d(i, o, 4, 2, 1), nn.GroupNorm(8, o), nn.SiLU())
+
+        def up(i: int, o: int) -> nn.Module:
+            return nn.Sequential(nn.ConvTranspose2d(i, o, 4, 2, 1), nn.GroupNorm(8, o), nn.SiLU())
+
+        self.encoder = nn.Sequential(
+            down(3, w), down(w, 2 * w), down(2 * w, 4 * w), nn.Conv2d(4 * w, latent_channels, 1)
+        )
+        self.decoder = nn.Sequential(
+            nn.Conv2d(latent_channels, 4 * w, 1),
+            up(4 * w, 2 * w),
+            up(2 * w, w),
+            up(w, w),
+            nn.Conv2d(w, 3, 3, padding=1),
+        )
+        # latent normalisation (as a VAE's shift/scale), set from data after training
+        self.register_buffer("latent_shift", torch.zeros(()))
+        self.register_buffer("latent_scale", torch.ones(()))
+
+    def encode(self, images: Tensor) -> Tensor:
+        """``[B, 3, H, W]`` -> normalised latent ``[B, 16, H/8, W/8]``."""
+        check_shape("images", images, ("B", 3, None, None))
+        z = self.encoder(to_float_image(images))
+        return (z - self.latent_shift) / self.latent_scale
+
+    def decode(self, z: Tensor) -> Tensor:
+        """Normalised latent -> image in [-1, 1]."""
+        return self.decoder(z * self.latent_scale + self.latent_shift)
+
+    def encode_tokens(self, images: Tensor) -> Tensor:
+        """``[B, 3, H, W]`` -> packed latent tokens ``[B, (H/16)(W/16), 64]``."""
+        return pack_latents(self.encode(images))
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.decode(self.encode(images))
+
+
+def _batches(
+    sample: Callable[[torch.Generator], tuple[Tensor, ...]], seed: int
+) -> Iterator[tuple[Tensor, ...]]:
+    g = torch.Generator().manual_seed(seed)
+    while True:
+        yield sample(g)
+
+
+def train_depth_encoder(
+    model: DepthViT,
+    images: Tensor,
+    depth: Tensor,
+    *,
+    seconds: float = 90.0,
+    max_steps: int = 3000,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """Train on ``images [N, 3, H, W]`` uint8 and metric ``depth [N, 1, H, W]``; freeze after.
+
+    The loss is the mean absolute log-depth error over pixels with finite depth within the
+    head's range (background pixels at the far plane are clamped to ``max_depth``).
+    """
+    check_shape("images", images, ("N", 3, model.image_size, model.image_size))
+    check_shape("depth", depth, (images.shape[0], 1, model.image_size, model.image_size))
+    model.requires_grad_(True)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
+    max_d = model.config["max_depth"]
+    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
+    model.train().requires_grad_(True)
+    for step in range(max_steps):
+        g = torch.Generator().manual_seed(seed * 100_003 + step)
+        idx = torch.randint(0, images.shape[0], (batch_size,), generator=g)
+        gt = depth[idx].float().clamp(0.05, max_d * 0.999)
+        pred = model(images[idx]).clamp_min(1e-3)
+        loss = (pred.log() - gt.log()).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 200 == 0:
+            log(f"  depth encoder step {step}: log-L1 {loss.item():.4f}")
+        if time.perf_counter() - t0 > seconds:
+            break
+    model.eval().requires_grad_(False)
+    return {"steps": step + 1, "loss": loss.item(), "seconds": time.perf_counter() - t0}
+
+
+def train_autoencoder(
+    model: ImageAutoencoder,
+    images: Tensor,
+    *,
+    seconds: float = 60.0,
+    max_steps: int = 3000,
+    batch_size: int = 32,
+    lr: float = 2e-3,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """Train on uint8 ``images [N, 3, H, W]`` with an L1 + MSE loss, set the latent shift and
+    scale to the latent's mean and std, and freeze."""
+    check_shape("images", images, ("N", 3, None, None))
+    model.requires_grad_(True)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
+    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
+    model.train().requires_grad_(True)
+    for step in range(max_steps):
+        g = torch.Generator().manual_seed(seed * 100_003 + step)
+        idx = torch.randint(0, images.shape[0], (batch_size,), generator=g)
+        x = to_float_image(images[idx])
+        rec = model(images[idx])
+        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        if step % 200 == 0:
+            log(f"  autoencoder step {step}: loss {loss.item():.4f}")
+        if time.perf_counter() - t0 > seconds:
+            break
+    model.eval().requires_grad_(False)
+    with torch.no_grad():
+        z = torch.cat(
+            [
+                model.encoder(to_float_image(images[i : i + 256]))
+                for i in range(0, min(len(images), 2048), 256)
+            ]
+        )
+        model.latent_shift.fill_(z.mean().item())
+        model.latent_scale.fill_(z.std().item())
+    return {"steps": step + 1, "loss": loss.item(), "seconds": time.perf_counter() - t0}

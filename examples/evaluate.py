@@ -1,0 +1,229 @@
+"""Closed-loop evaluation of a trained policy on Meta-World layouts never seen in training.
+
+``python -m examples.evaluate --policy DIR --episodes 10 [--tasks ...] [--out DIR]`` runs
+``episodes`` rollouts per task on layout seeds ``eval_seed_offset + k`` (training uses seeds
+from 0, evaluation from 100000 by default), counts an episode as a success when
+``info['success']`` is reached within ``max_steps``, and writes a per-task table
+(Markdown), JSON and a GIF of the first rollout of each task.
+
+The policy sees what it was trained on: the rendered views (main, wrist, and the side views
+whose latents feed G3T), the instruction and the proprioception ``obs[:4]``; never the
+object or goal positions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from examples.features import resize_images
+from examples.metaworld.dataset import InstructionTokenizer, Normalizer
+from examples.metaworld.env import INSTRUCTIONS, CameraRig, make_env, proprio
+from examples.policy import MultiViewVLAPolicy
+from geometry.checkpoint import write_json
+
+__all__ = ["evaluate", "main", "rollout"]
+
+EVAL_SEED_OFFSET = 100_000
+
+
+def _obs_batch(
+    policy: MultiViewVLAPolicy,
+    views: dict[str, np.ndarray],
+    state: np.ndarray,
+    normalizer: Normalizer,
+    ids: torch.Tensor,
+    mask: torch.Tensor,
+) -> dict[str, Any]:
+    size = policy.cfg.image_size
+    images = {
+        k: resize_images(torch.from_numpy(np.ascontiguousarray(v)).permute(2, 0, 1)[None], size)
+        for k, v in views.items()
+        if k != "depth"
+    }
+    q = normalizer.normalize_proprio(torch.as_tensor(state, dtype=torch.float32))[None]
+    return {"images": images, "proprio": q, "instruction_ids": ids, "instruction_mask": mask}
+
+
+@torch.no_grad()
+def rollout(
+    policy: MultiViewVLAPolicy,
+    task: str,
+    layout_seed: int,
+    *,
+    rig: CameraRig,
+    normalizer: Normalizer,
+    tokenizer: InstructionTokenizer,
+    phrasing: int = 0,
+    max_steps: int = 500,
+    record: bool = False,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One episode; returns success, steps, inference count and (if ``record``) frames."""
+    torch.manual_seed(seed)
+    env = make_env(task, rig=rig)
+    phrase = INSTRUCTIONS[task][phrasing % len(INSTRUCTIONS[task])]
+    ids, mask = tokenizer.encode([phrase], policy.cfg.max_text_len)
+    policy.reset()
+    history = policy.cfg.proprio_dim == 8
+    obs = env.reset(layout_seed)
+    prev = obs
+    frames, success, calls, steps = [], False, 0, 0
+    try:
+        for _ in range(max_steps):
+            steps += 1
+            # render only when the policy will look (a new chunk) or for the GIF
+            batch = None
+            if policy.needs_observation or record:
+                views = env.render_views()
+                if record:
+                    frames.append(views["main"])
+                if policy.needs_observation:
+                    calls += 1
+                    state = proprio(obs, prev if history else None)
+                    batch = _obs_batch(policy, views, state, normalizer, ids, mask)
+            action = policy.select_action(batch)[0]
+            action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
+            prev = obs
+            obs, _, terminated, truncated, info = env.step(action)
+            if info.get("success", 0.0) >= 1.0:
+                success = True
+                break
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return {"success": success, "steps": steps, "inferences": calls, "frames": frames}
+
+
+def evaluate(
+    policy: MultiViewVLAPolicy,
+    tasks: tuple[str, ...],
+    *,
+    episodes: int,
+    rig: CameraRig,
+    normalizer: Normalizer,
+    tokenizer: InstructionTokenizer,
+    seed_offset: int = EVAL_SEED_OFFSET,
+    max_steps: int = 500,
+    out: Path | None = None,
+    gifs: bool = True,
+    log=print,
+) -> dict[str, Any]:
+    """Success rate per task over ``episodes`` unseen layouts; writes table/JSON/GIFs to ``out``."""
+    policy.eval()
+    per_task: dict[str, dict[str, Any]] = {}
+    t0 = time.perf_counter()
+    for task in tasks:
+        results = []
+        for k in range(episodes):
+            r = rollout(
+                policy,
+                task,
+                seed_offset + k,
+                rig=rig,
+                normalizer=normalizer,
+                tokenizer=tokenizer,
+                phrasing=k,
+                max_steps=max_steps,
+                record=gifs and out is not None and k == 0,
+                seed=k,
+            )
+            if r["frames"]:
+                _write_gif(out / "gifs" / f"{task}.gif", r["frames"], r["success"])
+            results.append({k2: v for k2, v in r.items() if k2 != "frames"})
+        rate = sum(r["success"] for r in results) / len(results)
+        per_task[task] = {
+            "success_rate": rate,
+            "episodes": len(results),
+            "mean_steps": float(np.mean([r["steps"] for r in results])),
+            "layout_seeds": [seed_offset + k for k in range(episodes)],
+            "successes": [bool(r["success"]) for r in results],
+        }
+        log(f"  {task:24s} {rate * 100:5.1f}%  ({sum(r['success'] for r in results)}/{episodes})")
+    mean = float(np.mean([v["success_rate"] for v in per_task.values()]))
+    report = {
+        "tasks": per_task,
+        "mean_success_rate": mean,
+        "seconds": time.perf_counter() - t0,
+        "episodes_per_task": episodes,
+        "seed_offset": seed_offset,
+        "max_steps": max_steps,
+    }
+    table = format_table(report)
+    log(table)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(out / "eval.json", report)
+        (out / "eval_table.md").write_text(table)
+    return report
+
+
+def format_table(report: dict[str, Any]) -> str:
+    lines = ["| task | success | episodes | mean steps |", "|---|---|---|---|"]
+    for task, r in report["tasks"].items():
+        lines.append(
+            f"| {task} | {r['success_rate'] * 100:.0f}% | {r['episodes']} | {r['mean_steps']:.0f} |"
+        )
+    lines.append(f"| **mean** | **{report['mean_success_rate'] * 100:.1f}%** | | |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_gif(path: Path, frames: list[np.ndarray], success: bool) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames = frames[::2]
+    if success:  # a green border on the last frame marks success
+        last = frames[-1].copy()
+        last[:3], last[-3:], last[:, :3], last[:, -3:] = (
+            (0, 200, 0),
+            (0, 200, 0),
+            (0, 200, 0),
+            (0, 200, 0),
+        )
+        frames = [*frames, last, last, last]
+    imageio.mimsave(path, frames, duration=0.08, loop=0)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description="Closed-loop evaluation on unseen layouts.")
+    ap.add_argument("--policy", type=Path, required=True, help="folder from save_pretrained")
+    ap.add_argument("--tasks", nargs="+", default=None, help="default: the policy's tasks")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--max-steps", type=int, default=500)
+    ap.add_argument("--seed-offset", type=int, default=EVAL_SEED_OFFSET)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--no-gif", action="store_true")
+    args = ap.parse_args(argv)
+    policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval()
+    cfg = policy.cfg
+    tasks = tuple(args.tasks or cfg.tasks)
+    unknown = [t for t in tasks if t not in INSTRUCTIONS]
+    if unknown:
+        raise ValueError(f"unknown tasks {unknown}; valid: {sorted(INSTRUCTIONS)}")
+    rig = CameraRig.from_dict(cfg.rig)
+    report = evaluate(
+        policy,
+        tasks,
+        episodes=args.episodes,
+        rig=rig,
+        normalizer=Normalizer(cfg.stats, clip=False),
+        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
+        seed_offset=args.seed_offset,
+        max_steps=args.max_steps,
+        out=args.out or args.policy.parent / "eval",
+        gifs=not args.no_gif,
+    )
+    print(json.dumps({"mean_success_rate": report["mean_success_rate"]}))
+    return report
+
+
+if __name__ == "__main__":
+    main()

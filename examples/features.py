@@ -1,0 +1,165 @@
+"""In-memory training tensors with the frozen features cached, as the paper pre-computes them.
+
+:func:`build_training_set` reads a collected data set once (``ChunkDataset``), resizes the
+images to the policy's size, encodes the frozen geometry tokens and view latents with the
+policy's frozen encoders into :class:`geometry.latents.LatentCache` folders (keyed by
+``"<episode>:<frame>"`` and fingerprinted by the encoder weights, so a stale cache is detected),
+and returns a :class:`TrainingSet` whose batches are plain tensor indexing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer
+from examples.metaworld.env import INSTRUCTIONS, TASKS_MT10
+from geometry.latents import LatentCache, module_digest
+
+__all__ = ["TrainingSet", "build_training_set", "random_shift", "resize_images"]
+
+
+def resize_images(images: Tensor, size: int) -> Tensor:
+    """uint8 ``[B, 3, H, W]`` -> uint8 ``[B, 3, size, size]`` (area interpolation)."""
+    if images.shape[-1] == size and images.shape[-2] == size:
+        return images
+    x = F.interpolate(images.float(), size=(size, size), mode="area")
+    return x.round().clamp(0, 255).to(torch.uint8)
+
+
+def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor:
+    """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per
+    sample. ``images [B, 3, S, S]`` uint8."""
+    if pad <= 0:
+        return images
+    b, _, s, _ = images.shape
+    padded = F.pad(images.float(), (pad, pad, pad, pad), mode="replicate")
+    ox = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    oy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
+    rows = (oy[:, None] + torch.arange(s)[None]).long()  # [B, S]
+    cols = (ox[:, None] + torch.arange(s)[None]).long()
+    out = padded[
+        torch.arange(b)[:, None, None, None],
+        torch.arange(3)[None, :, None, None],
+        rows[:, None, :, None],
+        cols[:, None, None, :],
+    ]
+    return out.to(torch.uint8)
+
+
+@dataclass
+class TrainingSet:
+    """Every observation frame of a data set as tensors (``F`` frames)."""
+
+    images: dict[str, Tensor]  # view -> uint8 [F, 3, S, S] (views the semantic encoder sees)
+    proprio: Tensor  # [F, Cq] normalised
+    actions: Tensor  # [F, H, D] normalised
+    action_is_pad: Tensor  # [F, H]
+    task_index: Tensor  # [F]
+    instruction_ids: Tensor  # [num_tasks, phrasings, T], rows indexed by task_index
+    instruction_mask: Tensor  # [num_tasks, phrasings, T]
+    vggt_tokens: Tensor | None  # [F, N, Cv] float16
+    view_latents: Tensor | None  # [F, V, M, Cz] float16
+
+    def __len__(self) -> int:
+        return self.proprio.shape[0]
+
+    def batch(
+        self, idx: Tensor, generator: torch.Generator, *, shift: int = 0
+    ) -> dict[str, Tensor]:
+        """A training batch for frame indices ``idx [B]``: augmented images, a random
+        instruction phrasing per sample, and the cached frozen features."""
+        phr = torch.randint(0, self.instruction_ids.shape[1], (len(idx),), generator=generator)
+        task = self.task_index[idx]
+        out: dict = {
+            "images": {k: random_shift(v[idx], shift, generator) for k, v in self.images.items()},
+            "proprio": self.proprio[idx],
+            "actions": self.actions[idx],
+            "action_is_pad": self.action_is_pad[idx],
+            "instruction_ids": self.instruction_ids[task, phr],
+            "instruction_mask": self.instruction_mask[task, phr],
+        }
+        if self.vggt_tokens is not None:
+            out["vggt_tokens"] = self.vggt_tokens[idx].float()
+        if self.view_latents is not None:
+            out["view_latents"] = self.view_latents[idx].float()
+        return out
+
+
+def instruction_table(
+    tasks: tuple[str, ...], tokenizer: InstructionTokenizer, max_len: int
+) -> tuple[Tensor, Tensor]:
+    """``[num_tasks, phrasings, T]`` ids and masks of every phrasing of every task."""
+    n = max(len(INSTRUCTIONS[t]) for t in tasks)
+    ids, masks = [], []
+    for t in tasks:
+        phr = list(INSTRUCTIONS[t]) + [INSTRUCTIONS[t][0]] * (n - len(INSTRUCTIONS[t]))
+        i, m = tokenizer.encode(phr, max_len)
+        ids.append(i)
+        masks.append(m)
+    return torch.stack(ids), torch.stack(masks)
+
+
+@torch.no_grad()
+def build_training_set(
+    dataset: ChunkDataset,
+    policy,
+    tokenizer: InstructionTokenizer,
+    *,
+    cache_dir: str | Path,
+    batch_size: int = 128,
+    log=print,
+) -> TrainingSet:
+    """Materialise ``dataset`` for ``policy`` (a :class:`examples.policy.MultiViewVLAPolicy`)."""
+    cfg = policy.cfg
+    size = cfg.image_size
+    items = [dataset[i] for i in range(len(dataset))]
+    log(f"  {len(items)} frames")
+    views = cfg.image_views
+    imgs = {v: resize_images(torch.stack([it["images"][v] for it in items]), size) for v in views}
+    ids = [f"{it['episode']}:{it['frame']}" for it in items]
+    index = {k: i for i, k in enumerate(ids)}
+
+    def side_latents(batch_ids: list[str]) -> Tensor:
+        sel = [items[index[k]] for k in batch_ids]
+        views = [
+            resize_images(torch.stack([it["images"][v] for it in sel]), size)
+            for v in ("left", "right")
+        ]
+        return torch.stack([policy.view_encoder.encode_tokens(x) for x in views], dim=1)
+
+    def main_tokens(batch_ids: list[str]) -> Tensor:
+        sel = [items[index[k]] for k in batch_ids]
+        main = resize_images(torch.stack([it["images"]["main"] for it in sel]), size)
+        return policy.geometry_encoder.tokens(main)
+
+    feats: dict[str, Tensor | None] = {"vggt_tokens": None, "view_latents": None}
+    for name, encoder, compute in (
+        ("vggt_tokens", policy.geometry_encoder, main_tokens),
+        ("view_latents", policy.view_encoder, side_latents),
+    ):
+        if encoder is None:
+            continue
+        source = {"encoder": type(encoder).__name__, "digest": module_digest(encoder), "size": size}
+        cache = LatentCache(Path(cache_dir) / name, source=source, dtype=torch.float16, reset=True)
+        n = cache.fill(ids, compute, batch_size=batch_size)
+        feats[name] = cache.get_many(ids)
+        log(f"  {name} {tuple(feats[name].shape)}: {n} computed, cached in {cache.directory}")
+        cache.close()
+    # rows indexed by the data set's task_index, which indexes TASKS_MT10
+    t_ids, t_mask = instruction_table(TASKS_MT10, tokenizer, cfg.max_text_len)
+    return TrainingSet(
+        images=imgs,
+        proprio=torch.stack([it["proprio"] for it in items]).float(),
+        actions=torch.stack([it["actions"] for it in items]).float(),
+        action_is_pad=torch.stack([it["action_is_pad"] for it in items]),
+        task_index=torch.tensor([it["task_index"] for it in items]),
+        instruction_ids=t_ids,
+        instruction_mask=t_mask,
+        vggt_tokens=feats["vggt_tokens"],
+        view_latents=feats["view_latents"],
+    )

@@ -1,0 +1,409 @@
+"""Scripted-expert demonstrations on Meta-World, one safetensors file per episode plus a manifest.
+
+Glossary: ``T`` recorded steps, ``T'`` frames with images (``t % frame_stride == 0``),
+``H = W`` the image side.
+
+An episode file ``episodes/<task>_<layout_seed:04d>.safetensors`` holds:
+
+=============== ===================== ==================================================
+``state``       float32 [T, 39]       observation before step t (privileged; analysis)
+``action``      float32 [T, 4]        expert action at step t, clipped to [-1, 1]
+``success``     bool [T]              ``info["success"]`` after step t
+``frame_index`` int64 [T']            the steps t that have images
+``rgb_<view>``  uint8 [T', 3, H, W]   view in main, left, right, wrist, rendered at state t
+``depth_main``  float16 [T', H, W]    main view depth in metres (background about 113-117)
+=============== ===================== ==================================================
+
+An episode stops ``steps_after_success`` steps after the first success, or at ``max_steps``.
+Files are written atomically, then ``manifest.json`` is rewritten (atomically) with the rig,
+the tasks and one entry per finished episode, so a killed collection continues where it stopped:
+an episode whose file exists is not collected again.
+
+CLI::
+
+    python -m examples.metaworld.collect --tasks drawer-open window-open --episodes 20 \\
+        --out data/mw --frame-stride 2 --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+
+from examples.metaworld.dataset import MANIFEST_NAME
+from examples.metaworld.env import (
+    TASKS_MT10,
+    VIEWS,
+    CameraRig,
+    MetaWorldEnv,
+    check_task,
+    expert_for,
+)
+from geometry.checkpoint import read_json, save_tensors, write_json
+
+__all__ = [
+    "MANIFEST_NAME",
+    "collect",
+    "episode_file_name",
+    "format_table",
+    "main",
+    "run_episode",
+    "summarize",
+]
+
+EPISODE_DIR = "episodes"
+FORMAT_VERSION = 1
+# Manifest keys that must agree between a resumed collection and the one on disk.
+_SETTINGS = ("rig", "frame_stride", "max_steps", "steps_after_success")
+
+
+def episode_file_name(task: str, layout_seed: int) -> str:
+    """Path of an episode inside the collection folder, e.g. ``episodes/drawer-open_0003``."""
+    return f"{EPISODE_DIR}/{task}_{layout_seed:04d}.safetensors"
+
+
+def run_episode(
+    env: MetaWorldEnv,
+    layout_seed: int,
+    *,
+    frame_stride: int = 1,
+    max_steps: int = 500,
+    steps_after_success: int = 10,
+    render: bool = True,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Roll out the task's scripted expert in layout ``layout_seed``.
+
+    Returns:
+        ``(arrays, info)``: the episode's arrays as in the module table (numpy), and
+        ``{"length", "success", "first_success", "render_seconds"}``.
+    """
+    expert = expert_for(env.task)
+    obs = env.reset(layout_seed)
+    states, actions, successes = [], [], []
+    frames: dict[str, list[np.ndarray]] = {f"rgb_{v}": [] for v in VIEWS}
+    frames["depth_main"] = []
+    frame_index: list[int] = []
+    render_seconds = 0.0
+    first_success: int | None = None
+    with warnings.catch_warnings():
+        # The experts warn on every step whose raw action exceeds [-1, 1]; we clip on purpose.
+        warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+        for t in range(min(max_steps, env.max_steps)):
+            if render and t % frame_stride == 0:
+                t0 = time.perf_counter()
+                views = env.render_views()
+                render_seconds += time.perf_counter() - t0
+                for v in VIEWS:
+                    frames[f"rgb_{v}"].append(views[v].transpose(2, 0, 1))
+                frames["depth_main"].append(views["depth"].astype(np.float16))
+                frame_index.append(t)
+            action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
+            states.append(obs)
+            actions.append(action)
+            obs, _, terminated, truncated, info = env.step(action)
+            successes.append(info["success"])
+            if info["success"] and first_success is None:
+                first_success = t
+            if first_success is not None and t >= first_success + steps_after_success:
+                break
+            if terminated or truncated:
+                break
+    arrays = {
+        "state": np.stack(states).astype(np.float32),
+        "action": np.stack(actions).astype(np.float32),
+        "success": np.asarray(successes, dtype=bool),
+    }
+    if render:
+        arrays["frame_index"] = np.asarray(frame_index, dtype=np.int64)
+        arrays.update({k: np.ascontiguousarray(np.stack(v)) for k, v in frames.items()})
+    info = {
+        "length": len(states),
+        "success": first_success is not None,
+        "first_success": first_success,
+        "render_seconds": render_seconds,
+    }
+    return arrays, info
+
+
+# One env per worker process, kept while consecutive jobs share the task.
+_WORKER_ENV: MetaWorldEnv | None = None
+
+
+def _worker_env(task: str, rig: CameraRig) -> MetaWorldEnv:
+    global _WORKER_ENV
+    if _WORKER_ENV is not None and (_WORKER_ENV.task != task or _WORKER_ENV.rig != rig):
+        _WORKER_ENV.close()
+        _WORKER_ENV = None
+    if _WORKER_ENV is None:
+        _WORKER_ENV = MetaWorldEnv(task, rig=rig)
+    return _WORKER_ENV
+
+
+def _close_worker_env() -> None:
+    global _WORKER_ENV
+    if _WORKER_ENV is not None:
+        _WORKER_ENV.close()
+        _WORKER_ENV = None
+
+
+def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
+    """Collect one episode and write its file; returns its manifest entry (runs in workers)."""
+    t0 = time.perf_counter()
+    rig = CameraRig.from_dict(job["rig"])
+    env = _worker_env(job["task"], rig)
+    arrays, info = run_episode(
+        env,
+        job["layout_seed"],
+        frame_stride=job["frame_stride"],
+        max_steps=job["max_steps"],
+        steps_after_success=job["steps_after_success"],
+    )
+    entry = {
+        "task": job["task"],
+        "task_index": TASKS_MT10.index(job["task"]),
+        "layout_seed": job["layout_seed"],
+        "length": info["length"],
+        "num_frames": len(arrays["frame_index"]),
+        "success": info["success"],
+        "first_success": info["first_success"],
+        "file": job["file"],
+        "render_seconds": round(info["render_seconds"], 4),
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
+    # The entry rides in the file's metadata too, so an episode whose file was written just
+    # before a crash (and never reached the manifest) is recovered instead of re-collected.
+    metadata = {"format_version": str(FORMAT_VERSION), "entry": json.dumps(entry, sort_keys=True)}
+    tensors = {k: torch.from_numpy(v) for k, v in arrays.items()}
+    save_tensors(Path(job["out_dir"]) / job["file"], tensors, metadata=metadata)
+    return entry
+
+
+def _entry_from_file(path: Path) -> dict[str, Any] | None:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        return json.loads(meta["entry"])
+    except Exception:  # unreadable or foreign file: collect it again
+        return None
+
+
+def _settings(rig: CameraRig, frame_stride: int, max_steps: int, steps_after: int) -> dict:
+    return {
+        "rig": rig.to_dict(),
+        "frame_stride": frame_stride,
+        "max_steps": max_steps,
+        "steps_after_success": steps_after,
+    }
+
+
+def collect(
+    tasks: Sequence[str],
+    episodes_per_task: int,
+    out_dir: str | Path,
+    *,
+    rig: CameraRig = CameraRig(),  # noqa: B008  (frozen dataclass: immutable default)
+    frame_stride: int = 1,
+    layout_seed_offset: int = 0,
+    max_steps: int = 500,
+    workers: int = 1,
+    progress: bool = True,
+    steps_after_success: int = 10,
+) -> dict[str, Any]:
+    """Collect ``episodes_per_task`` expert episodes per task into ``out_dir``; resumable.
+
+    Episode k of a task uses layout seed ``layout_seed_offset + k``. Episodes already on disk
+    (listed in the manifest, or written just before a crash) are skipped. The settings (rig,
+    frame_stride, max_steps, steps_after_success) must match those of an existing manifest.
+
+    Args:
+        tasks: MT10 task names.
+        episodes_per_task: episodes per task (>= 1).
+        out_dir: the collection folder (created).
+        rig: cameras and image size.
+        frame_stride: images are recorded at steps ``t % frame_stride == 0``.
+        layout_seed_offset: first layout seed (use disjoint ranges for train and evaluation).
+        max_steps: step limit per episode (<= 500).
+        workers: processes (spawn); each has its own env and renderer.
+        progress: print one line per finished episode to stderr.
+        steps_after_success: steps recorded after the first success.
+
+    Returns:
+        The manifest: ``{"format_version", "rig", "frame_stride", "max_steps",
+        "steps_after_success", "tasks", "views", "episodes": [{"task", "task_index",
+        "layout_seed", "length", "num_frames", "success", "first_success", "file",
+        "seconds", "render_seconds"}, ...]}``. ``task_index`` indexes ``TASKS_MT10``, so it
+        means the same task in every collection.
+    """
+    tasks = [check_task(t) for t in tasks]
+    if len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must not repeat; got {tasks}")
+    if episodes_per_task < 1:
+        raise ValueError(f"episodes_per_task must be >= 1; got {episodes_per_task}")
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1; got {frame_stride}")
+    if not 1 <= max_steps <= MetaWorldEnv.max_steps:
+        raise ValueError(f"max_steps must be in [1, {MetaWorldEnv.max_steps}]; got {max_steps}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    if layout_seed_offset < 0:
+        raise ValueError(f"layout_seed_offset must be >= 0; got {layout_seed_offset}")
+
+    out = Path(out_dir)
+    (out / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
+    settings = _settings(rig, frame_stride, max_steps, steps_after_success)
+    manifest_path = out / MANIFEST_NAME
+    if manifest_path.exists():
+        manifest = read_json(manifest_path)
+        for key in _SETTINGS:
+            if manifest.get(key) != settings[key]:
+                raise ValueError(
+                    f"{manifest_path} was collected with {key}={manifest.get(key)!r}, not "
+                    f"{settings[key]!r}; resume with the same settings or use a new out_dir"
+                )
+        manifest["tasks"] += [t for t in tasks if t not in manifest["tasks"]]
+    else:
+        manifest = {"format_version": FORMAT_VERSION, **settings, "tasks": list(tasks)}
+        manifest["views"] = list(VIEWS)
+        manifest["episodes"] = []
+    done = {e["file"]: e for e in manifest["episodes"] if (out / e["file"]).exists()}
+
+    jobs = []
+    for task in tasks:
+        for k in range(episodes_per_task):
+            seed = layout_seed_offset + k
+            file = episode_file_name(task, seed)
+            if file not in done and (out / file).exists():
+                entry = _entry_from_file(out / file)
+                if entry is not None:
+                    done[file] = entry
+            if file not in done:
+                job = {"task": task, "layout_seed": seed, "file": file, "out_dir": str(out)}
+                jobs.append({**job, **settings})
+
+    def save() -> None:
+        order = {t: i for i, t in enumerate(manifest["tasks"])}
+        manifest["episodes"] = sorted(
+            done.values(), key=lambda e: (order.get(e["task"], len(order)), e["layout_seed"])
+        )
+        write_json(manifest_path, manifest)
+
+    save()
+    if progress and len(done):
+        print(f"collect: {len(done)} episodes already in {out}, {len(jobs)} to go", file=sys.stderr)
+
+    def record(i: int, entry: dict[str, Any]) -> None:
+        done[entry["file"]] = entry
+        save()
+        if progress:
+            print(
+                f"[{i + 1}/{len(jobs)}] {entry['task']} layout {entry['layout_seed']}: "
+                f"success={entry['success']} length={entry['length']} "
+                f"{entry['seconds']:.1f}s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    if workers == 1 or len(jobs) <= 1:
+        try:
+            for i, job in enumerate(jobs):
+                record(i, _collect_job(job))
+        finally:
+            _close_worker_env()
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(jobs))) as pool:
+            for i, entry in enumerate(pool.imap_unordered(_collect_job, jobs, chunksize=1)):
+                record(i, entry)
+    return manifest
+
+
+def summarize(manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per-task rows: episodes, success rate, mean length, collection seconds, render ms/frame."""
+    rows = []
+    for task in manifest["tasks"]:
+        eps = [e for e in manifest["episodes"] if e["task"] == task]
+        if not eps:
+            continue
+        frames = sum(e["num_frames"] for e in eps)
+        rows.append(
+            {
+                "task": task,
+                "episodes": len(eps),
+                "success_rate": float(np.mean([e["success"] for e in eps])),
+                "mean_length": float(np.mean([e["length"] for e in eps])),
+                "seconds": float(sum(e["seconds"] for e in eps)),
+                "render_ms_per_frame": 1e3 * sum(e["render_seconds"] for e in eps) / frames,
+            }
+        )
+    return rows
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = (
+        f"{'task':<22} {'episodes':>8} {'success':>8} {'length':>8} {'seconds':>8} {'render':>10}"
+    )
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{r['task']:<22} {r['episodes']:>8d} {r['success_rate']:>8.0%} "
+            f"{r['mean_length']:>8.1f} {r['seconds']:>8.1f} "
+            f"{r['render_ms_per_frame']:>7.1f} ms"
+        )
+    if len(rows) > 1:
+        n = sum(r["episodes"] for r in rows)
+        succ = sum(r["success_rate"] * r["episodes"] for r in rows) / n
+        length = sum(r["mean_length"] * r["episodes"] for r in rows) / n
+        secs = sum(r["seconds"] for r in rows)
+        lines.append("-" * len(head))
+        lines.append(f"{'all':<22} {n:>8d} {succ:>8.0%} {length:>8.1f} {secs:>8.1f}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    from examples.metaworld.env import DEFAULT_TASKS
+
+    p = argparse.ArgumentParser(
+        prog="python -m examples.metaworld.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="MT10 task names")
+    p.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    p.add_argument("--out", required=True, help="collection folder")
+    p.add_argument("--frame-stride", type=int, default=1)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--image-size", type=int, default=CameraRig.image_size)
+    p.add_argument("--layout-seed-offset", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--quiet", action="store_true", help="no per-episode lines")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    manifest = collect(
+        args.tasks,
+        args.episodes,
+        args.out,
+        rig=CameraRig(image_size=args.image_size),
+        frame_stride=args.frame_stride,
+        layout_seed_offset=args.layout_seed_offset,
+        max_steps=args.max_steps,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    print(format_table(summarize(manifest)))
+    print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")
+    return manifest
+
+
+if __name__ == "__main__":
+    main()

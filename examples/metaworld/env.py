@@ -1,0 +1,379 @@
+"""Meta-World tasks behind one small environment object with reproducible layouts and cameras.
+
+Glossary: ``T`` steps in an episode, ``H = W`` the image side (``CameraRig.image_size``).
+
+* :class:`MetaWorldEnv` wraps ``gym.make("Meta-World/MT1", env_name=f"{task}-v3")``.
+  ``reset(layout_seed)`` chooses the layout (object and goal positions) from ``layout_seed`` alone:
+  the same seed gives the same layout, in any env and after any history; other seeds draw new
+  layouts. (``reset(seed=k)`` of the gym env does not do this in metaworld 3.1.1: it draws one
+  of 50 layouts fixed when the env is made.)
+* :class:`CameraRig` is the camera set: a free main camera, left/right views at the same
+  distance and elevation ``side_angle`` degrees around it, and the wrist camera. All images come
+  out upright, ``uint8 [H, W, 3]``; depth is metric (metres) along the camera axis, ``float32
+  [H, W]``, about 113 on the background.
+* :func:`proprio` is the only part of the 39-d observation a policy may see: end-effector xyz
+  and gripper opening ``obs[:4]`` (optionally the previous step's too). The object and goal
+  entries are privileged.
+
+Rendering uses one ``mujoco.Renderer`` per env, created on the first ``render_views`` call, with
+multisampling, shadows and reflections off (7-12 ms a frame on these CPUs instead of 100+ ms).
+``MUJOCO_GL`` defaults to ``egl`` (set before ``mujoco`` is imported) so rendering needs no
+display.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+
+__all__ = [
+    "DEFAULT_TASKS",
+    "INSTRUCTIONS",
+    "OBS_DIM",
+    "PROPRIO_DIM",
+    "TASKS_MT10",
+    "VIEWS",
+    "CameraRig",
+    "MetaWorldEnv",
+    "check_task",
+    "expert_for",
+    "make_env",
+    "proprio",
+]
+
+OBS_DIM = 39
+ACTION_DIM = 4
+PROPRIO_DIM = 4
+MAX_STEPS = 500
+
+TASKS_MT10: tuple[str, ...] = (
+    "reach",
+    "push",
+    "pick-place",
+    "door-open",
+    "drawer-open",
+    "drawer-close",
+    "button-press-topdown",
+    "peg-insert-side",
+    "window-open",
+    "window-close",
+)
+
+# MT10 minus reach, push, pick-place and peg-insert-side, chosen by difficulty at this scale.
+#
+# reach, push and pick-place: the goal is a site named "goal" (site group 0, a 2 cm sphere,
+# drawn by mujoco's default visual options and moved on every reset), so it is visible, but it
+# covers about 4 px of a 128 px image (hiding it changes 13-21 pixels) and, in reach and
+# pick-place, floats in mid-air, so its 3-D position is poorly determined from one view. In the
+# tasks kept, the target is implied by the articulated object itself. peg-insert-side has the
+# longest and least regular expert episodes of MT10 here (78 to 249 steps over 5 layouts).
+DEFAULT_TASKS: tuple[str, ...] = (
+    "drawer-open",
+    "drawer-close",
+    "button-press-topdown",
+    "window-open",
+    "window-close",
+    "door-open",
+)
+
+INSTRUCTIONS: dict[str, tuple[str, ...]] = {
+    "reach": (
+        "reach the goal position",
+        "move the gripper to the target",
+        "reach toward the marked point",
+    ),
+    "push": (
+        "push the puck to the goal",
+        "slide the puck to the target",
+        "push the object to the marked spot",
+    ),
+    "pick-place": (
+        "pick up the puck and place it at the goal",
+        "grasp the object and move it to the target",
+        "pick the puck and put it at the marked point",
+    ),
+    "door-open": (
+        "open the door",
+        "pull the door open",
+        "swing the door open by its handle",
+    ),
+    "drawer-open": (
+        "open the drawer",
+        "pull the drawer out",
+        "pull the drawer handle to open it",
+    ),
+    "drawer-close": (
+        "close the drawer",
+        "push the drawer shut",
+        "push the drawer closed",
+    ),
+    "button-press-topdown": (
+        "press the button from the top",
+        "push the button down",
+        "press down on the red button",
+    ),
+    "peg-insert-side": (
+        "insert the peg into the hole",
+        "put the peg in the side hole",
+        "pick up the peg and insert it sideways",
+    ),
+    "window-open": (
+        "open the window",
+        "slide the window open",
+        "push the window handle to open it",
+    ),
+    "window-close": (
+        "close the window",
+        "slide the window shut",
+        "push the window handle to close it",
+    ),
+}
+
+VIEWS: tuple[str, ...] = ("main", "left", "right", "wrist")
+
+# Expert class names that do not follow Sawyer<CamelName>V3Policy.
+_EXPERT_NAMES = {"peg-insert-side": "SawyerPegInsertionSideV3Policy"}
+
+
+def check_task(task: str) -> str:
+    """Return ``task`` if it is an MT10 task name, else raise a ValueError listing valid ones."""
+    if task not in TASKS_MT10:
+        hint = " (drop the '-v3' suffix)" if task.removesuffix("-v3") in TASKS_MT10 else ""
+        raise ValueError(
+            f"unknown Meta-World task {task!r}{hint}; valid names: {', '.join(TASKS_MT10)}"
+        )
+    return task
+
+
+def expert_for(task: str) -> Any:
+    """The scripted expert ``metaworld.policies.Sawyer<CamelName>V3Policy()`` for ``task``.
+
+    Its ``get_action(obs [39]) -> [4]`` may exceed [-1, 1]; the env clips (and so does
+    :func:`examples.metaworld.collect.collect`, which records the clipped action).
+    """
+    check_task(task)
+    from metaworld import policies
+
+    name = _EXPERT_NAMES.get(
+        task, "Sawyer" + "".join(w.title() for w in task.split("-")) + "V3Policy"
+    )
+    return getattr(policies, name)()
+
+
+@dataclass(frozen=True)
+class CameraRig:
+    """Cameras for :meth:`MetaWorldEnv.render_views`.
+
+    The main camera is a free ``mujoco.MjvCamera``. MuJoCo puts it at ``lookat - distance *
+    forward`` with ``forward = (cos el cos az, cos el sin az, sin el)``: azimuth 90 looks along
+    +y (from behind the robot's base), elevation < 0 looks down. The default,
+    azimuth 145 and elevation -40 at 1.2 m, stands on the robot's side of the table and to its
+    right (+x, -y): the handles of the drawer, door and window face the robot, the peg hole
+    faces +x, and from here the arm seldom hides them. Every end-effector and object position
+    of 60 expert episodes over all MT10 tasks projects at least 16% of the image side inside the
+    main view's border (12% for the side views).
+
+    Args:
+        image_size: H = W of every image, in pixels.
+        azimuth, elevation: main camera angles in degrees.
+        distance: main camera distance to ``lookat`` in metres.
+        lookat: the point the cameras look at, world metres.
+        side_angle: the left / right views are the main camera at azimuth -/+ side_angle.
+        wrist_camera: name of the model camera used for the "wrist" view.
+    """
+
+    image_size: int = 128
+    azimuth: float = 145.0
+    elevation: float = -40.0
+    distance: float = 1.2
+    lookat: tuple[float, float, float] = (0.0, 0.65, 0.15)
+    side_angle: float = 30.0
+    wrist_camera: str = "gripperPOV"
+
+    def __post_init__(self) -> None:
+        if not 8 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be in [8, 1024]; got {self.image_size}")
+        if self.distance <= 0:
+            raise ValueError(f"distance must be > 0; got {self.distance}")
+        if len(self.lookat) != 3:
+            raise ValueError(f"lookat must be (x, y, z); got {self.lookat}")
+        object.__setattr__(self, "lookat", tuple(float(v) for v in self.lookat))
+
+    def azimuths(self) -> dict[str, float]:
+        """Azimuth in degrees of the free cameras: ``{"main", "left", "right"}``."""
+        a, s = self.azimuth, self.side_angle
+        return {"main": a, "left": a - s, "right": a + s}
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["lookat"] = list(self.lookat)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> CameraRig:
+        return cls(**{**d, "lookat": tuple(d["lookat"])})
+
+
+def _free_camera(rig: CameraRig, azimuth: float) -> mujoco.MjvCamera:
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.azimuth = azimuth
+    cam.elevation = rig.elevation
+    cam.distance = rig.distance
+    cam.lookat[:] = rig.lookat
+    return cam
+
+
+class MetaWorldEnv:
+    """One Meta-World MT10 task with seeded layouts and a camera rig; see the module docstring.
+
+    Args:
+        task: an MT10 name without the "-v3" suffix, e.g. "drawer-open".
+        seed: seeds ``gym.make`` (its 50 stored tasks and spaces). Layouts do not depend on it;
+            they come from ``reset(layout_seed)`` alone.
+        rig: the cameras for ``render_views``.
+    """
+
+    max_steps: int = MAX_STEPS
+
+    def __init__(self, task: str, *, seed: int = 0, rig: CameraRig = CameraRig()) -> None:
+        import gymnasium as gym
+        import metaworld  # noqa: F401  (registers the Meta-World/* envs)
+
+        self.task = check_task(task)
+        self.rig = rig
+        self._env = gym.make(
+            "Meta-World/MT1", env_name=f"{task}-v3", seed=seed, disable_env_checker=True
+        )
+        # The reproducible-layout recipe: stop sampling one of the 50 stored tasks on reset and
+        # let the env draw its random vector from its own seeded generator instead.
+        self._env.reset()
+        self._env.get_wrapper_attr("toggle_sample_tasks_on_reset")(False)
+        self._sim = self._env.unwrapped
+        self._sim._freeze_rand_vec = False
+        self._sim.seeded_rand_vec = True
+        self._renderer: mujoco.Renderer | None = None
+        self._cameras: dict[str, mujoco.MjvCamera] = {
+            view: _free_camera(rig, az) for view, az in rig.azimuths().items()
+        }
+        self.layout_seed: int | None = None
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._sim.model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._sim.data
+
+    def reset(self, layout_seed: int) -> np.ndarray:
+        """Start an episode in the layout of ``layout_seed``; returns obs ``float32 [39]``."""
+        self._sim.seed(int(layout_seed))
+        obs, _ = self._env.reset()
+        self.layout_seed = int(layout_seed)
+        return np.asarray(obs, dtype=np.float32)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """Apply ``action [4]`` (clipped to [-1, 1] by the env); ``truncated`` at ``max_steps``.
+
+        Returns ``(obs float32 [39], reward, terminated, truncated, info)``; ``info["success"]``
+        is the task's success flag (Meta-World never sets ``terminated``).
+        """
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must be [{ACTION_DIM}]; got {tuple(action.shape)}")
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        info = {**info, "success": bool(info["success"])}
+        return np.asarray(obs, dtype=np.float32), float(reward), terminated, truncated, info
+
+    def _get_renderer(self) -> mujoco.Renderer:
+        if self._renderer is None:
+            size = self.rig.image_size
+            vis = self.model.vis
+            # No multisampling; it must be set before the renderer makes its GL buffers.
+            vis.quality.offsamples = 0
+            vis.global_.offwidth = max(vis.global_.offwidth, size)
+            vis.global_.offheight = max(vis.global_.offheight, size)
+            self._renderer = mujoco.Renderer(self.model, size, size)
+            flags = self._renderer.scene.flags
+            flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        return self._renderer
+
+    def render_views(self) -> dict[str, np.ndarray]:
+        """Render the current state from every camera of the rig.
+
+        Returns:
+            ``{"main", "left", "right", "wrist"}``: ``uint8 [H, W, 3]`` RGB, upright;
+            ``"depth"``: ``float32 [H, W]`` metric depth of the main view (metres).
+        """
+        r = self._get_renderer()
+        out: dict[str, np.ndarray] = {}
+        r.update_scene(self.data, camera=self._cameras["main"])
+        out["main"] = r.render()
+        r.enable_depth_rendering()
+        try:
+            out["depth"] = r.render()  # same scene, read back as depth
+        finally:
+            r.disable_depth_rendering()
+        for view in ("left", "right"):
+            r.update_scene(self.data, camera=self._cameras[view])
+            out[view] = r.render()
+        r.update_scene(self.data, camera=self.rig.wrist_camera)
+        out["wrist"] = r.render()
+        return out
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._env.close()
+
+    def __enter__(self) -> MetaWorldEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_env(task: str, *, seed: int = 0, rig: CameraRig = CameraRig()) -> MetaWorldEnv:
+    """A :class:`MetaWorldEnv` for ``task`` (an MT10 name such as "drawer-open")."""
+    return MetaWorldEnv(task, seed=seed, rig=rig)
+
+
+def proprio(obs: Any, prev_obs: Any = None) -> Any:
+    """The policy's view of the robot state: ``obs[..., :4]`` (end-effector xyz, gripper).
+
+    Args:
+        obs: ``[..., 39]`` observations (numpy or torch).
+        prev_obs: the previous step's ``[..., 39]``; when given, its first 4 entries are
+            appended. At an episode's first step pass ``obs`` itself, which is Meta-World's own
+            convention (its frame-stacked ``obs[18:22]`` equals the previous ``obs[:4]``, and
+            equals ``obs[:4]`` right after a reset).
+
+    Returns:
+        ``[..., 4]``, or ``[..., 8]`` with ``prev_obs``; the same array type as ``obs``.
+    """
+    if obs.shape[-1] != OBS_DIM:
+        raise ValueError(f"obs must be [..., {OBS_DIM}]; got {tuple(obs.shape)}")
+    cur = obs[..., :PROPRIO_DIM]
+    if prev_obs is None:
+        return cur
+    if prev_obs.shape != obs.shape:
+        raise ValueError(
+            f"prev_obs must have obs's shape {tuple(obs.shape)}; got {tuple(prev_obs.shape)}"
+        )
+    prev = prev_obs[..., :PROPRIO_DIM]
+    if isinstance(obs, np.ndarray):
+        return np.concatenate([cur, prev], axis=-1)
+    import torch
+
+    return torch.cat([cur, prev], dim=-1)

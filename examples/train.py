@@ -1,0 +1,378 @@
+"""Train the multi-view VLA policy.
+
+``python -m examples.train --run-dir RUN [--steps N | --minutes M] [--resume] ...``;
+under ``torchrun --nproc_per_node K`` it runs data-parallel (DDP; gloo on CPU, nccl on GPU).
+
+* AdamW with separate learning rates for the semantic encoder and the action expert, cosine
+  schedule with linear warm-up, optional bf16 autocast and EMA of the weights.
+* Batches are drawn by a generator seeded with ``(seed, step, rank)``, and so are the head's
+  noise and times: a run resumed from a checkpoint continues exactly as if never stopped.
+* Checkpoints: ``RUN/checkpoints/step-XXXXXXX/`` holds the policy (``model.safetensors`` +
+  ``config.json``) and the training state (optimizer, EMA, schedule) as safetensors + JSON; a
+  checkpoint folder is written under a temporary name and renamed, then ``latest.json`` is
+  replaced atomically, so a crash never leaves a half-written checkpoint as the latest.
+* Metrics go to ``RUN/metrics.csv`` and ``RUN/train_summary.json``, with ``RUN/loss.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from examples.policy import MultiViewVLAPolicy
+from geometry.checkpoint import load_tensors, read_json, save_tensors, write_json
+
+__all__ = ["TrainConfig", "Trainer", "latest_checkpoint", "main"]
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (saved with every checkpoint)."""
+
+    steps: int = 2000
+    batch_size: int = 32
+    lr: float = 3e-4
+    semantic_lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 1.0
+    ema_decay: float = 0.0  # 0 disables EMA
+    bf16: bool = False
+    image_shift: int = 4
+    seed: int = 0
+    log_every: int = 25
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 2
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(
+                f"steps and batch_size must be >= 1; got {self.steps}, {self.batch_size}"
+            )
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
+
+
+def cosine_with_warmup(step: int, *, warmup: int, total: int) -> float:
+    """Multiplier of the base learning rate at ``step``."""
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _dist() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def latest_checkpoint(run: str | os.PathLike) -> Path | None:
+    """The folder named by ``RUN/checkpoints/latest.json``, if any."""
+    pointer = Path(run) / "checkpoints" / "latest.json"
+    if not pointer.exists():
+        return None
+    return Path(run) / "checkpoints" / read_json(pointer)["dir"]
+
+
+class Trainer:
+    """One training run of ``policy`` on a :class:`examples.features.TrainingSet`."""
+
+    def __init__(self, policy: MultiViewVLAPolicy, data, cfg: TrainConfig, run: str | os.PathLike):
+        self.policy, self.data, self.cfg, self.run = policy, data, cfg, Path(run)
+        self.rank, self.world = _dist()
+        self.model: nn.Module = policy
+        if self.world > 1:
+            self.model = nn.parallel.DistributedDataParallel(policy)
+        groups = policy.param_groups(lr=cfg.lr, semantic_lr=cfg.semantic_lr)
+        for g in groups:
+            g["weight_decay"] = cfg.weight_decay
+            g["initial_lr"] = g["lr"]
+        self.opt = torch.optim.AdamW(groups)
+        self.step = 0
+        self.ema: dict[str, torch.Tensor] = {}
+        if cfg.ema_decay > 0:
+            self.ema = {n: p.detach().clone() for n, p in self._trainable()}
+        self.history: list[dict[str, float]] = []
+        self.running: dict[str, float] = {}  # sums since the last logged row (checkpointed)
+        self.running_count = 0
+
+    def _trainable(self):
+        return [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def save(self) -> Path | None:
+        if self.rank != 0:
+            return None
+        root = self.run / "checkpoints"
+        name = f"step-{self.step:07d}"
+        tmp = root / f".{name}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        self.policy.save_pretrained(tmp / "policy")
+        sd = self.opt.state_dict()
+        tensors = {f"opt/{i}/{k}": v for i, st in sd["state"].items() for k, v in st.items()}
+        tensors.update({f"ema/{n}": t for n, t in self.ema.items()})
+        save_tensors(tmp / "train_state.safetensors", tensors)
+        groups = [{k: v for k, v in g.items()} for g in sd["param_groups"]]
+        write_json(
+            tmp / "train_state.json",
+            {
+                "step": self.step,
+                "param_groups": groups,
+                "config": asdict(self.cfg),
+                "history": self.history,
+                "running": self.running,
+                "running_count": self.running_count,
+            },
+        )
+        final = root / name
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        write_json(root / "latest.json", {"dir": name, "step": self.step})
+        done = sorted(p for p in root.glob("step-*") if p.is_dir())
+        for old in done[: -self.cfg.keep_checkpoints]:
+            shutil.rmtree(old, ignore_errors=True)
+        return final
+
+    def load(self, ckpt: Path) -> None:
+        """Restore weights, optimizer, EMA, step and metric history from ``ckpt``."""
+        from safetensors.torch import load_model
+
+        load_model(self.policy, str(ckpt / "policy" / "model.safetensors"), strict=True)
+        state = read_json(ckpt / "train_state.json")
+        tensors = load_tensors(ckpt / "train_state.safetensors")
+        opt_state: dict[int, dict[str, torch.Tensor]] = {}
+        for key, v in tensors.items():
+            kind, *rest = key.split("/", 2)
+            if kind == "opt":
+                opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
+            elif kind == "ema":
+                self.ema["/".join(rest)] = v
+        self.opt.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
+        self.step = state["step"]
+        self.history = state["history"]
+        self.running, self.running_count = state["running"], state["running_count"]
+
+    # ------------------------------------------------------------------ loop
+
+    def _generator(self, step: int) -> torch.Generator:
+        return torch.Generator().manual_seed((self.cfg.seed * 1_000_003 + step) * 131 + self.rank)
+
+    def train_step(self) -> dict[str, float]:
+        cfg = self.cfg
+        mult = cosine_with_warmup(self.step, warmup=cfg.warmup_steps, total=cfg.steps)
+        for g in self.opt.param_groups:
+            g["lr"] = g["initial_lr"] * mult
+        g = self._generator(self.step)
+        idx = torch.randint(0, len(self.data), (cfg.batch_size,), generator=g)
+        batch = self.data.batch(idx, g, shift=cfg.image_shift)
+        batch["generator"] = g
+        self.model.train()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+            loss, info = self.model(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
+        self.opt.step()
+        if self.ema:
+            with torch.no_grad():
+                for n, p in self._trainable():
+                    self.ema[n].lerp_(p.detach(), 1.0 - cfg.ema_decay)
+        self.step += 1
+        return {**info, "grad_norm": float(gnorm), "lr": self.opt.param_groups[1]["lr"]}
+
+    def fit(self, *, stop_after: int | None = None, progress: bool = True) -> dict[str, Any]:
+        """Train until ``cfg.steps`` (or ``stop_after`` more steps, to simulate a kill)."""
+        cfg = self.cfg
+        end = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
+        t0 = time.perf_counter()
+        bar = None
+        if progress and self.rank == 0:
+            try:
+                from tqdm import tqdm
+
+                bar = tqdm(
+                    total=cfg.steps,
+                    initial=self.step,
+                    desc="train",
+                    mininterval=5,
+                    file=sys.stdout,
+                    dynamic_ncols=False,
+                    ncols=100,
+                )
+            except ImportError:
+                bar = None
+        while self.step < end:
+            info = self.train_step()
+            for k, v in info.items():
+                self.running[k] = self.running.get(k, 0.0) + v
+            self.running_count += 1
+            if bar is not None:
+                bar.update(1)
+            if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                n = self.running_count
+                row = {"step": self.step, **{k: v / n for k, v in self.running.items()}}
+                self.running, self.running_count = {}, 0
+                self.history.append(row)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{row['loss']:.4f}")
+            if self.step % cfg.checkpoint_every == 0 or self.step == end:
+                self.save()
+                if self.world > 1:
+                    dist.barrier()
+        if bar is not None:
+            bar.close()
+        if self.rank == 0:
+            self.write_metrics()
+        return {"steps": self.step, "seconds": time.perf_counter() - t0}
+
+    def ema_state(self) -> dict[str, torch.Tensor]:
+        return dict(self.ema)
+
+    def apply_ema(self) -> None:
+        """Copy the EMA weights into the policy (for evaluation and export)."""
+        if not self.ema:
+            return
+        with torch.no_grad():
+            for n, p in self._trainable():
+                p.copy_(self.ema[n])
+
+    def write_metrics(self) -> None:
+        self.run.mkdir(parents=True, exist_ok=True)
+        if self.history:
+            keys = list(self.history[-1])
+            with open(self.run / "metrics.csv", "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(self.history)
+        write_json(
+            self.run / "train_summary.json",
+            {
+                "steps": self.step,
+                "config": asdict(self.cfg),
+                "final": self.history[-1] if self.history else {},
+                "world_size": self.world,
+            },
+        )
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot as plt
+
+            fig, ax = plt.subplots(figsize=(5, 3))
+            ax.plot([r["step"] for r in self.history], [r["loss"] for r in self.history])
+            ax.set_yscale("log")
+            ax.set_xlabel("step")
+            ax.set_ylabel("training loss")
+            fig.tight_layout()
+            fig.savefig(self.run / "loss.png", dpi=80)
+            plt.close(fig)
+        except ImportError:
+            pass
+
+
+def calibrate_steps(trainer: Trainer, minutes: float, probe: int = 8) -> int:
+    """Steps that fit in ``minutes``, from the time of a few probe steps (then rolled back)."""
+    snapshot = {k: v.clone() for k, v in trainer.policy.state_dict().items()}
+    opt_state = trainer.opt.state_dict()
+    opt_state = {
+        "state": {k: {n: t.clone() for n, t in s.items()} for k, s in opt_state["state"].items()},
+        "param_groups": json.loads(json.dumps(opt_state["param_groups"])),
+    }
+    trainer.train_step()  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(probe):
+        trainer.train_step()
+    per_step = (time.perf_counter() - t0) / probe
+    trainer.policy.load_state_dict(snapshot)
+    trainer.opt.load_state_dict(opt_state)
+    trainer.step = 0
+    if trainer.ema:
+        trainer.ema = {n: p.detach().clone() for n, p in trainer._trainable()}
+    steps = max(1, int(minutes * 60 / per_step))
+    if trainer.world > 1:  # every rank must agree
+        t = torch.tensor([steps])
+        dist.all_reduce(t, op=dist.ReduceOp.MIN)
+        steps = int(t)
+    return steps
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from examples.pipeline import load_run_inputs
+
+    ap = argparse.ArgumentParser(description="Train the multi-view VLA policy.")
+    ap.add_argument(
+        "--run-dir", type=Path, required=True, help="run folder (from examples.pipeline prepare)"
+    )
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--minutes", type=float, default=None, help="fix --steps to fit this budget")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--semantic-lr", type=float, default=3e-4)
+    ap.add_argument("--ema", type=float, default=0.0)
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--checkpoint-every", type=int, default=500)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument(
+        "--stop-after", type=int, default=None, help="stop after this many steps (testing)"
+    )
+    args = ap.parse_args(argv)
+    if (
+        "WORLD_SIZE" in os.environ
+        and int(os.environ["WORLD_SIZE"]) > 1
+        and not dist.is_initialized()
+    ):
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    rank, world = _dist()
+    policy, data = load_run_inputs(args.run_dir, rank=rank)
+    ckpt = latest_checkpoint(args.run_dir) if args.resume else None
+    if ckpt is not None:
+        cfg = TrainConfig(**read_json(ckpt / "train_state.json")["config"])
+    else:
+        cfg = TrainConfig(
+            steps=args.steps or 1000,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            semantic_lr=args.semantic_lr,
+            ema_decay=args.ema,
+            bf16=args.bf16,
+            seed=args.seed,
+            checkpoint_every=args.checkpoint_every,
+        )
+    trainer = Trainer(policy, data, cfg, args.run_dir)
+    if ckpt is not None:
+        trainer.load(ckpt)
+        if rank == 0:
+            print(f"resumed from {ckpt} at step {trainer.step}/{cfg.steps}")
+    elif args.minutes is not None:
+        cfg.steps = calibrate_steps(trainer, args.minutes)
+        cfg.warmup_steps = min(cfg.warmup_steps, cfg.steps // 10)
+        if rank == 0:
+            print(f"{args.minutes} min budget -> {cfg.steps} steps")
+    result = trainer.fit(stop_after=args.stop_after)
+    if rank == 0:
+        print(json.dumps({"run": str(args.run_dir), **result}))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,298 @@
+"""Meta-World data layer: seeded layouts, expert collection, resume, chunks, normalizer, tokens."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import json
+import re
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+
+pytest.importorskip("metaworld")
+
+from examples.metaworld import (
+    INSTRUCTIONS,
+    TASKS_MT10,
+    CameraRig,
+    ChunkDataset,
+    InstructionTokenizer,
+    Normalizer,
+    compute_stats,
+    episode_split,
+    expert_for,
+    load_stats,
+    make_env,
+    proprio,
+    save_stats,
+)
+from examples.metaworld.collect import collect
+from examples.metaworld.collect import main as collect_main
+
+TASK = "drawer-close"  # short expert episodes (about 88 steps)
+SIZE = 64
+STRIDE = 2
+RIG = CameraRig(image_size=SIZE)
+
+
+def load(path):
+    with safe_open(str(path), framework="pt") as f:
+        return {k: f.get_tensor(k) for k in f.keys()}
+
+
+@pytest.fixture(scope="module")
+def collection(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mw")
+    manifest = collect([TASK], 2, root, rig=RIG, frame_stride=STRIDE, progress=False)
+    return root, manifest
+
+
+def test_same_layout_seed_same_layout_other_seeds_differ():
+    a, b = make_env(TASK, seed=0), make_env(TASK, seed=1)
+    try:
+        first = a.reset(3)
+        assert first.shape == (39,) and first.dtype == np.float32
+        np.testing.assert_array_equal(first, b.reset(3))  # independent of the make seed
+        other = a.reset(4)
+        assert np.abs(other - first).max() > 1e-3
+        for _ in range(5):
+            a.step(np.ones(4, np.float32))
+        np.testing.assert_array_equal(a.reset(3), first)  # independent of history
+    finally:
+        a.close()
+        b.close()
+
+
+def test_render_views_shapes_and_depth():
+    with make_env(TASK, rig=CameraRig(image_size=32)) as env:
+        env.reset(0)
+        views = env.render_views()
+        assert set(views) == {"main", "left", "right", "wrist", "depth"}
+        for v in ("main", "left", "right", "wrist"):
+            assert views[v].shape == (32, 32, 3) and views[v].dtype == np.uint8
+        assert not np.array_equal(views["left"], views["right"])
+        depth = views["depth"]
+        assert depth.shape == (32, 32) and depth.dtype == np.float32
+        # The main camera looks at the table from 1.2 m: the centre is near, the sky far.
+        assert 0.5 < depth[16, 16] < 2.0 and depth.max() > 50
+
+
+def test_collect_shapes_dtypes_and_success(collection):
+    root, manifest = collection
+    assert manifest["tasks"] == [TASK] and len(manifest["episodes"]) == 2
+    assert manifest["rig"] == RIG.to_dict() and manifest["frame_stride"] == STRIDE
+    for k, entry in enumerate(manifest["episodes"]):
+        assert entry["task"] == TASK and entry["task_index"] == TASKS_MT10.index(TASK)
+        assert entry["layout_seed"] == k and entry["success"]
+        ep = load(root / entry["file"])
+        t = entry["length"]
+        assert ep["state"].shape == (t, 39) and ep["state"].dtype == torch.float32
+        assert ep["action"].shape == (t, 4) and ep["action"].dtype == torch.float32
+        assert ep["action"].abs().max() <= 1.0
+        assert ep["success"].dtype == torch.bool and ep["success"][-1]
+        first = int(torch.nonzero(ep["success"])[0])
+        assert first == entry["first_success"] and not ep["success"][:first].any()
+        assert t == first + 11  # stops 10 steps after the first success
+        np.testing.assert_array_equal(ep["frame_index"].numpy(), np.arange(0, t, STRIDE))
+        n = len(ep["frame_index"])
+        assert entry["num_frames"] == n
+        for v in ("main", "left", "right", "wrist"):
+            assert ep[f"rgb_{v}"].shape == (n, 3, SIZE, SIZE)
+            assert ep[f"rgb_{v}"].dtype == torch.uint8
+        assert ep["depth_main"].shape == (n, SIZE, SIZE)
+        assert ep["depth_main"].dtype == torch.float16
+    # The recorded first state is the layout's reset observation.
+    with make_env(TASK) as env:
+        first_state = load(root / manifest["episodes"][1]["file"])["state"][0]
+        np.testing.assert_array_equal(first_state.numpy(), env.reset(1))
+
+
+def mtimes(root):
+    return {p.name: p.stat().st_mtime_ns for p in (root / "episodes").iterdir()}
+
+
+def test_resume_skips_finished_episodes(collection, tmp_path):
+    src, manifest = collection
+    root = tmp_path / "mw"
+    shutil.copytree(src, root)
+    before = mtimes(root)
+    # Everything done: nothing is rewritten.
+    again = collect([TASK], 2, root, rig=RIG, frame_stride=STRIDE, progress=False)
+    assert mtimes(root) == before and again["episodes"] == manifest["episodes"]
+    # A file written just before a crash, missing from the manifest, is recovered as is.
+    data = json.loads((root / "manifest.json").read_text())
+    data["episodes"] = data["episodes"][:1]
+    (root / "manifest.json").write_text(json.dumps(data))
+    again = collect([TASK], 2, root, rig=RIG, frame_stride=STRIDE, progress=False)
+    assert mtimes(root) == before
+    assert [e["file"] for e in again["episodes"]] == [e["file"] for e in manifest["episodes"]]
+    # A missing episode is collected again, and only that one; collection is deterministic.
+    lost = root / manifest["episodes"][0]["file"]
+    lost.unlink()
+    collect([TASK], 2, root, rig=RIG, frame_stride=STRIDE, progress=False)
+    after = mtimes(root)
+    kept = manifest["episodes"][1]["file"].split("/")[-1]
+    assert after[kept] == before[kept] and lost.name in after
+    torch.testing.assert_close(load(lost), load(src / manifest["episodes"][0]["file"]))
+    # Different settings would mix incompatible episodes.
+    with pytest.raises(ValueError, match="frame_stride"):
+        collect([TASK], 2, root, rig=RIG, frame_stride=1, progress=False)
+
+
+def test_cli_resumes_and_prints_table(collection, tmp_path, capsys):
+    src, _ = collection
+    root = tmp_path / "mw"
+    shutil.copytree(src, root)
+    argv = ["--tasks", TASK, "--episodes", "2", "--out", str(root)]
+    collect_main([*argv, "--frame-stride", str(STRIDE), "--image-size", str(SIZE), "--quiet"])
+    out = capsys.readouterr().out
+    assert re.search(rf"{TASK}\s+2\s+100%", out)
+
+
+def test_collect_with_two_workers_matches_one_process(tmp_path):
+    tasks = ["drawer-open", "button-press-topdown"]
+    kw = dict(rig=CameraRig(image_size=16), max_steps=6, progress=False)
+    manifest = collect(tasks, 1, tmp_path / "two", workers=2, **kw)
+    reference = collect(tasks, 1, tmp_path / "one", workers=1, **kw)
+    assert [e["task"] for e in manifest["episodes"]] == tasks
+    for e in manifest["episodes"]:
+        ep = load(tmp_path / "two" / e["file"])
+        assert e["length"] == 6 and ep["rgb_wrist"].shape == (6, 3, 16, 16)
+        torch.testing.assert_close(ep, load(tmp_path / "one" / e["file"]))
+    assert len(reference["episodes"]) == 2
+
+
+def test_chunks_pad_and_align_with_recorded_actions(collection):
+    root, manifest = collection
+    horizon = 16
+    ds = ChunkDataset(root, horizon=horizon, include_depth=True, proprio_history=True)
+    norm = ds.normalizer
+    assert len(ds) == sum(e["num_frames"] for e in manifest["episodes"])
+    episodes = {i: load(root / e["file"]) for i, e in enumerate(manifest["episodes"])}
+    lo = torch.tensor(ds.stats["action"]["q01"])
+    hi = torch.tensor(ds.stats["action"]["q99"])
+    for index in [0, 1, len(ds) // 2, len(ds) - 2, len(ds) - 1]:
+        item = ds[index]
+        ep, t = episodes[item["episode"]], item["frame"]
+        raw = ep["action"]
+        length = len(raw)
+        assert item["frame"] in ep["frame_index"].tolist()
+        assert item["images"]["main"].shape == (3, SIZE, SIZE)
+        assert item["images"]["main"].dtype == torch.uint8
+        j = ep["frame_index"].tolist().index(t)
+        torch.testing.assert_close(item["images"]["wrist"], ep["rgb_wrist"][j])
+        assert item["depth"].shape == (1, SIZE, SIZE) and item["depth"].dtype == torch.float32
+        torch.testing.assert_close(item["state"], ep["state"][t])
+        prev = ep["state"][max(t - 1, 0), :4]
+        torch.testing.assert_close(
+            item["proprio"], norm.normalize_proprio(torch.cat([ep["state"][t, :4], prev]))
+        )
+        # Padding: real steps t..T-1, then the last action repeated, flagged exactly.
+        n_real = min(horizon, length - t)
+        expected_pad = torch.arange(horizon) >= n_real
+        assert torch.equal(item["action_is_pad"], expected_pad)
+        real = norm.normalize_action(raw[t : t + n_real])
+        torch.testing.assert_close(item["actions"][:n_real], real)
+        last = norm.normalize_action(raw[-1]).expand(horizon - n_real, 4)
+        torch.testing.assert_close(item["actions"][n_real:], last)
+        # The chunk's first action is the one recorded at the frame (where inside [q01, q99]).
+        first = norm.unnormalize_action(item["actions"][0])
+        inside = (raw[t] >= lo) & (raw[t] <= hi)
+        torch.testing.assert_close(first[inside], raw[t][inside], atol=1e-6, rtol=0)
+        assert item["instruction"] in INSTRUCTIONS[TASK]
+    assert ds[len(ds) - 1]["action_is_pad"].any()  # the last frame's chunk runs past the end
+    # Phrasings are chosen per item index, deterministically, and all of them occur.
+    assert [ds[i]["instruction"] for i in range(6)] == [INSTRUCTIONS[TASK][i % 3] for i in range(6)]
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4)))
+    assert batch["images"]["left"].shape == (4, 3, SIZE, SIZE)
+    assert batch["actions"].shape == (4, horizon, 4) and len(batch["instruction"]) == 4
+
+
+def test_dataset_resize_views_and_split(collection, tmp_path):
+    root, manifest = collection
+    train, val = episode_split(manifest, 0.5, seed=0)
+    assert sorted(train + val) == [0, 1] and len(val) == 1
+    assert episode_split(root, 0.5, seed=0) == (train, val)
+    ds = ChunkDataset(
+        root, horizon=1, views=("main",), episodes=val, image_size=32, include_depth=True
+    )
+    item = ds[0]
+    assert set(item["images"]) == {"main"} and item["images"]["main"].shape == (3, 32, 32)
+    assert item["depth"].shape == (1, 32, 32) and item["actions"].shape == (1, 4)
+    assert item["proprio"].shape == (4,) and item["episode"] == val[0]
+    stats = compute_stats(root, episodes=train)
+    save_stats(stats, tmp_path / "stats.json")
+    assert load_stats(tmp_path / "stats.json") == stats
+    assert stats["num_episodes"] == 1
+
+
+def test_normalizer_round_trip_and_clipping():
+    g = torch.Generator().manual_seed(0)
+    q01 = [-1.0, -0.5, 0.0, 1.0]
+    q99 = [1.0, 0.5, 2.0, 1.0]  # the last dimension is constant
+    stats = {"action": {"q01": q01, "q99": q99}, "proprio": {"q01": q01, "q99": q99}}
+    norm = Normalizer(stats)
+    lo, hi = torch.tensor(q01), torch.tensor(q99)
+    x = lo + (hi - lo) * torch.rand(256, 4, generator=g)
+    y = norm.normalize_action(x)
+    assert y.dtype == torch.float32 and y.abs().max() <= 1.0
+    torch.testing.assert_close(norm.unnormalize_action(y), x, atol=1e-6, rtol=0)
+    edges = norm.normalize_action(torch.stack([lo, hi]))
+    torch.testing.assert_close(edges[:, :3], torch.tensor([[-1.0] * 3, [1.0] * 3]))
+    assert torch.equal(edges[:, 3], torch.zeros(2))  # a constant maps to 0
+    far = norm.normalize_action(torch.tensor([5.0, -5.0, 5.0, 1.0]))
+    assert torch.equal(far[:3], torch.tensor([1.0, -1.0, 1.0]))  # clipped
+    assert Normalizer(stats, clip=False).normalize_action(torch.tensor([3.0, 0, 0, 1]))[0] == 3
+    p = np.concatenate([x[:8].numpy(), x[8:16].numpy()], axis=-1)  # [8, 8] with history
+    q = norm.normalize_proprio(p)
+    assert isinstance(q, np.ndarray) and q.shape == (8, 8)
+    np.testing.assert_allclose(norm.unnormalize_proprio(q), p, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\[\.\.\., 4\]"):
+        norm.normalize_action(torch.zeros(3, 5))
+
+
+def test_proprio_is_the_robot_state_only():
+    obs = np.arange(39, dtype=np.float32)
+    np.testing.assert_array_equal(proprio(obs), obs[:4])
+    both = proprio(torch.from_numpy(obs)[None], torch.from_numpy(obs + 100)[None])
+    assert both.shape == (1, 8) and both[0, 4] == 100
+    with pytest.raises(ValueError, match="39"):
+        proprio(obs[:18])
+
+
+def test_tokenizer_round_trip_padding_and_config():
+    tok = InstructionTokenizer()
+    texts = [p for ps in INSTRUCTIONS.values() for p in ps]
+    ids, mask = tok.encode(texts)
+    assert ids.dtype == torch.int64 and mask.dtype == torch.bool and ids.shape == mask.shape
+    assert tok.decode(ids) == texts  # every instruction is lowercase words already
+    assert torch.equal(mask.sum(1), torch.tensor([len(t.split()) for t in texts]))
+    assert torch.all(ids[~mask] == tok.PAD) and torch.all(ids[mask] >= 2)
+    ids, mask = tok.encode(["Open, the DRAWER!", "open the zebra"], max_len=6)
+    assert ids.shape == (2, 6)
+    assert tok.decode(ids) == ["open the drawer", "open the <unk>"]
+    assert tok.encode("open the drawer", max_len=2)[0].tolist() == ids[:1, :2].tolist()
+    again = InstructionTokenizer.from_config(json.loads(json.dumps(tok.to_config())))
+    assert again.vocab_size == tok.vocab_size and torch.equal(
+        again.encode(texts)[0], tok.encode(texts)[0]
+    )
+
+
+def test_unknown_task_and_bad_horizon_raise(collection):
+    root, _ = collection
+    for call in (lambda: make_env("open-drawer"), lambda: expert_for("open-drawer")):
+        with pytest.raises(ValueError, match=r"'open-drawer'.*valid names: reach, push"):
+            call()
+    with pytest.raises(ValueError, match="drop the '-v3' suffix"):
+        make_env("drawer-open-v3")
+    with pytest.raises(ValueError, match="open-drawer"):
+        collect(["open-drawer"], 1, root / "never", progress=False)
+    assert not (root / "never").exists()
+    with pytest.raises(ValueError, match="horizon must be >= 1"):
+        ChunkDataset(root, horizon=0)
+    with pytest.raises(ValueError, match="views"):
+        ChunkDataset(root, views=("top",))
