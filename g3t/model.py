@@ -1,0 +1,214 @@
+"""G3T, the Geometry-Guided Gated Transformer: alignment, gated fusion, refinement.
+
+Glossary: b batch, n VGGT tokens, v views, m latent tokens per view, c model channels,
+cv VGGT channels, cz latent channels.
+
+    phi'_vggt, z' = CrossViewAlignment(phi_vggt [b, n, cv], z [b, v, m, cz])
+    z_fused, gate = AdaptiveViewGate(z' [b, v, m, c])        gate [b, m, v]
+    phi_geo       = ConsistencyRefinement(phi'_vggt, z_fused)   [b, n + m, c]
+
+Masks are bool, True = valid. ``vggt_mask [b, n]`` marks padded VGGT tokens, ``view_mask
+[b, v]`` missing or known-bad views. Masked inputs never reach a valid output (they are removed
+from every attention's keys and from the gate) and masked positions of the outputs are zero. A
+sample whose views are all masked falls back to geometry only: its gate row is all zeros, its
+fused latents are zero and are left out of the refinement's keys, and ``G3TOutput.mask`` marks
+them invalid for the next layer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from torch import Tensor, nn
+
+from g3t._inputs import ViewLatents, check_fuser_inputs, concat_mask, latent_mask
+from g3t.alignment import CrossViewAlignment
+from g3t.gating import AdaptiveViewGate
+from g3t.refinement import ConsistencyRefinement
+from geometry.checkpoint import PretrainedMixin
+
+__all__ = ["G3T", "G3TOutput"]
+
+
+@dataclass
+class G3TOutput:
+    """What G3T and the ablation fusers return.
+
+    Attributes:
+        tokens: ``[B, N + M, C]`` the spatial tokens ``phi_geo`` (VGGT part first).
+        gate: ``[B, M, V]`` float32 view weights per latent token (for two views
+            ``[G, 1 - G]``); the baselines without a learned gate report the uniform mixture
+            they apply.
+        aligned_vggt: ``[B, N, C]`` VGGT tokens after the first stage (``phi'_vggt``).
+        aligned_views: ``[B, V, M, C]`` view latents after the first stage (``z'``).
+        fused_latents: ``[B, M, C]`` the mixture of the views (``z_fused``).
+        mask: ``[B, N + M]`` bool validity of ``tokens`` (pass it on as a key mask), or
+            ``None`` when no mask was given.
+    """
+
+    tokens: Tensor
+    gate: Tensor
+    aligned_vggt: Tensor
+    aligned_views: Tensor
+    fused_latents: Tensor
+    mask: Tensor | None = None
+
+
+def _grid(grid: Sequence[int] | None) -> list[int] | None:
+    if grid is None:
+        return None
+    if len(grid) != 2:
+        raise ValueError(f"a token grid is (height, width); got {tuple(grid)}")
+    return [int(grid[0]), int(grid[1])]
+
+
+class G3T(PretrainedMixin, nn.Module):
+    """Geometry-Guided Gated Transformer.
+
+    The defaults are the paper's equations: no norms, no feed-forward, no embeddings besides
+    the projections ``W_v`` and ``W_z``. Each deviation is a keyword, off by default.
+
+    Args:
+        vggt_dim: VGGT channels ``Cv`` (2048 for VGGT's last layer).
+        latent_dim: latent channels ``Cz`` (64 for packed LongCat latents).
+        dim: model channels ``C``.
+        num_heads: attention heads of both attention stages.
+        num_views: views ``V``.
+        gate_form: ``"sigmoid"`` (paper, two views) or ``"softmax"`` (any ``V``); ``None``
+            picks sigmoid for two views, softmax otherwise.
+        gate_hidden_dim: hidden channels of the gate MLP (defaults to ``dim``).
+        qkv_bias: bias in the Q, K, V projections.
+        pre_norm: LayerNorm before each attention (option).
+        ffn: residual feed-forward after each attention (option).
+        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
+        source_embed: learned embedding per source, VGGT and each view (option).
+        pos_embed: 2-D sin-cos positional embeddings over the token grids (option).
+        vggt_grid: ``(h, w)`` of the VGGT tokens; ``None`` infers a square grid.
+        latent_grid: ``(h, w)`` of each view's latent tokens; ``None`` infers a square grid.
+        fused_attn: SDPA (True) or the plain-math reference path, in every attention.
+
+    Attributes:
+        alignment: :class:`~g3t.alignment.CrossViewAlignment`.
+        gate: :class:`~g3t.gating.AdaptiveViewGate`.
+        refinement: :class:`~g3t.refinement.ConsistencyRefinement`.
+
+    Example:
+        >>> import torch
+        >>> model = G3T(32, 16, 64, num_heads=4)
+        >>> out = model(torch.randn(2, 9, 32), torch.randn(2, 2, 4, 16))
+        >>> tuple(out.tokens.shape), tuple(out.gate.shape)
+        ((2, 13, 64), (2, 4, 2))
+    """
+
+    def __init__(
+        self,
+        vggt_dim: int,
+        latent_dim: int,
+        dim: int,
+        *,
+        num_heads: int = 8,
+        num_views: int = 2,
+        gate_form: str | None = None,
+        gate_hidden_dim: int | None = None,
+        qkv_bias: bool = True,
+        pre_norm: bool = False,
+        ffn: bool = False,
+        mlp_ratio: float = 4.0,
+        source_embed: bool = False,
+        pos_embed: bool = False,
+        vggt_grid: Sequence[int] | None = None,
+        latent_grid: Sequence[int] | None = None,
+        fused_attn: bool = True,
+    ) -> None:
+        super().__init__()
+        vggt_grid, latent_grid = _grid(vggt_grid), _grid(latent_grid)
+        self.config = dict(
+            vggt_dim=vggt_dim,
+            latent_dim=latent_dim,
+            dim=dim,
+            num_heads=num_heads,
+            num_views=num_views,
+            gate_form=gate_form,
+            gate_hidden_dim=gate_hidden_dim,
+            qkv_bias=qkv_bias,
+            pre_norm=pre_norm,
+            ffn=ffn,
+            mlp_ratio=mlp_ratio,
+            source_embed=source_embed,
+            pos_embed=pos_embed,
+            vggt_grid=vggt_grid,
+            latent_grid=latent_grid,
+            fused_attn=fused_attn,
+        )
+        self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
+            vggt_dim,
+            latent_dim,
+            dim,
+            num_views,
+        )
+        attn = dict(
+            num_heads=num_heads,
+            qkv_bias=qkv_bias,
+            pre_norm=pre_norm,
+            ffn=ffn,
+            mlp_ratio=mlp_ratio,
+            fused_attn=fused_attn,
+        )
+        self.alignment = CrossViewAlignment(
+            vggt_dim,
+            latent_dim,
+            dim,
+            num_views=num_views,
+            source_embed=source_embed,
+            pos_embed=pos_embed,
+            vggt_grid=vggt_grid,
+            latent_grid=latent_grid,
+            **attn,
+        )
+        self.gate = AdaptiveViewGate(
+            dim, num_views=num_views, form=gate_form, hidden_dim=gate_hidden_dim
+        )
+        self.refinement = ConsistencyRefinement(dim, **attn)
+
+    def forward(
+        self,
+        vggt_tokens: Tensor,
+        view_latents: ViewLatents,
+        *,
+        vggt_mask: Tensor | None = None,
+        view_mask: Tensor | None = None,
+    ) -> G3TOutput:
+        """Fuse VGGT tokens with the latents of ``V`` synthesised views.
+
+        Args:
+            vggt_tokens: ``[B, N, Cv]`` VGGT patch tokens ``phi_vggt``.
+            view_latents: ``[B, V, M, Cz]`` latent tokens of the views, or a sequence of
+                ``V`` tensors ``[B, M, Cz]``.
+            vggt_mask: ``[B, N]`` bool, True = valid (not padding).
+            view_mask: ``[B, V]`` bool, True = view present.
+
+        Returns:
+            :class:`G3TOutput` with ``tokens [B, N + M, C]`` and ``gate [B, M, V]``.
+
+        Raises:
+            ValueError: on any wrongly shaped input or a non-bool mask, naming the tensor.
+        """
+        inp = check_fuser_inputs(
+            vggt_tokens,
+            view_latents,
+            vggt_mask=vggt_mask,
+            view_mask=view_mask,
+            vggt_dim=self.vggt_dim,
+            latent_dim=self.latent_dim,
+            num_views=self.num_views,
+        )
+        b, n, m = inp.dims["B"], inp.dims["N"], inp.dims["M"]
+        phi_v, z = self.alignment(
+            inp.vggt, inp.views, vggt_mask=inp.vggt_mask, view_mask=inp.view_mask
+        )
+        z_fused, gate = self.gate(z, view_mask=inp.view_mask)
+        z_mask = latent_mask(inp.view_mask, m)
+        tokens = self.refinement(phi_v, z_fused, vggt_mask=inp.vggt_mask, latent_mask=z_mask)
+        mask = concat_mask(inp.vggt_mask, z_mask, batch=b, sizes=(n, m), device=tokens.device)
+        return G3TOutput(tokens, gate, phi_v, z, z_fused, mask)
