@@ -42,8 +42,12 @@ nav:
       - G3T: g3t.md
       - Fusion: fusion.md
       - Geometry adapters: geometry.md
+      - Depth probe, scenes, kinematics: depth.md
+      - "Tutorial: the Meta-World policy": policy.md
   - API:
       - aml: api/aml.md
       - g3t: api/g3t.md
       - fusion: api/fusion.md
       - geometry: api/geometry.md
+      - geometry (depth, scenes, kinematics): api/depth.md
+      - examples: api/examples.md

@@ -40,6 +40,7 @@ def _obs_batch(
     normalizer: Normalizer,
     ids: torch.Tensor,
     mask: torch.Tensor,
+    text: str,
 ) -> dict[str, Any]:
     size = policy.cfg.image_size
     images = {
@@ -48,7 +49,13 @@ def _obs_batch(
         if k != "depth"
     }
     q = normalizer.normalize_proprio(torch.as_tensor(state, dtype=torch.float32))[None]
-    return {"images": images, "proprio": q, "instruction_ids": ids, "instruction_mask": mask}
+    return {
+        "images": images,
+        "proprio": q,
+        "instruction_ids": ids,
+        "instruction_mask": mask,
+        "instruction": [text],
+    }
 
 
 @torch.no_grad()
@@ -87,7 +94,7 @@ def rollout(
                 if policy.needs_observation:
                     calls += 1
                     state = proprio(obs, prev if history else None)
-                    batch = _obs_batch(policy, views, state, normalizer, ids, mask)
+                    batch = _obs_batch(policy, views, state, normalizer, ids, mask, phrase)
             action = policy.select_action(batch)[0]
             action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
             prev = obs

@@ -64,6 +64,7 @@ class TrainingSet:
     instruction_mask: Tensor  # [num_tasks, phrasings, T]
     vggt_tokens: Tensor | None  # [F, N, Cv] float16
     view_latents: Tensor | None  # [F, V, M, Cz] float16
+    instruction_text: list[list[str]] | None = None  # [num_tasks][phrasings], for a VLM
 
     def __len__(self) -> int:
         return self.proprio.shape[0]
@@ -83,6 +84,10 @@ class TrainingSet:
             "instruction_ids": self.instruction_ids[task, phr],
             "instruction_mask": self.instruction_mask[task, phr],
         }
+        if self.instruction_text is not None:
+            out["instruction"] = [
+                self.instruction_text[t][p] for t, p in zip(task.tolist(), phr.tolist())
+            ]
         if self.vggt_tokens is not None:
             out["vggt_tokens"] = self.vggt_tokens[idx].float()
         if self.view_latents is not None:
@@ -90,14 +95,21 @@ class TrainingSet:
         return out
 
 
+def instruction_texts(tasks: tuple[str, ...] = TASKS_MT10) -> list[list[str]]:
+    """Every phrasing of every task, ``[num_tasks][phrasings]`` (short lists padded with the
+    first phrasing)."""
+    n = max(len(INSTRUCTIONS[t]) for t in tasks)
+    return [
+        list(INSTRUCTIONS[t]) + [INSTRUCTIONS[t][0]] * (n - len(INSTRUCTIONS[t])) for t in tasks
+    ]
+
+
 def instruction_table(
     tasks: tuple[str, ...], tokenizer: InstructionTokenizer, max_len: int
 ) -> tuple[Tensor, Tensor]:
     """``[num_tasks, phrasings, T]`` ids and masks of every phrasing of every task."""
-    n = max(len(INSTRUCTIONS[t]) for t in tasks)
     ids, masks = [], []
-    for t in tasks:
-        phr = list(INSTRUCTIONS[t]) + [INSTRUCTIONS[t][0]] * (n - len(INSTRUCTIONS[t]))
+    for phr in instruction_texts(tasks):
         i, m = tokenizer.encode(phr, max_len)
         ids.append(i)
         masks.append(m)
@@ -126,6 +138,9 @@ def build_training_set(
 
     def side_latents(batch_ids: list[str]) -> Tensor:
         sel = [items[index[k]] for k in batch_ids]
+        if policy.synthesizer is not None:  # learned views, from the main image only
+            main = resize_images(torch.stack([it["images"]["main"] for it in sel]), size)
+            return policy.synthesizer(main)
         views = [
             resize_images(torch.stack([it["images"][v] for it in sel]), size)
             for v in ("left", "right")
@@ -140,7 +155,7 @@ def build_training_set(
     feats: dict[str, Tensor | None] = {"vggt_tokens": None, "view_latents": None}
     for name, encoder, compute in (
         ("vggt_tokens", policy.geometry_encoder, main_tokens),
-        ("view_latents", policy.view_encoder, side_latents),
+        ("view_latents", policy.synthesizer or policy.view_encoder, side_latents),
     ):
         if encoder is None:
             continue
@@ -160,6 +175,7 @@ def build_training_set(
         task_index=torch.tensor([it["task_index"] for it in items]),
         instruction_ids=t_ids,
         instruction_mask=t_mask,
+        instruction_text=instruction_texts(TASKS_MT10),
         vggt_tokens=feats["vggt_tokens"],
         view_latents=feats["view_latents"],
     )

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from examples.encoders import train_autoencoder, train_depth_encoder
-from examples.features import TrainingSet, build_training_set, resize_images
+from examples.features import TrainingSet, build_training_set, instruction_texts, resize_images
 from examples.metaworld.collect import collect
 from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compute_stats
 from examples.metaworld.env import DEFAULT_TASKS, CameraRig
@@ -59,7 +59,10 @@ def save_training_set(path: Path, ts: TrainingSet) -> None:
 def load_training_set(path: Path) -> TrainingSet:
     t = load_tensors(path)
     images = {k.split(".", 1)[1]: v for k, v in t.items() if k.startswith("images.")}
-    return TrainingSet(images=images, **{k: t.get(k) for k in _SET_KEYS})
+    # rows follow task_index, i.e. TASKS_MT10
+    return TrainingSet(
+        images=images, instruction_text=instruction_texts(), **{k: t.get(k) for k in _SET_KEYS}
+    )
 
 
 def _log(msg: str) -> None:
@@ -74,6 +77,7 @@ def prepare(
     horizon: int = 16,
     encoder_seconds: float = 90.0,
     autoencoder_seconds: float = 60.0,
+    synthesizer_seconds: float = 120.0,
     log=_log,
 ) -> Path:
     """Stages 2-4: writes ``RUN/init_policy`` and ``RUN/training_set.safetensors``."""
@@ -83,7 +87,12 @@ def prepare(
         return run
     manifest = read_json(data / "manifest.json")
     tasks = tuple(manifest["tasks"])
-    stats = compute_stats(data)
+    # behaviour cloning learns from the expert's successful demonstrations only
+    good = [i for i, e in enumerate(manifest["episodes"]) if e["success"]]
+    log(
+        f"[prepare] {len(good)} of {len(manifest['episodes'])} demos succeeded; training on those"
+    )
+    stats = compute_stats(data, episodes=good)
     tokenizer = InstructionTokenizer()
     cfg = PolicyConfig(
         horizon=horizon,
@@ -102,6 +111,7 @@ def prepare(
         include_depth=True,
         stats=stats,
         proprio_history=cfg.proprio_dim == 8,
+        episodes=good,
         clip=False,  # q01/q99 clipping would cut real end-effector positions
     )
     # pre-training images: every frame's main view (+ depth) and side views
@@ -127,9 +137,27 @@ def prepare(
         )
         info = train_autoencoder(policy.view_encoder, imgs, seconds=autoencoder_seconds, log=log)
         log(f"[prepare]   {info}")
-    for enc in (policy.geometry_encoder, policy.view_encoder):
-        if enc is not None:
-            enc.requires_grad_(False)
+    if policy.synthesizer is not None:
+        from examples.synthesizer import (
+            encode_side_views,
+            evaluate_synthesizer,
+            train_synthesizer,
+        )
+
+        targets = encode_side_views(policy.view_encoder, side)
+        log(f"[prepare] view synthesiser (main -> side latents): {synthesizer_seconds:.0f} s")
+        info = train_synthesizer(
+            policy.synthesizer, main, targets, seconds=synthesizer_seconds, log=log
+        )
+        ev = evaluate_synthesizer(
+            policy.synthesizer, main, targets, autoencoder=policy.view_encoder
+        )
+        log(
+            f"[prepare]   {info}; training-frame MSE {ev['mse']:.4f} "
+            f"(mean latent {ev['mse_mean_baseline']:.4f}, copy main {ev['mse_copy_baseline']:.4f})"
+        )
+    for enc in policy.frozen_modules():
+        enc.requires_grad_(False)
     log("[prepare] caching frozen features")
     ts = build_training_set(ds, policy, tokenizer, cache_dir=run / "cache", log=log)
     save_training_set(run / "training_set.safetensors", ts)
@@ -177,6 +205,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--geometry", default="g3t", choices=("g3t", "tokens", "views", "none"))
     ap.add_argument("--prediction", default="action", choices=("action", "velocity"))
+    ap.add_argument(
+        "--view-source",
+        default="rendered",
+        choices=("rendered", "learned"),
+        help="side-view latents from rendered cameras (oracle) or a learned synthesiser",
+    )
+    ap.add_argument("--synthesizer-seconds", type=float, default=120.0)
     ap.add_argument("--encoder-seconds", type=float, default=90.0)
     ap.add_argument("--autoencoder-seconds", type=float, default=60.0)
     ap.add_argument("--batch-size", type=int, default=32)
@@ -204,9 +239,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     prepare(
         args.data,
         args.run,
-        overrides={"geometry": args.geometry, "prediction": args.prediction},
+        overrides={
+            "geometry": args.geometry,
+            "prediction": args.prediction,
+            "view_source": args.view_source,
+        },
         encoder_seconds=args.encoder_seconds,
         autoencoder_seconds=args.autoencoder_seconds,
+        synthesizer_seconds=args.synthesizer_seconds,
     )
     timings["prepare"] = time.perf_counter() - t0
     if args.stage == "prepare":

@@ -63,7 +63,11 @@ class PolicyConfig:
     use_wrist: bool = True
     vocab_size: int = 64
     max_text_len: int = 16
-    # semantic encoder (a small ViT over the images plus instruction tokens)
+    # semantic encoder: "small" (a ViT over the images plus instruction tokens, trained here) or
+    # "qwen_vl" (a Qwen2.5-VL / Qwen3-VL checkpoint folder at semantic_path, extra `hf`; its
+    # hidden size replaces semantic_dim and the batch carries the instruction as text)
+    semantic_encoder: str = "small"
+    semantic_path: str = ""
     semantic_dim: int = 128
     semantic_depth: int = 4
     semantic_heads: int = 4
@@ -77,6 +81,11 @@ class PolicyConfig:
     fusion_variant: str = "paper"
     geometry_encoder: dict = field(default_factory=dict)  # DepthViT config
     view_encoder: dict = field(default_factory=dict)  # ImageAutoencoder config
+    # where the side-view latents come from: "rendered" (the simulator's side cameras encoded by
+    # the frozen autoencoder: oracle views) or "learned" (a frozen LatentViewSynthesizer that
+    # predicts them from the main view, as the paper's frozen generator does)
+    view_source: str = "rendered"
+    synthesizer: dict = field(default_factory=dict)  # LatentViewSynthesizer config
     # action head
     prediction: str = "action"
     head_hidden_dim: int = 128
@@ -90,8 +99,18 @@ class PolicyConfig:
     tasks: tuple = ()
 
     def __post_init__(self) -> None:
+        if self.semantic_encoder not in ("small", "qwen_vl"):
+            raise ValueError(
+                f"semantic_encoder must be 'small' or 'qwen_vl'; got {self.semantic_encoder!r}"
+            )
+        if self.semantic_encoder == "qwen_vl" and not self.semantic_path:
+            raise ValueError("semantic_encoder='qwen_vl' needs semantic_path (a local folder)")
         if self.geometry not in GEOMETRY_MODES:
             raise ValueError(f"geometry must be one of {GEOMETRY_MODES}; got {self.geometry!r}")
+        if self.view_source not in ("rendered", "learned"):
+            raise ValueError(
+                f"view_source must be 'rendered' or 'learned'; got {self.view_source!r}"
+            )
         if self.prediction not in ("action", "velocity", "noise"):
             raise ValueError(
                 f"prediction must be action, velocity or noise; got {self.prediction!r}"
@@ -189,28 +208,41 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     def __init__(self, **config: Any) -> None:
         super().__init__()
         cfg = PolicyConfig.from_dict(config)
+        if cfg.semantic_encoder == "qwen_vl":
+            from examples.semantic_hf import build_semantic_encoder
+
+            self.semantic = build_semantic_encoder(
+                "qwen_vl", path=cfg.semantic_path, num_images=len(cfg.image_views)
+            )
+            cfg.semantic_dim = self.semantic.out_dim
+        else:
+            self.semantic = SemanticEncoder(
+                image_size=cfg.image_size,
+                patch_size=cfg.patch_size,
+                dim=cfg.semantic_dim,
+                depth=cfg.semantic_depth,
+                num_heads=cfg.semantic_heads,
+                num_images=len(cfg.image_views),
+                vocab_size=cfg.vocab_size,
+                max_text_len=cfg.max_text_len,
+            )
         self.cfg = cfg
         self.config = asdict(cfg)
-        self.semantic = SemanticEncoder(
-            image_size=cfg.image_size,
-            patch_size=cfg.patch_size,
-            dim=cfg.semantic_dim,
-            depth=cfg.semantic_depth,
-            num_heads=cfg.semantic_heads,
-            num_images=len(cfg.image_views),
-            vocab_size=cfg.vocab_size,
-            max_text_len=cfg.max_text_len,
-        )
         needs_tokens = cfg.geometry in ("g3t", "tokens")
         needs_views = cfg.geometry in ("g3t", "views")
         geo_cfg = {"image_size": cfg.image_size, **cfg.geometry_encoder}
         self.geometry_encoder = DepthViT(**geo_cfg) if needs_tokens else None
         self.view_encoder = ImageAutoencoder(**cfg.view_encoder) if needs_views else None
+        self.synthesizer = None
+        if needs_views and cfg.view_source == "learned":
+            from examples.synthesizer import LatentViewSynthesizer
+
+            syn = {"image_size": cfg.image_size, "num_views": cfg.num_views, **cfg.synthesizer}
+            self.synthesizer = LatentViewSynthesizer(**syn)
         vggt_dim = self.geometry_encoder.dim if self.geometry_encoder else 0
         latent_dim = 4 * self.view_encoder.latent_channels if self.view_encoder else 0
-        for enc in (self.geometry_encoder, self.view_encoder):
-            if enc is not None:
-                enc.requires_grad_(False)
+        for enc in self.frozen_modules():
+            enc.requires_grad_(False)
         self.g3t = (
             G3T(vggt_dim, latent_dim, cfg.g3t_dim, num_heads=cfg.g3t_heads, num_views=cfg.num_views)
             if cfg.geometry == "g3t"
@@ -243,11 +275,15 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
 
     # ------------------------------------------------------------------ parameters
 
+    def frozen_modules(self) -> list[nn.Module]:
+        """The frozen, pre-trained parts (geometry encoder, view autoencoder, synthesiser)."""
+        mods = (self.geometry_encoder, self.view_encoder, self.synthesizer)
+        return [m for m in mods if m is not None]
+
     def train(self, mode: bool = True) -> MultiViewVLAPolicy:
         super().train(mode)
-        for enc in (self.geometry_encoder, self.view_encoder):
-            if enc is not None:  # frozen: always in eval mode
-                enc.eval()
+        for enc in self.frozen_modules():  # frozen: always in eval mode
+            enc.eval()
         return self
 
     def param_groups(self, *, lr: float, semantic_lr: float | None = None) -> list[dict]:
@@ -266,11 +302,14 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     @torch.no_grad()
     def geometry_features(self, images: dict[str, Tensor]) -> dict[str, Tensor]:
         """Frozen features: ``vggt_tokens`` from the main view, ``view_latents`` from the
-        side views ``left``/``right`` (what a cache stores)."""
+        side views ``left``/``right`` (``view_source="rendered"``) or synthesised from the main
+        view (``"learned"``); what a cache stores."""
         out: dict[str, Tensor] = {}
         if self.geometry_encoder is not None:
             out["vggt_tokens"] = self.geometry_encoder.tokens(images["main"])
-        if self.view_encoder is not None:
+        if self.synthesizer is not None:
+            out["view_latents"] = self.synthesizer(images["main"])
+        elif self.view_encoder is not None:
             names = (
                 ("left", "right")
                 if self.cfg.num_views == 2
@@ -290,9 +329,15 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             if name not in images:
                 raise ValueError(f"batch['images'] needs view {name!r}; has {sorted(images)}")
         stacked = torch.stack([images[n] for n in self.cfg.image_views], dim=1)
-        phi_sem, sem_mask = self.semantic(
-            stacked, batch["instruction_ids"], batch["instruction_mask"]
-        )
+        if self.cfg.semantic_encoder == "qwen_vl":
+            if "instruction" not in batch:
+                raise ValueError("a qwen_vl policy needs batch['instruction'] (a list of str)")
+            phi_sem, sem_mask = self.semantic(stacked, list(batch["instruction"]))
+            phi_sem = phi_sem.float()
+        else:
+            phi_sem, sem_mask = self.semantic(
+                stacked, batch["instruction_ids"], batch["instruction_mask"]
+            )
         if self.cfg.geometry == "none":
             return phi_sem, sem_mask
         feats = {k: batch[k] for k in ("vggt_tokens", "view_latents") if k in batch}

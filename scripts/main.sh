@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
-# The main job on its embedded default (CPU, no downloads).
+# The main job on its embedded default (CPU, no downloads): collect Meta-World demonstrations
+# with the scripted experts, pre-train the frozen encoders, train the multi-view VLA policy
+# for about 15 minutes, and evaluate it in closed loop on unseen layouts.
+# Arguments are passed to `python -m examples.pipeline` (see --help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh dev,sim
-.venv/bin/python -m examples.benchmarks.manifold "$@"
+export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
+.venv/bin/python -m examples.pipeline "$@"

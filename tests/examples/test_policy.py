@@ -95,6 +95,10 @@ def test_save_load_round_trip(tmp_path):
 def test_bad_configs_raise():
     with pytest.raises(ValueError, match="geometry"):
         PolicyConfig(geometry="depth")
+    with pytest.raises(ValueError, match="view_source"):
+        PolicyConfig(view_source="diffusion")
+    with pytest.raises(ValueError, match="semantic_path"):
+        PolicyConfig(semantic_encoder="qwen_vl")
     with pytest.raises(ValueError, match="n_action_steps"):
         PolicyConfig(horizon=4, n_action_steps=8)
     with pytest.raises(ValueError, match="patch_size"):
@@ -116,3 +120,24 @@ def test_mismatched_dims_raise_naming_the_tensor():
         small = {k: v[..., :16, :16] for k, v in batch["images"].items()}
         policy({**batch, "images": small})
     assert TINY["horizon"] == policy.cfg.horizon
+
+
+def test_learned_view_source_uses_only_the_main_view():
+    policy = tiny_policy(view_source="learned", synthesizer={"width": 8, "dim": 16, "depth": 1})
+    assert policy.synthesizer is not None and not any(
+        p.requires_grad for p in policy.synthesizer.parameters()
+    )
+    policy.eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    batch = tiny_batch(policy)
+    noise = torch.randn(3, policy.cfg.horizon, policy.cfg.action_dim)
+    a = policy.predict_action_chunk(batch, noise=noise)
+    no_side = {
+        **batch,
+        "images": {k: v for k, v in batch["images"].items() if k in ("main", "wrist")},
+    }
+    torch.testing.assert_close(policy.predict_action_chunk(no_side, noise=noise), a)
+    other_main = {**batch, "images": {**batch["images"], "main": 255 - batch["images"]["main"]}}
+    assert not torch.allclose(policy.predict_action_chunk(other_main, noise=noise), a)

@@ -12,14 +12,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-QWEN_SPECIALS = (
-    "<|im_start|>",
-    "<|im_end|>",
-    "<|vision_start|>",
-    "<|vision_end|>",
-    "<|image_pad|>",
-    "<|video_pad|>",
-)
+from tests.hf_tiny import QWEN_SPECIALS, byte_level_qwen_tokenizer, qwen_vl_processor
 
 
 def make_tiny_vae(*, latent_channels: int = 16, seed: int = 0):
@@ -53,19 +46,10 @@ def vae_factory():
 def tiny_longcat_edit():
     diffusers = pytest.importorskip("diffusers")
     transformers = pytest.importorskip("transformers")
-    from tokenizers import pre_tokenizers
 
     torch.manual_seed(0)
-    vocab = {"<|endoftext|>": 0}
-    for symbol in sorted(pre_tokenizers.ByteLevel.alphabet()):
-        vocab[symbol] = len(vocab)
-    tokenizer = transformers.Qwen2Tokenizer(vocab=vocab, merges=[])
-    tokenizer.add_special_tokens({"additional_special_tokens": list(QWEN_SPECIALS)})
-    processor = transformers.Qwen2VLProcessor(
-        image_processor=transformers.Qwen2VLImageProcessor(),
-        tokenizer=tokenizer,
-        video_processor=transformers.Qwen2VLVideoProcessor(),
-    )
+    tokenizer = byte_level_qwen_tokenizer()
+    processor = qwen_vl_processor("qwen2_5_vl", tokenizer)
     ids = {t: tokenizer.convert_tokens_to_ids(t) for t in QWEN_SPECIALS}
     config = transformers.Qwen2_5_VLConfig(
         text_config=dict(

@@ -1,0 +1,326 @@
+"""A learned latent view synthesiser: main image -> packed latents of V side views.
+
+Glossary: B batch, N data set frames, S image side, g = S/16 latent-token grid side,
+M = g*g latent tokens per view, Cz = 64 packed latent channels, V side views, C model width.
+
+The paper's policy never sees its side views: a frozen multi-view image-editing diffusion model
+(LongCat-Image-Edit, "rotate the camera view to the left/right") synthesises the latents of V
+novel views from the main image, and G3T consumes those latents without decoding them.
+:class:`LatentViewSynthesizer` is this project's CPU-scale stand-in for that generator. It is
+trained on the simulator's data to map the main view to the latents that the frozen
+:class:`examples.encoders.ImageAutoencoder` (the VAE stand-in) gives the rendered side views,
+then frozen, like the paper's frozen generator.
+
+Deviation from the paper: the paper's generator is a *stochastic* diffusion editor (a sample
+of the side view given the main view). This is a *deterministic regressor* trained with an L2
+loss, so it predicts the conditional mean ``E[z_side | main]``: where the main view leaves the
+side view ambiguous (occluded parts) it predicts a blur of the possibilities rather than one
+sharp sample. For a policy that consumes latents as features this is the natural stand-in.
+
+Architecture::
+
+    main [B, 3, S, S] --4 stride-2 convs--> [B, C, g, g] --> tokens [B, M, C] (+ position)
+    tokens [B, 1, M, C] + view embedding [1, V, 1, C] --> [B, V*M, C]
+    transformer blocks (joint attention over all views' tokens) --> LayerNorm
+    Linear(C, Cz), zero-initialised, + latent_mean [V, M, Cz] --> z [B, V, M, Cz]
+
+Each view's token ``p`` starts as the main view's token ``p`` plus that view's embedding, and
+attention moves content across positions (a camera rotation shifts the scene in the image).
+``latent_mean`` is the training set's per-view, per-token mean latent (a buffer, saved with
+the weights), set by :func:`train_synthesizer`; with the zero-initialised output layer an
+untrained model predicts exactly the mean-latent baseline, and training learns the residual.
+The defaults (0.37 M parameters) are sized for a 2-minute budget on one CPU thread at S=96:
+there a wider model (width 32, C=128, 4 blocks; 0.97 M) ran half the steps and reached twice
+the held-out latent MSE on Meta-World (0.070 vs 0.040) in the same 120 s.
+
+Integration (the policy's third view-latent source, beside rendered side views and
+``DiffusersEditViews``)::
+
+    synthesizer = LatentViewSynthesizer(image_size=96, num_views=2)
+    side = encode_side_views(policy.view_encoder, [left_96, right_96])  # [N, 2, M, 64] targets
+    train_synthesizer(synthesizer, main_96, side, seconds=120)  # then frozen
+    view_latents = synthesizer(images["main"])  # [B, V, M, Cz], in place of geometry_features'
+                                                # encode_tokens(images["left"/"right"])
+
+and, as for the other frozen features, the latents are pre-computed per frame into a
+:class:`geometry.latents.LatentCache` keyed by ``"<episode>:<frame>"`` and fingerprinted with
+``module_digest(synthesizer)``. The synthesiser never needs the side views at policy time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from einops.layers.torch import Rearrange
+from timm.models.vision_transformer import Block
+from torch import Tensor, nn
+
+from examples.encoders import ImageAutoencoder, to_float_image
+from geometry.checkpoint import PretrainedMixin
+from geometry.shapes import check_shape
+
+__all__ = [
+    "LatentViewSynthesizer",
+    "encode_side_views",
+    "evaluate_synthesizer",
+    "train_synthesizer",
+]
+
+TOKEN_STRIDE = 16  # pixels per packed latent token side: a VAE at 8x, packed 2x2
+
+
+class LatentViewSynthesizer(PretrainedMixin, nn.Module):
+    """Main-view image ``[B, 3, S, S]`` -> side-view packed latents ``[B, V, M, Cz]``.
+
+    Args:
+        image_size: input side ``S``, a multiple of 16; ``M = (S / 16)^2``.
+        num_views: side views ``V``.
+        latent_dim: packed latent channels ``Cz`` (64: 16 VAE channels packed 2x2).
+        width: channels of the first conv stage (a multiple of 8, for GroupNorm), doubled in
+            the next two stages; the fourth projects to ``dim``.
+        dim: transformer width ``C``.
+        depth: transformer blocks over the ``V*M`` view tokens.
+        num_heads: attention heads.
+        mlp_ratio: transformer MLP expansion.
+    """
+
+    def __init__(
+        self,
+        *,
+        image_size: int = 96,
+        num_views: int = 2,
+        latent_dim: int = 64,
+        width: int = 16,
+        dim: int = 96,
+        depth: int = 3,
+        num_heads: int = 4,
+        mlp_ratio: float = 2.0,
+    ) -> None:
+        super().__init__()
+        if image_size < TOKEN_STRIDE or image_size % TOKEN_STRIDE:
+            raise ValueError(f"image_size must be a positive multiple of 16; got {image_size}")
+        if num_views < 1:
+            raise ValueError(f"num_views must be >= 1; got {num_views}")
+        if width < 8 or width % 8:
+            raise ValueError(f"width must be a positive multiple of 8 (GroupNorm(8)); got {width}")
+        if dim % num_heads:
+            raise ValueError(f"dim ({dim}) must be divisible by num_heads ({num_heads})")
+        self.config = dict(
+            image_size=image_size,
+            num_views=num_views,
+            latent_dim=latent_dim,
+            width=width,
+            dim=dim,
+            depth=depth,
+            num_heads=num_heads,
+            mlp_ratio=mlp_ratio,
+        )
+        self.image_size, self.num_views, self.latent_dim = image_size, num_views, latent_dim
+        self.grid = image_size // TOKEN_STRIDE
+        self.num_tokens = self.grid * self.grid
+
+        def down(i: int, o: int) -> nn.Module:
+            return nn.Sequential(nn.Conv2d(i, o, 4, 2, 1), nn.GroupNorm(8, o), nn.SiLU())
+
+        chans = [3, width, 2 * width, 4 * width]
+        self.stem = nn.Sequential(
+            *(down(i, o) for i, o in itertools.pairwise(chans)),
+            nn.Conv2d(chans[-1], dim, 4, 2, 1),  # 4 stride-2 stages: S -> S/16
+            Rearrange("b c h w -> b (h w) c"),
+        )
+        self.pos_embed = nn.Parameter(torch.randn(1, 1, self.num_tokens, dim) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(1, num_views, 1, dim) * 0.02)
+        self.blocks = nn.Sequential(
+            *(Block(dim, num_heads, mlp_ratio=mlp_ratio, qkv_bias=True) for _ in range(depth))
+        )
+        self.norm = nn.LayerNorm(dim)
+        self.out = nn.Linear(dim, latent_dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        # the training targets' mean latent (set by train_synthesizer): the output's offset
+        self.register_buffer("latent_mean", torch.zeros(num_views, self.num_tokens, latent_dim))
+
+    def forward(self, main_images: Tensor) -> Tensor:
+        """``main_images [B, 3, S, S]`` uint8 (or float in [0, 1]) -> ``[B, V, M, Cz]``."""
+        s = self.image_size
+        check_shape("main_images", main_images, ("B", 3, s, s))
+        tokens = self.stem(to_float_image(main_images))  # [B, M, C]
+        x = tokens[:, None] + self.pos_embed + self.view_embed  # [B, V, M, C]
+        x = self.blocks(rearrange(x, "b v m c -> b (v m) c"))
+        z = self.out(self.norm(x))
+        z = rearrange(z, "b (v m) c -> b v m c", v=self.num_views)
+        return z + self.latent_mean
+
+
+@torch.no_grad()
+def encode_side_views(
+    autoencoder: ImageAutoencoder, side_images: Sequence[Tensor], *, batch_size: int = 256
+) -> Tensor:
+    """Training targets: the frozen autoencoder's packed latents of each side view.
+
+    Args:
+        autoencoder: the frozen VAE stand-in.
+        side_images: V tensors ``[N, 3, S, S]`` uint8, one per side view (e.g. left, right).
+
+    Returns:
+        ``[N, V, M, Cz]`` float32.
+    """
+    if not side_images:
+        raise ValueError("side_images must hold at least one view")
+    dims: dict[str, int] = {}
+    for v, x in enumerate(side_images):
+        check_shape(f"side_images[{v}]", x, ("N", 3, "S", "S"), dims)
+    autoencoder.eval()
+    views = [
+        torch.cat(
+            [autoencoder.encode_tokens(x[i : i + batch_size]) for i in range(0, len(x), batch_size)]
+        )
+        for x in side_images
+    ]
+    return torch.stack(views, dim=1)
+
+
+def _check_data(model: LatentViewSynthesizer, main_images: Tensor, side_latents: Tensor) -> None:
+    s = model.image_size
+    dims = check_shape("main_images", main_images, ("N", 3, s, s))
+    check_shape(
+        "side_latents",
+        side_latents,
+        ("N", model.num_views, model.num_tokens, model.latent_dim),
+        dims,
+    )
+
+
+@torch.no_grad()
+def _mean_latent(side_latents: Tensor, chunk: int = 1024) -> Tensor:
+    """``[N, V, M, Cz]`` (any float dtype) -> the float32 mean over frames ``[V, M, Cz]``."""
+    n = len(side_latents)
+    return sum(side_latents[i : i + chunk].float().sum(0) for i in range(0, n, chunk)) / n
+
+
+def train_synthesizer(
+    model: LatentViewSynthesizer,
+    main_images: Tensor,
+    side_latents: Tensor,
+    *,
+    seconds: float = 120.0,
+    max_steps: int = 5000,
+    batch_size: int = 32,
+    lr: float = 1e-3,
+    weight_decay: float = 0.01,
+    warmup_steps: int = 50,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """Regress ``side_latents [N, V, M, Cz]`` from ``main_images [N, 3, S, S]`` uint8 with an
+    L2 loss, for ``seconds`` or ``max_steps``; freeze after.
+
+    Sets ``model.latent_mean`` to the targets' per-view, per-token mean first (the model's
+    output offset). AdamW with a linear warm-up over ``warmup_steps`` and a cosine decay to 0
+    over whichever budget binds first (the schedule's progress is ``max(step / max_steps,
+    elapsed / seconds)``). Batches are drawn from a generator seeded by ``seed`` and the step,
+    so with ``seconds=math.inf`` (only the step budget binds) a run is exactly reproducible.
+
+    Returns:
+        ``steps``, ``loss`` (the last batch's MSE), ``loss_avg`` (mean of the last 50 steps'
+        MSE), ``seconds``.
+    """
+    _check_data(model, main_images, side_latents)
+    n = len(side_latents)
+    model.latent_mean.copy_(_mean_latent(side_latents))
+    model.train().requires_grad_(True)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
+    recent: list[float] = []
+    for step in range(max_steps):
+        # linear warm-up, then a cosine over whichever budget (steps or seconds) binds first
+        progress = max(step / max_steps, (time.perf_counter() - t0) / seconds)
+        scale = min(1.0, (step + 1) / warmup_steps) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        for group in opt.param_groups:
+            group["lr"] = lr * scale
+        g = torch.Generator().manual_seed(seed * 100_003 + step)
+        idx = torch.randint(0, n, (batch_size,), generator=g)
+        loss = F.mse_loss(model(main_images[idx]), side_latents[idx].float())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        recent = [*recent[-49:], loss.item()]
+        if step % 200 == 0:
+            log(f"  view synthesizer step {step}: mse {loss.item():.4f}")
+        if time.perf_counter() - t0 > seconds:
+            break
+    model.eval().requires_grad_(False)
+    return {
+        "steps": step + 1,
+        "loss": loss.item(),
+        "loss_avg": sum(recent) / max(len(recent), 1),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+@torch.no_grad()
+def evaluate_synthesizer(
+    model: LatentViewSynthesizer,
+    main_images: Tensor,
+    side_latents: Tensor,
+    *,
+    autoencoder: ImageAutoencoder | None = None,
+    batch_size: int = 256,
+) -> dict[str, float | list[float]]:
+    """Latent MSE of the synthesiser on ``(main_images, side_latents)`` and of trivial baselines.
+
+    Args:
+        model: the (trained) synthesiser.
+        main_images: ``[N, 3, S, S]`` uint8, typically held-out frames.
+        side_latents: ``[N, V, M, Cz]`` the rendered side views' latents.
+        autoencoder: the frozen autoencoder that made ``side_latents``; enables the copy
+            baseline.
+
+    Returns:
+        ``mse``; ``mse_per_view`` (list of V); ``mse_mean_baseline`` (predicting
+        ``model.latent_mean``, the *training* set's mean latent, for every frame);
+        ``mse_mean_oracle`` (predicting these frames' own mean: the best constant, a lower
+        bound for any input-independent predictor); ``mse_copy_baseline`` (predicting the
+        main view's own latent ``autoencoder.encode_tokens(main)`` for each view; NaN without
+        an autoencoder); ``r2 = 1 - mse / mse_mean_oracle`` (fraction of the latents' variance
+        explained); ``frames``.
+    """
+    _check_data(model, main_images, side_latents)
+    model.eval()
+    n, v = side_latents.shape[:2]
+    sq = torch.zeros(v, dtype=torch.float64)  # per-view sums of squared error
+    sq_mean = torch.zeros((), dtype=torch.float64)
+    sq_copy = torch.zeros((), dtype=torch.float64)
+    for i in range(0, n, batch_size):
+        x, z = main_images[i : i + batch_size], side_latents[i : i + batch_size].float()
+        sq += (model(x) - z).pow(2).sum(dim=(0, 2, 3)).double()
+        sq_mean += (model.latent_mean - z).pow(2).sum().double()
+        if autoencoder is not None:
+            autoencoder.eval()
+            sq_copy += (autoencoder.encode_tokens(x)[:, None] - z).pow(2).sum().double()
+    per = n * model.num_tokens * model.latent_dim
+    # the best constant: these frames' own per-view, per-token mean (two passes)
+    mu = _mean_latent(side_latents)
+    sq_oracle = sum(
+        (side_latents[i : i + 1024].float() - mu).pow(2).sum().double() for i in range(0, n, 1024)
+    )
+    mse_per_view = (sq / per).tolist()
+    mse = float(sq.sum() / (per * v))
+    oracle = float(sq_oracle / (per * v))
+    return {
+        "mse": mse,
+        "mse_per_view": mse_per_view,
+        "mse_mean_baseline": float(sq_mean / (per * v)),
+        "mse_mean_oracle": oracle,
+        "mse_copy_baseline": float(sq_copy / (per * v))
+        if autoencoder is not None
+        else float("nan"),
+        "r2": 1.0 - mse / oracle if oracle > 0 else float("nan"),
+        "frames": n,
+    }
