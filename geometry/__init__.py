@@ -8,6 +8,7 @@ are imported only when used, so ``import geometry`` stays light.
 
 from geometry.attention import MultiHeadAttention, attention
 from geometry.checkpoint import PretrainedMixin
+from geometry.dpt import DPTHead
 from geometry.latents import (
     DiffusersEditViews,
     EncodedViews,
@@ -16,10 +17,13 @@ from geometry.latents import (
     pack_latents,
     unpack_latents,
 )
+from geometry.metrics import DepthMetrics, depth_metrics
 from geometry.shapes import check_mask, check_shape
 from geometry.vggt import VGGTEncoder, prepare_images, resample_token_grid, vggt_patch_tokens
 
 __all__ = [
+    "DPTHead",
+    "DepthMetrics",
     "DiffusersEditViews",
     "EncodedViews",
     "LatentCache",
@@ -30,6 +34,7 @@ __all__ = [
     "attention",
     "check_mask",
     "check_shape",
+    "depth_metrics",
     "pack_latents",
     "prepare_images",
     "resample_token_grid",
