@@ -20,6 +20,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
+import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -89,9 +92,7 @@ def prepare(
     tasks = tuple(manifest["tasks"])
     # behaviour cloning learns from the expert's successful demonstrations only
     good = [i for i, e in enumerate(manifest["episodes"]) if e["success"]]
-    log(
-        f"[prepare] {len(good)} of {len(manifest['episodes'])} demos succeeded; training on those"
-    )
+    log(f"[prepare] {len(good)} of {len(manifest['episodes'])} demos succeeded; training on those")
     stats = compute_stats(data, episodes=good)
     tokenizer = InstructionTokenizer()
     cfg = PolicyConfig(
@@ -214,7 +215,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--synthesizer-seconds", type=float, default=120.0)
     ap.add_argument("--encoder-seconds", type=float, default=90.0)
     ap.add_argument("--autoencoder-seconds", type=float, default=60.0)
-    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--batch-size", type=int, default=32, help="per training process")
+    ap.add_argument(
+        "--nproc",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="training processes (DDP under torchrun, one thread each); 1 trains in-process",
+    )
     ap.add_argument("--ema", type=float, default=0.0)
     ap.add_argument("--bf16", action="store_true")
     args = ap.parse_args(argv)
@@ -268,7 +275,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         train_args += ["--minutes", str(args.minutes)]
     if args.bf16:
         train_args.append("--bf16")
-    tr.main(train_args)
+    if args.nproc > 1:
+        cmd = [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            str(args.nproc),
+            "--master_port",
+            str(29500 + os.getpid() % 1000),
+            "-m",
+            "examples.train",
+            *train_args,
+        ]
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        _log(f"[train] {args.nproc} DDP processes: {' '.join(cmd[2:])}")
+        subprocess.run(cmd, check=True, env=env)
+    else:
+        tr.main(train_args)
     timings["train"] = time.perf_counter() - t0
 
     # export the final policy (EMA weights when EMA was on)

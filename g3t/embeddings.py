@@ -35,7 +35,12 @@ Grid = tuple[int, int]
 
 
 def sincos_2d_embedding(
-    height: int, width: int, dim: int, *, temperature: float = 10000.0, device=None
+    height: int,
+    width: int,
+    dim: int,
+    *,
+    temperature: float = 10000.0,
+    device: torch.device | str | None = None,
 ) -> Tensor:
     """Fixed 2-D sin-cos positional embedding of an ``height x width`` token grid.
 

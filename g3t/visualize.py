@@ -54,7 +54,7 @@ def plot_gate_map(
     title: str | None = None,
     cmap: str = "coolwarm",
     dpi: int = 150,
-):
+) -> Any:
     """Draw one view's gate weights over the latent token grid, beside the image.
 
     Args:

@@ -183,7 +183,8 @@ class CameraRig:
 
     Args:
         image_size: H = W of every image, in pixels.
-        azimuth, elevation: main camera angles in degrees.
+        azimuth: main camera azimuth in degrees.
+        elevation: main camera elevation in degrees.
         distance: main camera distance to ``lookat`` in metres.
         lookat: the point the cameras look at, world metres.
         side_angle: the left / right views are the main camera at azimuth -/+ side_angle.
