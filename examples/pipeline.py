@@ -8,7 +8,8 @@ downloads:
 3. the frozen encoders: the monocular depth ViT (VGGT stand-in) on main-view depth, and the
    image autoencoder (VAE stand-in) on main and side views;
 4. the frozen features cached per frame (:class:`geometry.latents.LatentCache`);
-5. policy training for ``--minutes`` (about 15 by default; ``examples.train``);
+5. policy training for ``--steps`` (2000 by default, data-parallel over both cores: about 20
+   minutes; or a ``--minutes`` budget; ``examples.train``);
 6. closed-loop evaluation on layouts never seen in training (``examples.evaluate``), with
    the per-task table, JSON and GIFs in ``RUN/eval``, and ``RUN/report.json``.
 
@@ -198,8 +199,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--episodes", type=int, default=20, help="demonstrations per task")
     ap.add_argument("--data", type=Path, default=Path("outputs/metaworld/data"))
     ap.add_argument("--run", type=Path, default=Path("outputs/metaworld/run"))
-    ap.add_argument("--minutes", type=float, default=15.0, help="policy training budget")
-    ap.add_argument("--steps", type=int, default=None, help="fixed steps instead of --minutes")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=2000,
+        help="training steps (2000 with 2 DDP processes: about 20 minutes on 2 idle cores)",
+    )
+    ap.add_argument("--minutes", type=float, default=None, help="a time budget instead of --steps")
     ap.add_argument("--eval-episodes", type=int, default=10)
     ap.add_argument("--frame-stride", type=int, default=2)
     ap.add_argument("--image-size", type=int, default=128, help="rendered image size")
@@ -269,10 +275,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         str(args.ema),
         "--resume",
     ]
-    if args.steps:
-        train_args += ["--steps", str(args.steps)]
-    else:
+    if args.minutes is not None:
         train_args += ["--minutes", str(args.minutes)]
+    else:
+        train_args += ["--steps", str(args.steps)]
     if args.bf16:
         train_args.append("--bf16")
     if args.nproc > 1:
