@@ -6,6 +6,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 extras="${1:-dev}"
 py="${PYTHON:-python3}"
+# MuJoCo renders offscreen through EGL (Mesa); the machine image normally ships it.
+if [[ ",$extras," == *",sim,"* ]] && ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
+  if command -v apt-get >/dev/null 2>&1; then
+    (apt-get update -qq && apt-get install -y -qq libegl1 libgl1-mesa-dri) >/dev/null \
+      || echo "warning: could not install libegl1/libgl1-mesa-dri; MuJoCo rendering may fail" >&2
+  fi
+fi
 if [ ! -x .venv/bin/python ]; then
   "$py" -m venv .venv
 fi
