@@ -17,7 +17,7 @@ Both train in a minute or two on 2 CPU cores (:func:`train_depth_encoder`,
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -162,14 +162,6 @@ class ImageAutoencoder(PretrainedMixin, nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.decode(self.encode(images))
-
-
-def _batches(
-    sample: Callable[[torch.Generator], tuple[Tensor, ...]], seed: int
-) -> Iterator[tuple[Tensor, ...]]:
-    g = torch.Generator().manual_seed(seed)
-    while True:
-        yield sample(g)
 
 
 def train_depth_encoder(

@@ -241,9 +241,6 @@ class Trainer:
             self.write_metrics()
         return {"steps": self.step, "seconds": time.perf_counter() - t0}
 
-    def ema_state(self) -> dict[str, torch.Tensor]:
-        return dict(self.ema)
-
     def apply_ema(self) -> None:
         """Copy the EMA weights into the policy (for evaluation and export)."""
         if not self.ema:
