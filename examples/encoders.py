@@ -164,6 +164,69 @@ class ImageAutoencoder(PretrainedMixin, nn.Module):
         return self.decode(self.encode(images))
 
 
+def fit_with_budget(
+    model: nn.Module,
+    batch_loss: Callable[[Tensor], Tensor],
+    num_samples: int,
+    *,
+    optimizer: torch.optim.Optimizer,
+    seconds: float,
+    max_steps: int,
+    batch_size: int,
+    seed: int,
+    label: str,
+    lr_scale: Callable[[int, float], float] | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, float]:
+    """The pre-training loop shared by the frozen encoders: random batches of sample indices
+    from a generator seeded by ``(seed, step)``, until ``max_steps`` or ``seconds`` run out,
+    then the model is frozen (eval mode, no gradients).
+
+    Args:
+        model: the module being trained (trainable while the loop runs).
+        batch_loss: ``indices [batch_size] -> scalar loss``.
+        num_samples: indices are drawn from ``range(num_samples)``.
+        optimizer: over ``model``'s parameters; its groups' ``"lr"`` are the base rates.
+        seconds: wall-clock budget.
+        max_steps: step budget.
+        batch_size: indices per step.
+        seed: batch-order seed.
+        label: name in the progress log.
+        lr_scale: ``(step, progress) -> multiplier`` of the base learning rates, where
+            ``progress = max(step / max_steps, elapsed / seconds)``; ``None`` keeps them.
+        log: progress printer (every 200 steps).
+
+    Returns:
+        ``steps``, ``loss`` (last batch), ``loss_avg`` (mean of the last 50), ``seconds``.
+    """
+    base = [g["lr"] for g in optimizer.param_groups]
+    model.train().requires_grad_(True)
+    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
+    recent: list[float] = []
+    for step in range(max_steps):
+        if lr_scale is not None:
+            progress = max(step / max_steps, (time.perf_counter() - t0) / seconds)
+            for group, lr in zip(optimizer.param_groups, base):
+                group["lr"] = lr * lr_scale(step, progress)
+        g = torch.Generator().manual_seed(seed * 100_003 + step)
+        loss = batch_loss(torch.randint(0, num_samples, (batch_size,), generator=g))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        recent = [*recent[-49:], loss.item()]
+        if step % 200 == 0:
+            log(f"  {label} step {step}: loss {loss.item():.4f}")
+        if time.perf_counter() - t0 > seconds:
+            break
+    model.eval().requires_grad_(False)
+    return {
+        "steps": step + 1,
+        "loss": loss.item(),
+        "loss_avg": sum(recent) / max(len(recent), 1),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
 def train_depth_encoder(
     model: DepthViT,
     images: Tensor,
@@ -186,23 +249,24 @@ def train_depth_encoder(
     model.requires_grad_(True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
     max_d = model.config["max_depth"]
-    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
-    model.train().requires_grad_(True)
-    for step in range(max_steps):
-        g = torch.Generator().manual_seed(seed * 100_003 + step)
-        idx = torch.randint(0, images.shape[0], (batch_size,), generator=g)
+
+    def batch_loss(idx: Tensor) -> Tensor:
         gt = depth[idx].float().clamp(0.05, max_d * 0.999)
         pred = model(images[idx]).clamp_min(1e-3)
-        loss = (pred.log() - gt.log()).abs().mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 200 == 0:
-            log(f"  depth encoder step {step}: log-L1 {loss.item():.4f}")
-        if time.perf_counter() - t0 > seconds:
-            break
-    model.eval().requires_grad_(False)
-    return {"steps": step + 1, "loss": loss.item(), "seconds": time.perf_counter() - t0}
+        return (pred.log() - gt.log()).abs().mean()
+
+    return fit_with_budget(
+        model,
+        batch_loss,
+        images.shape[0],
+        optimizer=opt,
+        seconds=seconds,
+        max_steps=max_steps,
+        batch_size=batch_size,
+        seed=seed,
+        label="depth encoder",
+        log=log,
+    )
 
 
 def train_autoencoder(
@@ -221,22 +285,24 @@ def train_autoencoder(
     check_shape("images", images, ("N", 3, None, None))
     model.requires_grad_(True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
-    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
-    model.train().requires_grad_(True)
-    for step in range(max_steps):
-        g = torch.Generator().manual_seed(seed * 100_003 + step)
-        idx = torch.randint(0, images.shape[0], (batch_size,), generator=g)
+
+    def batch_loss(idx: Tensor) -> Tensor:
         x = to_float_image(images[idx])
         rec = model(images[idx])
-        loss = F.l1_loss(rec, x) + F.mse_loss(rec, x)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        if step % 200 == 0:
-            log(f"  autoencoder step {step}: loss {loss.item():.4f}")
-        if time.perf_counter() - t0 > seconds:
-            break
-    model.eval().requires_grad_(False)
+        return F.l1_loss(rec, x) + F.mse_loss(rec, x)
+
+    info = fit_with_budget(
+        model,
+        batch_loss,
+        images.shape[0],
+        optimizer=opt,
+        seconds=seconds,
+        max_steps=max_steps,
+        batch_size=batch_size,
+        seed=seed,
+        label="autoencoder",
+        log=log,
+    )
     with torch.no_grad():
         z = torch.cat(
             [
@@ -246,4 +312,4 @@ def train_autoencoder(
         )
         model.latent_shift.fill_(z.mean().item())
         model.latent_scale.fill_(z.std().item())
-    return {"steps": step + 1, "loss": loss.item(), "seconds": time.perf_counter() - t0}
+    return info

@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import time
 from collections.abc import Callable, Sequence
 
 import torch
@@ -61,7 +60,7 @@ from einops.layers.torch import Rearrange
 from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
-from examples.encoders import ImageAutoencoder, to_float_image
+from examples.encoders import ImageAutoencoder, fit_with_budget, to_float_image
 from geometry.checkpoint import PretrainedMixin
 from geometry.shapes import check_shape
 
@@ -234,34 +233,29 @@ def train_synthesizer(
     _check_data(model, main_images, side_latents)
     n = len(side_latents)
     model.latent_mean.copy_(_mean_latent(side_latents))
-    model.train().requires_grad_(True)
+    model.requires_grad_(True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
-    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
-    recent: list[float] = []
-    for step in range(max_steps):
+
+    def lr_scale(step: int, progress: float) -> float:
         # linear warm-up, then a cosine over whichever budget (steps or seconds) binds first
-        progress = max(step / max_steps, (time.perf_counter() - t0) / seconds)
-        scale = min(1.0, (step + 1) / warmup_steps) * 0.5 * (1.0 + math.cos(math.pi * progress))
-        for group in opt.param_groups:
-            group["lr"] = lr * scale
-        g = torch.Generator().manual_seed(seed * 100_003 + step)
-        idx = torch.randint(0, n, (batch_size,), generator=g)
-        loss = F.mse_loss(model(main_images[idx]), side_latents[idx].float())
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        recent = [*recent[-49:], loss.item()]
-        if step % 200 == 0:
-            log(f"  view synthesizer step {step}: mse {loss.item():.4f}")
-        if time.perf_counter() - t0 > seconds:
-            break
-    model.eval().requires_grad_(False)
-    return {
-        "steps": step + 1,
-        "loss": loss.item(),
-        "loss_avg": sum(recent) / max(len(recent), 1),
-        "seconds": time.perf_counter() - t0,
-    }
+        return min(1.0, (step + 1) / warmup_steps) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        return F.mse_loss(model(main_images[idx]), side_latents[idx].float())
+
+    return fit_with_budget(
+        model,
+        batch_loss,
+        n,
+        optimizer=opt,
+        seconds=seconds,
+        max_steps=max_steps,
+        batch_size=batch_size,
+        seed=seed,
+        label="view synthesizer",
+        lr_scale=lr_scale,
+        log=log,
+    )
 
 
 @torch.no_grad()
