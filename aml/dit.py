@@ -31,8 +31,8 @@ from einops import rearrange
 from timm.layers import Mlp
 from torch import Tensor, nn
 
-from geometry.attention import MultiHeadAttention
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.attention import MultiHeadAttention
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ContextCache", "DiT", "DiTBlock", "TimestepEmbedding", "timestep_sinusoid"]
 

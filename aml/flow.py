@@ -38,7 +38,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from geometry.shapes import check_shape
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "PREDICTIONS",

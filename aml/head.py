@@ -31,8 +31,8 @@ from aml.flow import (
     to_action,
 )
 from aml.sampling import euler_sample, heun_sample
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.shapes import check_shape
 
 __all__ = ["PRESETS", "AMLHead", "AMLOutput", "default_time_sampler"]
 

@@ -4,11 +4,11 @@ Glossary: B batch, H x W image, h x w patch/latent grid, N = h*w tokens, C chann
 
 * :class:`DepthViT` is the monocular geometry encoder (the VGGT stand-in): a timm
   ``VisionTransformer`` trained from scratch on metric depth of the simulator's renders with a
-  :class:`geometry.dpt.DPTHead`, then frozen. Its last-layer patch tokens are ``phi_vggt``.
+  :class:`geometry.depth.dpt.DPTHead`, then frozen. Its last-layer patch tokens are ``phi_vggt``.
 * :class:`ImageAutoencoder` is the latent space of the views (the VAE stand-in): a small
   convolutional autoencoder with a 16-channel latent at 1/8 resolution, trained to reconstruct
   scene images, then frozen. Its latents are packed 2x2 into ``[B, hw/4, 64]`` tokens with
-  :func:`geometry.latents.pack_latents`, exactly as FLUX/LongCat latents are.
+  :func:`geometry.adapters.pack_latents`, exactly as FLUX/LongCat latents are.
 
 Both train in a minute or two on 2 CPU cores (:func:`train_depth_encoder`,
 :func:`train_autoencoder`).
@@ -24,10 +24,10 @@ import torch.nn.functional as F
 from timm.models.vision_transformer import VisionTransformer
 from torch import Tensor, nn
 
-from geometry.checkpoint import PretrainedMixin
-from geometry.dpt import DPTHead
-from geometry.latents import pack_latents
-from geometry.shapes import check_shape
+from geometry.adapters.latents import pack_latents
+from geometry.depth.dpt import DPTHead
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "DepthViT",

@@ -24,9 +24,9 @@ import torch
 
 from examples.features import resize_images
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-from examples.metaworld.env import INSTRUCTIONS, CameraRig, make_env, proprio
+from examples.metaworld.env import INSTRUCTIONS, MetaWorldCameras, make_env, proprio
 from examples.policy import MultiViewVLAPolicy
-from geometry.checkpoint import write_json
+from geometry.io.atomic import write_json
 
 __all__ = ["evaluate", "main", "rollout"]
 
@@ -64,7 +64,7 @@ def rollout(
     task: str,
     layout_seed: int,
     *,
-    rig: CameraRig,
+    rig: MetaWorldCameras,
     normalizer: Normalizer,
     tokenizer: InstructionTokenizer,
     phrasing: int = 0,
@@ -114,7 +114,7 @@ def evaluate(
     tasks: tuple[str, ...],
     *,
     episodes: int,
-    rig: CameraRig,
+    rig: MetaWorldCameras,
     normalizer: Normalizer,
     tokenizer: InstructionTokenizer,
     seed_offset: int = EVAL_SEED_OFFSET,
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     unknown = [t for t in tasks if t not in INSTRUCTIONS]
     if unknown:
         raise ValueError(f"unknown tasks {unknown}; valid: {sorted(INSTRUCTIONS)}")
-    rig = CameraRig.from_dict(cfg.rig)
+    rig = MetaWorldCameras.from_dict(cfg.rig)
     report = evaluate(
         policy,
         tasks,

@@ -2,7 +2,7 @@
 
 :func:`build_training_set` reads a collected data set once (``ChunkDataset``), resizes the
 images to the policy's size, encodes the frozen geometry tokens and view latents with the
-policy's frozen encoders into :class:`geometry.latents.LatentCache` folders (keyed by
+policy's frozen encoders into :class:`geometry.io.LatentCache` folders (keyed by
 ``"<episode>:<frame>"`` and fingerprinted by the encoder weights, so a stale cache is detected),
 and returns a :class:`TrainingSet` whose batches are plain tensor indexing.
 """
@@ -18,7 +18,8 @@ from torch import Tensor
 
 from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer
 from examples.metaworld.env import INSTRUCTIONS, TASKS_MT10
-from geometry.latents import LatentCache, module_digest
+from geometry.io.cache import LatentCache
+from geometry.io.digest import module_digest
 
 __all__ = ["TrainingSet", "build_training_set", "random_shift", "resize_images"]
 

@@ -7,7 +7,7 @@ downloads:
 2. normalisation statistics (q01/q99) and the instruction tokenizer;
 3. the frozen encoders: the monocular depth ViT (VGGT stand-in) on main-view depth, and the
    image autoencoder (VAE stand-in) on main and side views;
-4. the frozen features cached per frame (:class:`geometry.latents.LatentCache`);
+4. the frozen features cached per frame (:class:`geometry.io.LatentCache`);
 5. policy training for ``--steps`` (2000 by default, data-parallel over both cores: about 20
    minutes; or a ``--minutes`` budget; ``examples.train``);
 6. closed-loop evaluation on layouts never seen in training (``examples.evaluate``), with
@@ -36,9 +36,9 @@ from examples.encoders import train_autoencoder, train_depth_encoder
 from examples.features import TrainingSet, build_training_set, instruction_texts, resize_images
 from examples.metaworld.collect import collect
 from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compute_stats
-from examples.metaworld.env import DEFAULT_TASKS, CameraRig
+from examples.metaworld.env import DEFAULT_TASKS, MetaWorldCameras
 from examples.policy import MultiViewVLAPolicy, PolicyConfig
-from geometry.checkpoint import load_tensors, read_json, save_tensors, write_json
+from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
 
 __all__ = ["load_run_inputs", "main", "prepare"]
 
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         tuple(args.tasks),
         args.episodes,
         args.data,
-        rig=CameraRig(image_size=args.image_size),
+        rig=MetaWorldCameras(image_size=args.image_size),
         frame_stride=args.frame_stride,
         workers=args.workers,
     )
@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         policy.eval(),
         cfg.tasks,
         episodes=args.eval_episodes,
-        rig=CameraRig.from_dict(cfg.rig),
+        rig=MetaWorldCameras.from_dict(cfg.rig),
         normalizer=Normalizer(cfg.stats, clip=False),
         tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         out=args.run / "eval",

@@ -43,8 +43,8 @@ from aml import AMLHead
 from examples.encoders import DepthViT, ImageAutoencoder, to_float_image
 from fusion import CrossAttentionFusion
 from g3t import G3T
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.shapes import check_shape
 
 __all__ = ["GEOMETRY_MODES", "MultiViewVLAPolicy", "PolicyConfig", "SemanticEncoder"]
 

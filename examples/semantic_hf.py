@@ -31,8 +31,8 @@ from torch import Tensor, nn
 
 from fusion import HiddenStateSelector, select_hidden_states, zero_invalid_rows
 from fusion.layers import Mode
-from geometry.latents import HF_INSTALL
-from geometry.shapes import check_shape
+from geometry.adapters.views import HF_INSTALL
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "QWEN_VL_CHAT_TEMPLATE",

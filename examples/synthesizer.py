@@ -43,7 +43,7 @@ Integration (the policy's third view-latent source, beside rendered side views a
                                                 # encode_tokens(images["left"/"right"])
 
 and, as for the other frozen features, the latents are pre-computed per frame into a
-:class:`geometry.latents.LatentCache` keyed by ``"<episode>:<frame>"`` and fingerprinted with
+:class:`geometry.io.LatentCache` keyed by ``"<episode>:<frame>"`` and fingerprinted with
 ``module_digest(synthesizer)``. The synthesiser never needs the side views at policy time.
 """
 
@@ -61,8 +61,8 @@ from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
 from examples.encoders import ImageAutoencoder, fit_with_budget, to_float_image
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "LatentViewSynthesizer",

@@ -33,7 +33,7 @@ import torch.distributed as dist
 from torch import nn
 
 from examples.policy import MultiViewVLAPolicy
-from geometry.checkpoint import load_tensors, read_json, save_tensors, write_json
+from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
 
 __all__ = ["TrainConfig", "Trainer", "latest_checkpoint", "main"]
 

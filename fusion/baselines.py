@@ -21,9 +21,9 @@ import torch
 from torch import Tensor, nn
 
 from fusion.cross_attention import zero_invalid_rows
-from geometry.attention import MultiHeadAttention
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_mask, check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.attention import MultiHeadAttention
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ConcatFusion", "QFormerFusion", "concat_masks"]
 

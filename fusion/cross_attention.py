@@ -23,9 +23,9 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from geometry.attention import MultiHeadAttention
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_mask, check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.attention import MultiHeadAttention
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["CrossAttentionFusion", "zero_invalid_rows"]
 

@@ -24,7 +24,7 @@ from einops import rearrange
 from torch import Tensor, nn
 from torch.utils.hooks import RemovableHandle
 
-from geometry.shapes import check_shape
+from geometry.layers.shapes import check_shape
 
 __all__ = ["ActionQueries", "HiddenStateSelector", "select_hidden_states"]
 

@@ -15,7 +15,7 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor
 
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.shapes import check_mask, check_shape
 
 ViewLatents = Tensor | Sequence[Tensor]
 

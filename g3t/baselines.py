@@ -43,7 +43,7 @@ from g3t.embeddings import InputEmbedding
 from g3t.gating import mix_views, softmax_gate
 from g3t.model import G3TOutput, _grid
 from g3t.refinement import ConsistencyRefinement
-from geometry.checkpoint import PretrainedMixin
+from geometry.io.checkpoint import PretrainedMixin
 
 __all__ = [
     "BASELINES",

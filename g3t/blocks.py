@@ -6,7 +6,7 @@ The paper's stages are a bare residual attention, ``x = MHSA(x) + x``. Two optio
 it, both off by default: a pre-LayerNorm before attention (``pre_norm``) and a residual
 feed-forward after it (``ffn``, ``x = x + FFN(LN(x))`` with ``pre_norm``, ``x + FFN(x)``
 without). A disabled part is ``nn.Identity`` so ``forward`` has no branches. Attention is
-:class:`geometry.attention.MultiHeadAttention`, so every block has its own ``fused_attn`` switch
+:class:`geometry.layers.MultiHeadAttention`, so every block has its own ``fused_attn`` switch
 between SDPA and the plain-math reference path.
 """
 
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from geometry.attention import MultiHeadAttention
+from geometry.layers.attention import MultiHeadAttention
 
 __all__ = ["CrossAttentionBlock", "FeedForward", "Residual", "SelfAttentionBlock"]
 

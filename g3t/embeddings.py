@@ -21,7 +21,7 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.shapes import check_shape
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "GridPositionEmbedding",

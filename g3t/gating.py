@@ -26,7 +26,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from g3t._inputs import zero_masked_views
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["AdaptiveViewGate", "mix_views", "sigmoid_gate", "softmax_gate"]
 

@@ -26,7 +26,7 @@ from g3t._inputs import ViewLatents, check_fuser_inputs, concat_mask, latent_mas
 from g3t.alignment import CrossViewAlignment
 from g3t.gating import AdaptiveViewGate
 from g3t.refinement import ConsistencyRefinement
-from geometry.checkpoint import PretrainedMixin
+from geometry.io.checkpoint import PretrainedMixin
 
 __all__ = ["G3T", "G3TOutput"]
 

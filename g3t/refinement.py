@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from g3t._inputs import concat_mask, zero_invalid
 from g3t.blocks import SelfAttentionBlock
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ConsistencyRefinement"]
 

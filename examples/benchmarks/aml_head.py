@@ -20,7 +20,7 @@ import torch
 
 from aml import PRESETS, AMLHead
 from aml.sampling import euler_sample
-from geometry.checkpoint import write_json
+from geometry.io.atomic import write_json
 
 
 def _time(fn, repeats: int) -> float:

@@ -1,8 +1,8 @@
 """Depth study: does fusing side-view latents with G3T improve a DPT depth probe?
 
 The paper's depth table at this machine's scale. On held-out seeded trimesh tabletop scenes
-(:mod:`geometry.scenes`: a main camera and two side cameras rotated by ``--angle`` degrees
-about the scene centre, 64 px), a DPT probe (:class:`geometry.dpt.DPTHead`) is trained on
+(:mod:`geometry.sim.scenes`: a main camera and two side cameras rotated by ``--angle`` degrees
+about the scene centre, 64 px), a DPT probe (:class:`geometry.depth.dpt.DPTHead`) is trained on
 
 * ``mono``: the patch tokens of a monocular geometry encoder of the main view, and
 * ``g3t``: those tokens fused by :class:`g3t.G3T` with the latents of the two side views,
@@ -28,7 +28,7 @@ steps, batches (the same order for the same seed) and loss (L1 on log depth over
 pixels); only the trainable fusion module differs. Seeds vary the probe's initialisation and
 batch order; the scenes and the frozen encoders are shared.
 
-Metrics: :func:`geometry.metrics.depth_metrics` on the held-out scenes' main views, metric
+Metrics: :func:`geometry.depth.metrics.depth_metrics` on the held-out scenes' main views, metric
 depth without alignment (valid pixels: ground truth within [1e-3, 10] m), mean and standard
 deviation over seeds; the JSON also holds the median-aligned metrics.
 
@@ -52,10 +52,10 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from g3t import G3T
-from geometry.checkpoint import read_json, write_json
-from geometry.dpt import DPTHead
-from geometry.latents import pack_latents
-from geometry.metrics import METRICS, depth_metrics
+from geometry.adapters.latents import pack_latents
+from geometry.depth.dpt import DPTHead
+from geometry.depth.metrics import METRICS, depth_metrics
+from geometry.io.atomic import read_json, write_json
 
 PROBES = ("mono", "g3t", "g3t_no_views")
 LABELS = {
@@ -72,7 +72,7 @@ TEST_SEED_OFFSET = 1_000_000
 
 def load_scenes(data_dir: Path, seeds: list[int], *, size: int, angle: float) -> dict[str, Tensor]:
     """Render (or reuse) a scene data set with a main and two side views per sample."""
-    from geometry.scenes import read_scene_dataset, write_scene_dataset
+    from geometry.sim.scene_data import read_scene_dataset, write_scene_dataset
 
     manifest = data_dir / "manifest.json"
     want = {"size": size, "num_views": 2, "angle_deg": angle}

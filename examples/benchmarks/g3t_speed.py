@@ -44,7 +44,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 from g3t import G3T
-from geometry.checkpoint import write_json
+from geometry.io.atomic import write_json
 
 DTYPES = ("float32", "bfloat16")
 MODES = ("forward", "forward_backward")

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from aml.flow import PREDICTIONS, LogitNormalTime, flow_matching_loss
 from aml.sampling import euler_sample
-from geometry.checkpoint import write_json
+from geometry.io.atomic import write_json
 
 DIMS = (2, 16, 64, 512)
 

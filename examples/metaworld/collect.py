@@ -45,12 +45,12 @@ from examples.metaworld.dataset import MANIFEST_NAME
 from examples.metaworld.env import (
     TASKS_MT10,
     VIEWS,
-    CameraRig,
+    MetaWorldCameras,
     MetaWorldEnv,
     check_task,
     expert_for,
 )
-from geometry.checkpoint import read_json, save_tensors, write_json
+from geometry.io.atomic import read_json, save_tensors, write_json
 
 __all__ = [
     "MANIFEST_NAME",
@@ -140,7 +140,7 @@ def run_episode(
 _WORKER_ENV: MetaWorldEnv | None = None
 
 
-def _worker_env(task: str, rig: CameraRig) -> MetaWorldEnv:
+def _worker_env(task: str, rig: MetaWorldCameras) -> MetaWorldEnv:
     global _WORKER_ENV
     if _WORKER_ENV is not None and (_WORKER_ENV.task != task or _WORKER_ENV.rig != rig):
         _WORKER_ENV.close()
@@ -160,7 +160,7 @@ def _close_worker_env() -> None:
 def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
     """Collect one episode and write its file; returns its manifest entry (runs in workers)."""
     t0 = time.perf_counter()
-    rig = CameraRig.from_dict(job["rig"])
+    rig = MetaWorldCameras.from_dict(job["rig"])
     env = _worker_env(job["task"], rig)
     arrays, info = run_episode(
         env,
@@ -198,7 +198,7 @@ def _entry_from_file(path: Path) -> dict[str, Any] | None:
         return None
 
 
-def _settings(rig: CameraRig, frame_stride: int, max_steps: int, steps_after: int) -> dict:
+def _settings(rig: MetaWorldCameras, frame_stride: int, max_steps: int, steps_after: int) -> dict:
     return {
         "rig": rig.to_dict(),
         "frame_stride": frame_stride,
@@ -212,7 +212,7 @@ def collect(
     episodes_per_task: int,
     out_dir: str | Path,
     *,
-    rig: CameraRig = CameraRig(),  # noqa: B008  (frozen dataclass: immutable default)
+    rig: MetaWorldCameras = MetaWorldCameras(),  # noqa: B008  (frozen dataclass: immutable default)
     frame_stride: int = 1,
     layout_seed_offset: int = 0,
     max_steps: int = 500,
@@ -383,7 +383,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--out", required=True, help="collection folder")
     p.add_argument("--frame-stride", type=int, default=1)
     p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--image-size", type=int, default=CameraRig.image_size)
+    p.add_argument("--image-size", type=int, default=MetaWorldCameras.image_size)
     p.add_argument("--layout-seed-offset", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--quiet", action="store_true", help="no per-episode lines")
@@ -393,7 +393,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         args.tasks,
         args.episodes,
         args.out,
-        rig=CameraRig(image_size=args.image_size),
+        rig=MetaWorldCameras(image_size=args.image_size),
         frame_stride=args.frame_stride,
         layout_seed_offset=args.layout_seed_offset,
         max_steps=args.max_steps,

@@ -34,7 +34,7 @@ from safetensors import safe_open
 from torch.utils.data import Dataset
 
 from examples.metaworld.env import INSTRUCTIONS, PROPRIO_DIM, TASKS_MT10, VIEWS
-from geometry.checkpoint import read_json, write_json
+from geometry.io.atomic import read_json, write_json
 
 __all__ = [
     "STATS_NAME",

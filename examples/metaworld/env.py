@@ -1,13 +1,13 @@
 """Meta-World tasks behind one small environment object with reproducible layouts and cameras.
 
-Glossary: ``T`` steps in an episode, ``H = W`` the image side (``CameraRig.image_size``).
+Glossary: ``T`` steps in an episode, ``H = W`` the image side (``MetaWorldCameras.image_size``).
 
 * :class:`MetaWorldEnv` wraps ``gym.make("Meta-World/MT1", env_name=f"{task}-v3")``.
   ``reset(layout_seed)`` chooses the layout (object and goal positions) from ``layout_seed`` alone:
   the same seed gives the same layout, in any env and after any history; other seeds draw new
   layouts. (``reset(seed=k)`` of the gym env does not do this in metaworld 3.1.1: it draws one
   of 50 layouts fixed when the env is made.)
-* :class:`CameraRig` is the camera set: a free main camera, left/right views at the same
+* :class:`MetaWorldCameras` is the camera set: a free main camera, left/right views at the same
   distance and elevation ``side_angle`` degrees around it, and the wrist camera. All images come
   out upright, ``uint8 [H, W, 3]``; depth is metric (metres) along the camera axis, ``float32
   [H, W]``, about 113 on the background.
@@ -41,7 +41,7 @@ __all__ = [
     "PROPRIO_DIM",
     "TASKS_MT10",
     "VIEWS",
-    "CameraRig",
+    "MetaWorldCameras",
     "MetaWorldEnv",
     "check_task",
     "expert_for",
@@ -169,7 +169,7 @@ def expert_for(task: str) -> Any:
 
 
 @dataclass(frozen=True)
-class CameraRig:
+class MetaWorldCameras:
     """Cameras for :meth:`MetaWorldEnv.render_views`.
 
     The main camera is a free ``mujoco.MjvCamera``. MuJoCo puts it at ``lookat - distance *
@@ -219,11 +219,11 @@ class CameraRig:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CameraRig:
+    def from_dict(cls, d: dict[str, Any]) -> MetaWorldCameras:
         return cls(**{**d, "lookat": tuple(d["lookat"])})
 
 
-def _free_camera(rig: CameraRig, azimuth: float) -> mujoco.MjvCamera:
+def _free_camera(rig: MetaWorldCameras, azimuth: float) -> mujoco.MjvCamera:
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.azimuth = azimuth
@@ -245,7 +245,9 @@ class MetaWorldEnv:
 
     max_steps: int = MAX_STEPS
 
-    def __init__(self, task: str, *, seed: int = 0, rig: CameraRig = CameraRig()) -> None:
+    def __init__(
+        self, task: str, *, seed: int = 0, rig: MetaWorldCameras = MetaWorldCameras()
+    ) -> None:
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers the Meta-World/* envs)
 
@@ -345,7 +347,9 @@ class MetaWorldEnv:
         self.close()
 
 
-def make_env(task: str, *, seed: int = 0, rig: CameraRig = CameraRig()) -> MetaWorldEnv:
+def make_env(
+    task: str, *, seed: int = 0, rig: MetaWorldCameras = MetaWorldCameras()
+) -> MetaWorldEnv:
     """A :class:`MetaWorldEnv` for ``task`` (an MT10 name such as "drawer-open")."""
     return MetaWorldEnv(task, seed=seed, rig=rig)
 

@@ -9,7 +9,7 @@ import torch
 
 from examples.features import TrainingSet
 from examples.policy import MultiViewVLAPolicy, PolicyConfig
-from geometry.checkpoint import write_json
+from geometry.io.atomic import write_json
 
 TINY = dict(
     image_size=32,

@@ -18,9 +18,9 @@ pytest.importorskip("metaworld")
 from examples.metaworld import (
     INSTRUCTIONS,
     TASKS_MT10,
-    CameraRig,
     ChunkDataset,
     InstructionTokenizer,
+    MetaWorldCameras,
     Normalizer,
     compute_stats,
     episode_split,
@@ -36,7 +36,7 @@ from examples.metaworld.collect import main as collect_main
 TASK = "drawer-close"  # short expert episodes (about 88 steps)
 SIZE = 64
 STRIDE = 2
-RIG = CameraRig(image_size=SIZE)
+RIG = MetaWorldCameras(image_size=SIZE)
 
 
 def load(path):
@@ -68,7 +68,7 @@ def test_same_layout_seed_same_layout_other_seeds_differ():
 
 
 def test_render_views_shapes_and_depth():
-    with make_env(TASK, rig=CameraRig(image_size=32)) as env:
+    with make_env(TASK, rig=MetaWorldCameras(image_size=32)) as env:
         env.reset(0)
         views = env.render_views()
         assert set(views) == {"main", "left", "right", "wrist", "depth"}
@@ -155,7 +155,7 @@ def test_cli_resumes_and_prints_table(collection, tmp_path, capsys):
 
 def test_collect_with_two_workers_matches_one_process(tmp_path):
     tasks = ["drawer-open", "button-press-topdown"]
-    kw = dict(rig=CameraRig(image_size=16), max_steps=6, progress=False)
+    kw = dict(rig=MetaWorldCameras(image_size=16), max_steps=6, progress=False)
     manifest = collect(tasks, 1, tmp_path / "two", workers=2, **kw)
     reference = collect(tasks, 1, tmp_path / "one", workers=1, **kw)
     assert [e["task"] for e in manifest["episodes"]] == tasks

@@ -7,7 +7,7 @@ import math
 import torch
 from hypothesis import strategies as st
 
-from geometry.attention import MultiHeadAttention
+from geometry.layers.attention import MultiHeadAttention
 
 FAST = dict(max_examples=15, deadline=None)
 

@@ -178,7 +178,7 @@ def test_sdpa_matches_reference_path(options):
 
 
 def test_every_attention_gets_the_fused_switch():
-    from geometry.attention import MultiHeadAttention
+    from geometry.layers.attention import MultiHeadAttention
 
     attns = [m for m in G3T(12, 8, 16, fused_attn=False).modules()]
     attns = [m for m in attns if isinstance(m, MultiHeadAttention)]

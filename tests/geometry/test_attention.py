@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.attention import MultiHeadAttention, attention
+from geometry.layers.attention import MultiHeadAttention, attention
 
 SETTINGS = settings(max_examples=20, deadline=None)
 

@@ -3,7 +3,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.dpt import DPTHead, FeatureFusionBlock, ResidualConvUnit, output_activation
+from geometry.depth.dpt import DPTHead, FeatureFusionBlock, ResidualConvUnit, output_activation
 
 FAST = dict(max_examples=12, deadline=None)
 

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 pytest.importorskip("pytorch_kinematics")
 pytest.importorskip("pybullet_data")
 
-from geometry.kinematics import RobotKinematics, panda_urdf_path, rotation_error
+from geometry.sim.kinematics import RobotKinematics, panda_urdf_path, rotation_error
 
 FAST = dict(max_examples=15, deadline=None)
 F64 = torch.float64

@@ -20,19 +20,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
-from geometry.latents import (
-    LONGCAT_PROMPTS,
-    DiffusersEditViews,
-    EncodedViews,
-    LatentCache,
-    StaleCacheError,
+from geometry.adapters.latents import (
     denormalize_latents,
-    fingerprint_digest,
     normalize_latents,
     pack_latents,
     unpack_latents,
     vae_shift_scale,
 )
+from geometry.adapters.views import LONGCAT_PROMPTS, DiffusersEditViews, EncodedViews
+from geometry.io.cache import LatentCache, StaleCacheError
+from geometry.io.digest import fingerprint_digest
 
 SETTINGS = settings(max_examples=20, deadline=None)
 
@@ -183,7 +180,7 @@ def longcat_direct(pipe, image, prompt, size):
     """Call the real pipeline by hand, fixing its output size the documented way."""
     from diffusers.pipelines.longcat_image import pipeline_longcat_image_edit as module
 
-    from geometry.latents import _to_pil
+    from geometry.adapters.views import _to_pil
 
     original = module.calculate_dimensions
     module.calculate_dimensions = lambda area, ratio: (size, size)
@@ -377,8 +374,8 @@ def test_cache_survives_an_exception_mid_fill(tmp_path):
 CRASH_SCRIPT = textwrap.dedent(
     """
     import os, sys, torch
-    import geometry.checkpoint as checkpoint
-    from geometry.latents import LatentCache
+    import geometry.io.atomic as checkpoint
+    from geometry.io.cache import LatentCache
 
     real_save, calls = checkpoint.save_file, []
 

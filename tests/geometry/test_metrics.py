@@ -6,7 +6,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geometry.metrics import METRICS, align_depth, depth_metrics
+from geometry.depth.metrics import METRICS, align_depth, depth_metrics
 
 FAST = dict(max_examples=25, deadline=None)
 

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 trimesh = pytest.importorskip("trimesh")
 pytest.importorskip("embreex")
 
-from geometry.scenes import (  # noqa: E402
+from geometry.sim import (  # noqa: E402
     Camera,
     backproject,
     camera_rig,

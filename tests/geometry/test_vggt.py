@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from safetensors.torch import save_file
 from torch import nn
 
-from geometry.vggt import (
+from geometry.adapters.vggt import (
     VGGT_DIM,
     VGGT_NUM_LAYERS,
     VGGT_PATCH_START_IDX,

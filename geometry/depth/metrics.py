@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = [
     "ALIGNMENTS",

@@ -20,7 +20,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.shapes import check_mask, check_shape
+from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["MultiHeadAttention", "attention"]
 

@@ -31,7 +31,7 @@ import torch
 from einops import rearrange
 from torch import Tensor
 
-from geometry.shapes import check_shape
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "ChunkDiagnostics",
@@ -49,7 +49,7 @@ def _pk() -> Any:
         import pytorch_kinematics
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise ImportError(
-            f"geometry.kinematics needs pytorch-kinematics: {KINEMATICS_INSTALL}"
+            f"geometry.sim.kinematics needs pytorch-kinematics: {KINEMATICS_INSTALL}"
         ) from e
     return pytorch_kinematics
 

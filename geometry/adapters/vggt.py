@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.shapes import check_shape
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "VGGT_DIM",

@@ -49,8 +49,8 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.checkpoint import PretrainedMixin
-from geometry.shapes import check_shape
+from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.shapes import check_shape
 
 __all__ = [
     "ACTIVATIONS",
