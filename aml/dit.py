@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from einops import rearrange
-from timm.layers import Mlp
 from torch import Tensor, nn
 
-from geometry.layers.attention import MultiHeadAttention
+from geometry.layers import FeedForward, MultiHeadAttention
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ContextCache", "DiT", "DiTBlock", "TimestepEmbedding", "timestep_sinusoid"]
@@ -110,8 +110,11 @@ class DiTBlock(nn.Module):
             if cross_attention
             else None
         )
-        self.mlp = Mlp(
-            dim, int(dim * mlp_ratio), act_layer=lambda: nn.GELU(approximate="tanh"), drop=dropout
+        self.mlp = FeedForward(
+            dim,
+            int(dim * mlp_ratio),
+            act_layer=partial(nn.GELU, approximate="tanh"),
+            dropout=dropout,
         )
         self.num_sublayers = int(self_attention) + int(cross_attention) + 1
         self.norms = nn.ModuleList(

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from fusion.cross_attention import zero_invalid_rows
 from geometry.io.checkpoint import PretrainedMixin
-from geometry.layers.attention import MultiHeadAttention
+from geometry.layers import FeedForward, MultiHeadAttention
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ConcatFusion", "QFormerFusion", "concat_masks"]
@@ -145,8 +145,7 @@ class QFormerBlock(nn.Module):
         self.norm_context = norm_layer(dim)
         self.cross_attn = MultiHeadAttention(dim, num_heads=num_heads, fused_attn=fused_attn)
         self.norm3 = norm_layer(dim)
-        hidden = int(dim * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.mlp = FeedForward(dim, int(dim * mlp_ratio))
 
     def forward(self, queries: Tensor, context: Tensor, *, context_mask: Tensor | None) -> Tensor:
         """``queries [B, Q, C]`` attend to ``context [B, m, C]`` (``context_mask [B, m]``)."""

@@ -15,7 +15,7 @@ from g3t.baselines import (
     SelfAttentionFuser,
     uniform_gate,
 )
-from g3t.blocks import CrossAttentionBlock, FeedForward, SelfAttentionBlock
+from g3t.blocks import CrossAttentionBlock, SelfAttentionBlock
 from g3t.embeddings import InputEmbedding, resolve_grid, sincos_2d_embedding
 from g3t.gating import AdaptiveViewGate, mix_views, sigmoid_gate, softmax_gate
 from g3t.model import G3T, G3TOutput
@@ -31,7 +31,6 @@ __all__ = [
     "CrossAttentionBlock",
     "CrossAttentionFuser",
     "CrossViewAlignment",
-    "FeedForward",
     "G3TOutput",
     "InputEmbedding",
     "InverseCrossAttentionFuser",

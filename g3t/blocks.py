@@ -14,28 +14,9 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from geometry.layers.attention import MultiHeadAttention
+from geometry.layers import FeedForward, MultiHeadAttention
 
-__all__ = ["CrossAttentionBlock", "FeedForward", "Residual", "SelfAttentionBlock"]
-
-
-class FeedForward(nn.Module):
-    """``Linear -> GELU -> Linear`` on ``[..., c]``.
-
-    Args:
-        dim: input and output channels ``c``.
-        hidden_dim: hidden channels.
-    """
-
-    def __init__(self, dim: int, hidden_dim: int) -> None:
-        super().__init__()
-        self.fc1 = nn.Linear(dim, hidden_dim)
-        self.act = nn.GELU()
-        self.fc2 = nn.Linear(hidden_dim, dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        """``[..., C] -> [..., C]``."""
-        return self.fc2(self.act(self.fc1(x)))
+__all__ = ["CrossAttentionBlock", "Residual", "SelfAttentionBlock"]
 
 
 class Residual(nn.Module):

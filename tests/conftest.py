@@ -5,6 +5,7 @@ from hypothesis import settings
 
 torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
 
-settings.register_profile("ci", max_examples=25, deadline=None, derandomize=True)
-settings.register_profile("dev", max_examples=25, deadline=None)
+# The one hypothesis profile of the suite: tests do not set their own example counts.
+settings.register_profile("ci", max_examples=20, deadline=None, derandomize=True)
+settings.register_profile("dev", max_examples=20, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))

@@ -3,8 +3,9 @@
 Glossary: b batch, h heads, n queries, m keys, d head dim, c channels.
 
 :func:`attention` runs ``torch.nn.functional.scaled_dot_product_attention`` (``fused=True``) or
-a plain-math reference path (``fused=False``); both take a key padding mask (True = valid). A
-query whose keys are all masked returns zeros, never NaN.
+a plain-math reference path (``fused=False``); both take a key padding mask (True = valid).
+Masked keys and values are zeroed before use (:mod:`geometry.layers.masking`), so a NaN under the
+mask never reaches the output; a query whose keys are all masked returns zeros, never NaN.
 
 :class:`MultiHeadAttention` is self-attention when called with one input and cross-attention
 when given ``context``; :meth:`MultiHeadAttention.project_kv` computes the keys and values once
@@ -20,6 +21,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from geometry.layers.masking import zero_rows_without_keys
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["MultiHeadAttention", "attention"]
@@ -43,13 +45,14 @@ def attention(
     dims = check_shape("q", q, ("B", "h", "n", "d"))
     check_shape("k", k, ("B", "h", "m", "d"), dims)
     check_shape("v", v, ("B", "h", "m", None), dims)
-    any_valid = None
     if key_mask is not None:
         check_mask("key_mask", key_mask, ("B", "m"), dims)
-        any_valid = key_mask.any(dim=-1)  # [B]
+        valid = key_mask[:, None, :, None]  # [B, 1, m, 1]: replace, so NaN * 0 never happens
+        k, v = torch.where(valid, k, 0.0), torch.where(valid, v, 0.0)
         # Rows without a valid key would be NaN under softmax; attend to everything there and
         # zero the result below.
-        key_mask = key_mask | ~any_valid[:, None]
+        no_key = ~key_mask.any(dim=-1, keepdim=True)
+        out_mask, key_mask = key_mask, key_mask | no_key
     if fused:
         attn_mask = None if key_mask is None else key_mask[:, None, None, :]
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
@@ -58,9 +61,7 @@ def attention(
         if key_mask is not None:
             scores = scores.masked_fill(~key_mask[:, None, None, :], float("-inf"))
         out = torch.einsum("bhnm,bhme->bhne", scores.softmax(dim=-1), v)
-    if any_valid is not None:
-        out = torch.where(any_valid[:, None, None, None], out, torch.zeros_like(out))
-    return out
+    return out if key_mask is None else zero_rows_without_keys(out, out_mask)
 
 
 class MultiHeadAttention(nn.Module):
@@ -138,6 +139,4 @@ class MultiHeadAttention(nn.Module):
         q = rearrange(self.to_q(x), "b n (h d) -> b h n d", h=self.num_heads)
         out = attention(q, k, v, key_mask=key_mask, fused=self.fused_attn)
         out = self.to_out(rearrange(out, "b h n d -> b n (h d)"))
-        if key_mask is not None:  # no valid key: zeros, not the output bias
-            out = torch.where(key_mask.any(dim=-1)[:, None, None], out, torch.zeros_like(out))
-        return out
+        return zero_rows_without_keys(out, key_mask)  # no valid key: zeros, not the output bias

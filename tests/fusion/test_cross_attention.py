@@ -6,12 +6,10 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from fusion import CrossAttentionFusion
-
-SETTINGS = settings(max_examples=20, deadline=None)
 
 
 def hand_fusion(module: CrossAttentionFusion, semantic, spatial, spatial_mask=None):
@@ -66,7 +64,6 @@ def fusion_case(draw):
     return module, semantic, spatial, mask
 
 
-@SETTINGS
 @given(fusion_case())
 def test_equals_hand_computed_softmax(case):
     module, semantic, spatial, mask = case
@@ -78,7 +75,6 @@ def test_equals_hand_computed_softmax(case):
             torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
-@SETTINGS
 @given(fusion_case(), st.data())
 def test_masked_keys_get_zero_weight(case, data):
     module, semantic, spatial, _ = case

@@ -6,12 +6,10 @@ import functools
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from fusion import ConcatFusion, QFormerFusion, concat_masks
-
-SETTINGS = settings(max_examples=20, deadline=None)
 
 
 def test_concat_is_the_two_projections_side_by_side():
@@ -60,7 +58,6 @@ def qformer():
     return QFormerFusion(8, 6, dim=8, num_queries=3, num_heads=2, depth=2, out_dim=5).eval()
 
 
-@SETTINGS
 @given(qformer_case())
 def test_qformer_ignores_masked_tokens_and_fused_matches_reference(case):
     semantic, spatial, semantic_mask, spatial_mask = case

@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from fusion import ActionQueries, CrossAttentionFusion, HiddenStateSelector, select_hidden_states
-
-SETTINGS = settings(max_examples=20, deadline=None)
 
 IMAGE, VIDEO, VISION_START, VISION_END, PLACEHOLDER, PAD = 60, 61, 62, 63, 59, 0
 
@@ -40,7 +38,6 @@ def test_select_modes_on_known_values():
     assert HiddenStateSelector("intermediate", index=2)(hs) is hs[2]
 
 
-@SETTINGS
 @given(layers=st.integers(1, 6), data=st.data())
 def test_mean_last_k_is_the_mean_of_the_last_k(layers, data):
     g = torch.Generator().manual_seed(data.draw(st.integers(0, 1000)))

@@ -9,8 +9,6 @@ from hypothesis import strategies as st
 
 from geometry.layers.attention import MultiHeadAttention
 
-FAST = dict(max_examples=15, deadline=None)
-
 
 def make_inputs(b=2, n=6, m=4, v=2, cv=12, cz=8, *, seed=0):
     """Random ``vggt_tokens [b, n, cv]`` and ``view_latents [b, v, m, cz]``."""

@@ -1,12 +1,11 @@
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 
 from g3t import CrossViewAlignment
-from tests.g3t._helpers import FAST, make_inputs, random_mask, reference_mhsa, sizes
+from tests.g3t._helpers import make_inputs, random_mask, reference_mhsa, sizes
 
 
-@settings(**FAST)
 @given(s=sizes())
 def test_shapes(s):
     torch.manual_seed(0)

@@ -1,6 +1,6 @@
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from g3t import (
@@ -12,7 +12,7 @@ from g3t import (
     InverseCrossAttentionFuser,
     SelfAttentionFuser,
 )
-from tests.g3t._helpers import FAST, make_inputs, random_mask, reference_mhsa, sizes
+from tests.g3t._helpers import make_inputs, random_mask, reference_mhsa, sizes
 
 FUSERS = sorted(BASELINES)
 
@@ -22,7 +22,6 @@ def build(name, **kw):
     return BASELINES[name](12, 8, 16, num_heads=4, **kw)
 
 
-@settings(**FAST)
 @given(s=sizes(), name=st.sampled_from(FUSERS))
 def test_same_output_contract_as_g3t(s, name):
     torch.manual_seed(0)

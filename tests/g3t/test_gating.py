@@ -1,15 +1,13 @@
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from g3t import AdaptiveViewGate, mix_views, sigmoid_gate, softmax_gate
-from tests.g3t._helpers import FAST
 
 masks2 = st.lists(st.tuples(st.booleans(), st.booleans()), min_size=1, max_size=4)
 
 
-@settings(**FAST)
 @given(
     logits=st.lists(st.floats(-60, 60, allow_nan=False, width=32), min_size=1, max_size=12),
     rows=masks2,
@@ -92,7 +90,6 @@ def test_gate_varies_per_token():
     assert torch.allclose(weights.sum(-1), torch.ones(2, 32))
 
 
-@settings(**FAST)
 @given(
     v=st.integers(1, 4),
     rows=st.lists(st.lists(st.booleans(), min_size=4, max_size=4), min_size=1, max_size=4),

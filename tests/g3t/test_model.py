@@ -4,11 +4,11 @@ import sys
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from g3t import G3T, G3TOutput
-from tests.g3t._helpers import FAST, make_inputs, random_mask, sizes
+from tests.g3t._helpers import make_inputs, random_mask, sizes
 
 OPTIONS = dict(pre_norm=True, ffn=True, source_embed=True, pos_embed=True)
 
@@ -18,7 +18,6 @@ def small(**kw):
     return G3T(12, 8, 16, num_heads=4, **kw)
 
 
-@settings(**FAST)
 @given(s=sizes(), options=st.fixed_dictionaries({k: st.booleans() for k in OPTIONS}))
 def test_output_shapes(s, options):
     torch.manual_seed(0)
@@ -118,7 +117,6 @@ def test_all_views_masked_falls_back_to_geometry_only():
     torch.testing.assert_close(out.tokens[:1, :5], alone, atol=1e-5, rtol=1e-5)
 
 
-@settings(**FAST)
 @given(b=st.integers(2, 4), masks=st.booleans(), seed=st.integers(0, 2**16))
 def test_batch_independence(b, masks, seed):
     model = small(ffn=True, pre_norm=True)
@@ -135,7 +133,6 @@ def test_batch_independence(b, masks, seed):
         torch.testing.assert_close(out.gate[i : i + 1], one.gate, atol=1e-6, rtol=1e-5)
 
 
-@settings(**FAST)
 @given(
     n=st.integers(2, 9),
     seed=st.integers(0, 2**16),

@@ -6,12 +6,10 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from geometry.layers.attention import MultiHeadAttention, attention
-
-SETTINGS = settings(max_examples=20, deadline=None)
 
 
 def hand_attention(q, k, v, key_mask=None):
@@ -54,7 +52,6 @@ def qkv(draw, mask=True):
     return q, k, v, key_mask
 
 
-@SETTINGS
 @given(qkv())
 def test_matches_hand_computed_softmax(args):
     q, k, v, key_mask = args
@@ -64,7 +61,6 @@ def test_matches_hand_computed_softmax(args):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
 
 
-@SETTINGS
 @given(qkv())
 def test_sdpa_matches_reference(args):
     q, k, v, key_mask = args
@@ -73,7 +69,6 @@ def test_sdpa_matches_reference(args):
     torch.testing.assert_close(fused, ref, atol=1e-5, rtol=1e-5)
 
 
-@SETTINGS
 @given(qkv(mask=False), st.data())
 def test_masked_keys_get_zero_weight(args, data):
     q, k, v, _ = args

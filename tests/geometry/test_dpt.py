@@ -1,11 +1,9 @@
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from geometry.depth.dpt import DPTHead, FeatureFusionBlock, ResidualConvUnit, output_activation
-
-FAST = dict(max_examples=12, deadline=None)
 
 
 def small_head(in_dim=16, **kw):
@@ -13,7 +11,6 @@ def small_head(in_dim=16, **kw):
     return DPTHead(in_dim, **kw)
 
 
-@settings(**FAST)
 @given(
     h=st.integers(1, 6),
     w=st.integers(1, 6),

@@ -4,7 +4,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 pytest.importorskip("pytorch_kinematics")
@@ -12,7 +12,6 @@ pytest.importorskip("pybullet_data")
 
 from geometry.sim.kinematics import RobotKinematics, panda_urdf_path, rotation_error
 
-FAST = dict(max_examples=15, deadline=None)
 F64 = torch.float64
 PK_TOL = 1e-6  # pytorch-kinematics parses the URDF's origins in float32
 
@@ -105,7 +104,6 @@ def test_ready_pose_matches_the_dh_table():
     np.testing.assert_allclose(t[:3, 3], [0.307, 0.0, 0.590], atol=5e-4)
 
 
-@settings(**FAST)
 @given(seed=st.integers(0, 10_000))
 def test_fk_matches_urdf_and_dh_for_random_configurations(panda, seed):
     q = random_q(panda, 1, seed)[0]
@@ -131,7 +129,6 @@ def test_chunks_and_other_inputs(panda):
         panda.ik(torch.zeros(2, 3, 4, dtype=F64))
 
 
-@settings(**FAST)
 @given(seed=st.integers(0, 10_000))
 def test_jacobian_matches_finite_differences(panda, seed):
     q = random_q(panda, 1, seed, margin=1e-3)[0]

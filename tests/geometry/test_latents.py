@@ -16,7 +16,7 @@ import textwrap
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from torch import nn
 
@@ -31,8 +31,6 @@ from geometry.adapters.views import LONGCAT_PROMPTS, DiffusersEditViews, Encoded
 from geometry.io.cache import LatentCache, StaleCacheError
 from geometry.io.digest import fingerprint_digest
 
-SETTINGS = settings(max_examples=20, deadline=None)
-
 
 def reference_pack(z):
     """diffusers' ``_pack_latents`` body, written out (view, permute, reshape)."""
@@ -44,7 +42,6 @@ def reference_pack(z):
 # ----------------------------------------------------------------------------- packing
 
 
-@SETTINGS
 @given(
     b=st.integers(1, 2),
     c=st.integers(1, 5),
@@ -98,7 +95,6 @@ def test_pack_errors():
 # ----------------------------------------------------------------------------- normalisation
 
 
-@SETTINGS
 @given(shift=st.floats(-2, 2), scale=st.floats(0.1, 3), per_channel=st.booleans())
 def test_normalize_is_inverted_by_denormalize(shift, scale, per_channel):
     z = torch.randn(2, 3, 4, 4)

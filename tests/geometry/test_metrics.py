@@ -3,12 +3,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 from geometry.depth.metrics import METRICS, align_depth, depth_metrics
-
-FAST = dict(max_examples=25, deadline=None)
 
 
 def reference(pred, gt, mask, *, min_depth, max_depth, alignment, space, min_valid, lam=1.0):
@@ -55,7 +53,6 @@ def reference(pred, gt, mask, *, min_depth, max_depth, alignment, space, min_val
     return out, len(rows)
 
 
-@settings(**FAST)
 @given(
     seed=st.integers(0, 10_000),
     b=st.integers(1, 4),

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 
 trimesh = pytest.importorskip("trimesh")
@@ -20,14 +20,11 @@ from geometry.sim import (  # noqa: E402
     write_scene_dataset,
 )
 
-FAST = dict(max_examples=10, deadline=None)
-
 
 def test_embree_is_the_ray_caster():
     assert "embree" in type(trimesh.creation.box().ray).__module__
 
 
-@settings(**FAST)
 @given(
     dist=st.floats(0.3, 8.0),
     yaw=st.floats(-180, 180),

@@ -15,7 +15,7 @@ import types
 import pytest
 import torch
 from einops import rearrange
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from safetensors.torch import save_file
 from torch import nn
@@ -30,8 +30,6 @@ from geometry.adapters.vggt import (
     token_grid_size,
     vggt_patch_tokens,
 )
-
-SETTINGS = settings(max_examples=20, deadline=None)
 
 
 def vggt_format(batch=1, frames=2, grid=(16, 16), dim=VGGT_DIM, layers=VGGT_NUM_LAYERS):
@@ -114,7 +112,6 @@ def test_patch_tokens_of_the_exact_vggt_format():
     torch.testing.assert_close(out[0, :, -1], expected)
 
 
-@SETTINGS
 @given(
     layer=st.integers(-24, 23),
     frame=st.integers(0, 2),
@@ -192,7 +189,6 @@ def test_prepare_modes_with_size():
     assert frames.shape == (2, 3, 3, 56, 56)
 
 
-@SETTINGS
 @given(
     height=st.integers(14, 60),
     width=st.integers(14, 60),
@@ -222,7 +218,6 @@ def test_prepare_errors():
 # ----------------------------------------------------------------------------- resampling
 
 
-@SETTINGS
 @given(h=st.integers(1, 6), w=st.integers(1, 6), align=st.booleans())
 def test_resample_to_same_size_is_identity(h, w, align):
     tokens = torch.randn(2, h * w, 3)
@@ -230,7 +225,6 @@ def test_resample_to_same_size_is_identity(h, w, align):
     assert torch.equal(out, tokens)
 
 
-@SETTINGS
 @given(
     h=st.integers(1, 6),
     w=st.integers(1, 6),
@@ -257,7 +251,6 @@ def ramp(h, w, a, b, c, *, align):
     return rearrange(grid, "h w -> 1 (h w) 1")
 
 
-@SETTINGS
 @given(
     h=st.integers(2, 7),
     w=st.integers(2, 7),
@@ -272,7 +265,6 @@ def test_ramp_stays_linear_with_align_corners(h, w, th, tw, coef):
     torch.testing.assert_close(out, ramp(th, tw, *coef, align=True), atol=1e-4, rtol=1e-4)
 
 
-@SETTINGS
 @given(
     h=st.integers(2, 9),
     w=st.integers(2, 9),
