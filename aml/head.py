@@ -155,6 +155,7 @@ class AMLHead(PretrainedMixin, nn.Module):
         if isinstance(time_sampler, dict):
             time_sampler = time_sampler_from_config(time_sampler)
         self.time_sampler = time_sampler or default_time_sampler(prediction)
+        self.config["time_sampler"] = self.time_sampler  # the resolved default is saved
         self.prediction, self.num_inference_steps = prediction, num_inference_steps
         self.t_eps, self.sample_t_eps = t_eps, sample_t_eps
         self.sampler, self.loss_space = sampler, loss_space
@@ -176,29 +177,6 @@ class AMLHead(PretrainedMixin, nn.Module):
             dropout=dropout,
             fused_attn=fused_attn,
         )
-        self.config = {
-            "action_dim": action_dim,
-            "horizon": horizon,
-            "context_dim": context_dim,
-            "state_dim": state_dim,
-            "num_state_tokens": num_state_tokens,
-            "hidden_dim": hidden_dim,
-            "depth": depth,
-            "num_heads": num_heads,
-            "mlp_ratio": mlp_ratio,
-            "prediction": prediction,
-            "time_sampler": self.time_sampler.to_config(),
-            "num_inference_steps": num_inference_steps,
-            "t_eps": t_eps,
-            "sample_t_eps": sample_t_eps,
-            "sampler": sampler,
-            "loss_space": loss_space,
-            "adaln": adaln,
-            "cross_attention": cross_attention,
-            "context_norm": context_norm,
-            "dropout": dropout,
-            "fused_attn": fused_attn,
-        }
 
     @classmethod
     def from_preset(

@@ -69,14 +69,6 @@ class DepthViT(PretrainedMixin, nn.Module):
         max_depth: float = 4.0,
     ) -> None:
         super().__init__()
-        self.config = dict(
-            image_size=image_size,
-            patch_size=patch_size,
-            dim=dim,
-            depth=depth,
-            num_heads=num_heads,
-            max_depth=max_depth,
-        )
         self.image_size, self.dim = image_size, dim
         self.grid = image_size // patch_size
         self.vit = VisionTransformer(
@@ -122,7 +114,6 @@ class ImageAutoencoder(PretrainedMixin, nn.Module):
 
     def __init__(self, *, latent_channels: int = 16, width: int = 32) -> None:
         super().__init__()
-        self.config = dict(latent_channels=latent_channels, width=width)
         self.latent_channels = latent_channels
         w = width
 

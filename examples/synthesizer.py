@@ -110,16 +110,6 @@ class LatentViewSynthesizer(PretrainedMixin, nn.Module):
             raise ValueError(f"width must be a positive multiple of 8 (GroupNorm(8)); got {width}")
         if dim % num_heads:
             raise ValueError(f"dim ({dim}) must be divisible by num_heads ({num_heads})")
-        self.config = dict(
-            image_size=image_size,
-            num_views=num_views,
-            latent_dim=latent_dim,
-            width=width,
-            dim=dim,
-            depth=depth,
-            num_heads=num_heads,
-            mlp_ratio=mlp_ratio,
-        )
         self.image_size, self.num_views, self.latent_dim = image_size, num_views, latent_dim
         self.grid = image_size // TOKEN_STRIDE
         self.num_tokens = self.grid * self.grid

@@ -66,9 +66,6 @@ class ConcatFusion(PretrainedMixin, nn.Module):
     ) -> None:
         super().__init__()
         out_dim = semantic_dim if out_dim is None else out_dim
-        self.config = dict(
-            semantic_dim=semantic_dim, spatial_dim=spatial_dim, out_dim=out_dim, bias=bias
-        )
         self.semantic_dim, self.spatial_dim, self.out_dim = semantic_dim, spatial_dim, out_dim
         self.proj_semantic = nn.Linear(semantic_dim, out_dim, bias=bias)
         self.proj_spatial = nn.Linear(spatial_dim, out_dim, bias=bias)
@@ -200,17 +197,6 @@ class QFormerFusion(PretrainedMixin, nn.Module):
         out_dim = semantic_dim if out_dim is None else out_dim
         if num_queries < 1 or depth < 1:
             raise ValueError(f"num_queries and depth must be >= 1; got {num_queries}, {depth}")
-        self.config = dict(
-            semantic_dim=semantic_dim,
-            spatial_dim=spatial_dim,
-            dim=dim,
-            num_queries=num_queries,
-            num_heads=num_heads,
-            depth=depth,
-            mlp_ratio=mlp_ratio,
-            out_dim=out_dim,
-            fused_attn=fused_attn,
-        )
         self.semantic_dim, self.spatial_dim, self.out_dim = semantic_dim, spatial_dim, out_dim
         self.queries = nn.Parameter(torch.randn(num_queries, dim) * 0.02)
         self.stream_embed = nn.Parameter(torch.zeros(2, dim))

@@ -80,16 +80,6 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
                 f"variant='residual' adds the input back, so out_dim ({out_dim}) must equal "
                 f"semantic_dim ({semantic_dim}); leave out_dim unset or use variant='paper'"
             )
-        self.config = dict(
-            semantic_dim=semantic_dim,
-            spatial_dim=spatial_dim,
-            dim=dim,
-            num_heads=num_heads,
-            out_dim=out_dim,
-            variant=variant,
-            qkv_bias=qkv_bias,
-            fused_attn=fused_attn,
-        )
         self.semantic_dim, self.spatial_dim, self.out_dim = semantic_dim, spatial_dim, out_dim
         self.residual = variant == "residual"
         self.norm_semantic = norm_layer(semantic_dim) if self.residual else nn.Identity()

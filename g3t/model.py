@@ -123,24 +123,7 @@ class G3T(PretrainedMixin, nn.Module):
     ) -> None:
         super().__init__()
         vggt_grid, latent_grid = _grid(vggt_grid), _grid(latent_grid)
-        self.config = dict(
-            vggt_dim=vggt_dim,
-            latent_dim=latent_dim,
-            dim=dim,
-            num_heads=num_heads,
-            num_views=num_views,
-            gate_form=gate_form,
-            gate_hidden_dim=gate_hidden_dim,
-            qkv_bias=qkv_bias,
-            pre_norm=pre_norm,
-            ffn=ffn,
-            mlp_ratio=mlp_ratio,
-            source_embed=source_embed,
-            pos_embed=pos_embed,
-            vggt_grid=vggt_grid,
-            latent_grid=latent_grid,
-            fused_attn=fused_attn,
-        )
+        self.config.update(vggt_grid=vggt_grid, latent_grid=latent_grid)
         self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
             vggt_dim,
             latent_dim,

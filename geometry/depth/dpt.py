@@ -216,20 +216,6 @@ class DPTHead(PretrainedMixin, nn.Module):
                 raise ValueError(f"layers must be four indices; got {layers}")
         if frames_chunk_size is not None and frames_chunk_size < 1:
             raise ValueError(f"frames_chunk_size must be >= 1 or None; got {frames_chunk_size}")
-        self.config = dict(
-            in_dim=in_dim,
-            features=features,
-            out_channels=list(out_channels),
-            out_dim=out_dim,
-            patch_size=patch_size,
-            activation=activation,
-            max_depth=max_depth,
-            head_dim=head_dim,
-            token_norm=token_norm,
-            feature_only=feature_only,
-            layers=None if layers is None else list(layers),
-            frames_chunk_size=frames_chunk_size,
-        )
         self.in_dim, self.features, self.out_dim = in_dim, features, out_dim
         self.patch_size, self.activation, self.max_depth = patch_size, activation, max_depth
         self.feature_only, self.layers, self.frames_chunk_size = (

@@ -17,6 +17,7 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from geometry.io.atomic import atomic_write, read_json, sha256_file, write_json
+from geometry.io.config import ConfigMixin, decode_config, encode_config
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -25,14 +26,9 @@ FORMAT_VERSION = 1
 M = TypeVar("M", bound="PretrainedMixin")
 
 
-class PretrainedMixin:
-    """``save_pretrained`` / ``from_pretrained`` for modules that keep their init kwargs.
-
-    A subclass sets ``self.config`` to a JSON-able dict of its constructor's keyword arguments
-    (positional ones included, by name), so ``type(self)(**self.config)`` rebuilds it.
-    """
-
-    config: dict[str, Any]
+class PretrainedMixin(ConfigMixin):
+    """``save_pretrained`` / ``from_pretrained`` for modules; the config is captured by
+    :class:`~geometry.io.config.ConfigMixin` from the constructor's arguments."""
 
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``model.safetensors`` and ``config.json`` into ``directory``."""
@@ -42,7 +38,7 @@ class PretrainedMixin:
         meta = {
             "class": type(self).__name__,
             "format_version": FORMAT_VERSION,
-            "config": self.config,
+            "config": encode_config(self.config),
             "weights_sha256": sha256_file(weights),
         }
         write_json(directory / CONFIG_NAME, meta)
@@ -65,7 +61,7 @@ class PretrainedMixin:
                 f"{weights} does not match the weights recorded in {CONFIG_NAME} "
                 "(a save was interrupted?); re-save the checkpoint"
             )
-        module = cls(**{**meta["config"], **overrides})
+        module = cls(**{**decode_config(meta["config"]), **overrides})
         assert isinstance(module, nn.Module)
         load_model(module, str(weights), strict=True, device=device)
         return module

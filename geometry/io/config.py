@@ -1,0 +1,122 @@
+"""Constructor arguments captured once, as diffusers' ``register_to_config`` does.
+
+A class that derives from :class:`ConfigMixin` gets ``self.config``: the arguments its
+``__init__`` was called with, bound to the signature with defaults applied (``**kwargs`` are
+flattened in), set *before* the constructor body runs. A constructor that resolves a default
+(say ``time_sampler=None`` to a concrete sampler) may write the resolved value back into
+``self.config`` so that a saved model rebuilds exactly. ``type(self)(**self.config)`` rebuilds it.
+
+:func:`encode_config` turns such a dict into JSON: plain values as they are, tuples as lists,
+objects with a ``to_config()`` method as that dict, and classes (``norm_layer=nn.LayerNorm``)
+as ``{"__class__": "module:qualname"}``, which :func:`decode_config` imports back only from
+``torch.nn`` and this library's packages. Anything else raises, naming the argument.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import inspect
+import math
+from typing import Any
+
+__all__ = ["ConfigMixin", "decode_config", "encode_config"]
+
+#: Modules whose classes a config may name (and :func:`decode_config` may import).
+TRUSTED_MODULES = ("torch.nn", "aml", "g3t", "fusion", "geometry", "examples")
+
+
+def _bind(signature: inspect.Signature, args: tuple, kwargs: dict) -> dict[str, Any]:
+    bound = signature.bind(None, *args, **kwargs)  # None stands for self
+    bound.apply_defaults()
+    config: dict[str, Any] = {}
+    for i, (name, value) in enumerate(bound.arguments.items()):
+        kind = signature.parameters[name].kind
+        if i == 0:
+            continue  # self
+        if kind is inspect.Parameter.VAR_KEYWORD:
+            config.update(value)
+        elif kind is inspect.Parameter.VAR_POSITIONAL:
+            if value:
+                raise TypeError(f"ConfigMixin cannot record *{name} arguments; got {value}")
+        else:
+            config[name] = value
+    return config
+
+
+class ConfigMixin:
+    """Records the constructor's arguments in ``self.config`` (see the module docstring)."""
+
+    config: dict[str, Any]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None:
+            return  # inherits a wrapped __init__
+        signature = inspect.signature(init)
+
+        @functools.wraps(init)
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            if type(self).__init__ is __init__:  # the most derived constructor records
+                object.__setattr__(self, "config", _bind(signature, args, kwargs))
+            init(self, *args, **kwargs)
+
+        cls.__init__ = __init__
+
+
+def _encode(name: str, value: Any) -> Any:
+    if value is None or isinstance(value, bool | str):
+        return value
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise TypeError(f"config argument {name!r} must be finite to be saved; got {value}")
+        return value
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:  # numpy / torch scalars
+        return _encode(name, value.item())
+    if isinstance(value, list | tuple):
+        return [_encode(f"{name}[{i}]", v) for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        if not all(isinstance(k, str) for k in value):
+            raise TypeError(f"config argument {name!r} must have string keys to be saved")
+        return {k: _encode(f"{name}.{k}", v) for k, v in value.items()}
+    if isinstance(value, type):
+        path = f"{value.__module__}:{value.__qualname__}"
+        if not value.__module__.startswith(TRUSTED_MODULES) or "<locals>" in path:
+            raise TypeError(
+                f"config argument {name!r} = {path} cannot be saved: only classes of "
+                f"{', '.join(TRUSTED_MODULES)} are recorded by name"
+            )
+        return {"__class__": path}
+    if callable(getattr(value, "to_config", None)):
+        return _encode(name, value.to_config())
+    raise TypeError(
+        f"config argument {name!r} = {value!r} ({type(value).__name__}) cannot be saved as JSON; "
+        "pass a plain value, a class of torch.nn, or an object with to_config()"
+    )
+
+
+def encode_config(config: dict[str, Any]) -> dict[str, Any]:
+    """A JSON-able copy of ``config``; raises ``TypeError`` naming an argument that is not."""
+    return {k: _encode(k, v) for k, v in config.items()}
+
+
+def _decode(value: Any) -> Any:
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    if isinstance(value, dict):
+        if set(value) == {"__class__"}:
+            module, _, qualname = str(value["__class__"]).partition(":")
+            if not module.startswith(TRUSTED_MODULES):
+                raise ValueError(f"config names a class outside {TRUSTED_MODULES}: {module}")
+            obj: Any = importlib.import_module(module)
+            for part in qualname.split("."):
+                obj = getattr(obj, part)
+            return obj
+        return {k: _decode(v) for k, v in value.items()}
+    return value
+
+
+def decode_config(config: dict[str, Any]) -> dict[str, Any]:
+    """Inverse of :func:`encode_config` (lists stay lists; constructors accept them)."""
+    return {k: _decode(v) for k, v in config.items()}
