@@ -50,7 +50,6 @@ and, as for the other frozen features, the latents are pre-computed per frame in
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Callable, Sequence
 
 import torch
@@ -61,6 +60,7 @@ from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
 from examples.encoders import ImageAutoencoder, fit_with_budget, to_float_image
+from examples.schedule import cosine_with_warmup
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.layers.shapes import check_shape
 
@@ -227,8 +227,8 @@ def train_synthesizer(
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
 
     def lr_scale(step: int, progress: float) -> float:
-        # linear warm-up, then a cosine over whichever budget (steps or seconds) binds first
-        return min(1.0, (step + 1) / warmup_steps) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        # the cosine runs over whichever budget (steps or seconds) binds first
+        return cosine_with_warmup(step, warmup=warmup_steps, total=max_steps, progress=progress)
 
     def batch_loss(idx: Tensor) -> Tensor:
         return F.mse_loss(model(main_images[idx]), side_latents[idx].float())

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import os
 import shutil
 import sys
@@ -33,6 +32,7 @@ import torch.distributed as dist
 from torch import nn
 
 from examples.policy import MultiViewVLAPolicy
+from examples.schedule import cosine_with_warmup
 from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
 
 __all__ = ["TrainConfig", "Trainer", "latest_checkpoint", "main"]
@@ -65,14 +65,6 @@ class TrainConfig:
             )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
-
-
-def cosine_with_warmup(step: int, *, warmup: int, total: int) -> float:
-    """Multiplier of the base learning rate at ``step``."""
-    if step < warmup:
-        return (step + 1) / max(1, warmup)
-    progress = (step - warmup) / max(1, total - warmup)
-    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
 def _dist() -> tuple[int, int]:

@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -51,6 +50,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from examples.schedule import cosine_with_warmup
 from g3t import G3T
 from geometry.adapters.latents import pack_latents
 from geometry.depth.dpt import DPTHead
@@ -162,12 +162,9 @@ def log_l1(pred: Tensor, gt: Tensor) -> Tensor:
 
 
 def _schedule(opt: torch.optim.Optimizer, steps: int, warmup: int):
-    def factor(i: int) -> float:
-        if i < warmup:
-            return (i + 1) / warmup
-        return 0.5 * (1 + math.cos(math.pi * (i - warmup) / max(1, steps - warmup)))
-
-    return torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda i: cosine_with_warmup(i, warmup=warmup, total=steps)
+    )
 
 
 def probe_head(dim: int, args: argparse.Namespace) -> DPTHead:

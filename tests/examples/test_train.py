@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from examples.pipeline import load_run_inputs
-from examples.train import TrainConfig, Trainer, cosine_with_warmup, latest_checkpoint
+from examples.schedule import cosine_with_warmup
+from examples.train import TrainConfig, Trainer, latest_checkpoint
 
 from ._tiny import tiny_run
 
