@@ -11,10 +11,12 @@
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import inspect
 import os
 import sys
-from collections.abc import Iterator, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -23,7 +25,7 @@ from torch import Tensor, nn
 
 from geometry.adapters.latents import normalize_latents, pack_latents, vae_shift_scale
 from geometry.io.digest import _jsonable, module_digest
-from geometry.layers.shapes import check_shape
+from geometry.layers.shapes import check_floating, check_shape
 
 LONGCAT_PROMPTS = ("Rotate the camera view to the left", "Rotate the camera view to the right")
 
@@ -48,14 +50,55 @@ def _to_pil(image: Tensor) -> Any:
     return Image.fromarray(rearrange(array, "c h w -> h w c").cpu().numpy())
 
 
+# The calling context's output size for a patched ``calculate_dimensions``: a context
+# variable, so each thread (and each asyncio task) sees only its own size.
+_OUTPUT_SIZE: contextvars.ContextVar[tuple[int, int] | None] = contextvars.ContextVar(
+    "geometry_view_output_size", default=None
+)
+_DISPATCH_LOCK = threading.Lock()
+_DISPATCH_USERS: dict[str, int] = {}
+
+
+class SizeDispatcher:
+    """Stands in for a pipeline module's ``calculate_dimensions(target_area, ratio)``.
+
+    Inside :func:`fixed_dimensions` it returns that context's ``(width, height)``; everywhere
+    else (other threads, other callers) it calls the original function.
+    """
+
+    def __init__(self, original: Callable[[float, float], tuple[int, int]]) -> None:
+        self.original = original
+
+    def __call__(self, target_area: float, ratio: float) -> tuple[int, int]:
+        size = _OUTPUT_SIZE.get()
+        return self.original(target_area, ratio) if size is None else size
+
+
 @contextlib.contextmanager
-def _fixed_dimensions(module: Any, height: int, width: int) -> Iterator[None]:
-    original = module.calculate_dimensions
-    module.calculate_dimensions = lambda target_area, ratio: (width, height)
+def fixed_dimensions(module: Any, height: int, width: int) -> Iterator[None]:
+    """Make ``module.calculate_dimensions`` return ``(width, height)`` in this context only.
+
+    The first caller installs a :class:`SizeDispatcher` (under a lock), the last one to leave
+    puts the original function back, so concurrent calls at different sizes each get their
+    own size and nobody else sees a change.
+    """
+    name = module.__name__
+    with _DISPATCH_LOCK:
+        if not isinstance(module.calculate_dimensions, SizeDispatcher):
+            module.calculate_dimensions = SizeDispatcher(module.calculate_dimensions)
+        _DISPATCH_USERS[name] = _DISPATCH_USERS.get(name, 0) + 1
+    token = _OUTPUT_SIZE.set((width, height))
     try:
         yield
     finally:
-        module.calculate_dimensions = original
+        _OUTPUT_SIZE.reset(token)
+        with _DISPATCH_LOCK:
+            _DISPATCH_USERS[name] -= 1
+            if not _DISPATCH_USERS[name]:
+                del _DISPATCH_USERS[name]
+                current = module.calculate_dimensions
+                if isinstance(current, SizeDispatcher):
+                    module.calculate_dimensions = current.original
 
 
 class DiffusersEditViews:
@@ -64,8 +107,9 @@ class DiffusersEditViews:
     For each image and prompt the pipeline runs with ``output_type="latent"``; the packed
     latents it returns (normalised, as the transformer sees them) are the view's tokens and are
     never decoded. LongCat-Image-Edit's diffusers pipeline fixes its output area at 1024^2 and
-    takes no ``height``/``width``; for it the adapter overrides the pipeline module's
-    ``calculate_dimensions`` during the call (restored afterwards; not thread-safe), so the
+    takes no ``height``/``width``; for it the adapter routes the pipeline module's
+    ``calculate_dimensions`` through a dispatcher that returns ``(width, height)`` to this call
+    only (see :func:`fixed_dimensions`; thread-safe, restored when the last call ends), so the
     output is ``height x width``. Pipelines that take ``height``/``width`` get them as
     arguments. Images go in one at a time (LongCat-Image-Edit accepts one prompt per call).
 
@@ -159,7 +203,7 @@ class DiffusersEditViews:
             return {"height": self.height, "width": self.width}, contextlib.nullcontext()
         module = sys.modules.get(type(self.pipeline).__module__)
         if module is not None and callable(getattr(module, "calculate_dimensions", None)):
-            return {}, _fixed_dimensions(module, self.height, self.width)
+            return {}, fixed_dimensions(module, self.height, self.width)
         return {}, contextlib.nullcontext()
 
     def fingerprint(self) -> dict[str, Any]:
@@ -231,6 +275,7 @@ class DiffusersEditViews:
             device.
         """
         check_shape("images", images, ("B", 3, "H", "W"))
+        check_floating("images", images)
         out = [
             torch.stack([self._one(image, prompt) for prompt in self.prompts]) for image in images
         ]
@@ -310,6 +355,7 @@ class EncodedViews(nn.Module):
     def encode(self, images: Tensor, *, generator: torch.Generator | None = None) -> Tensor:
         """``images [n, 3, H, W]`` in [0, 1] -> normalised latents ``[n, C, h, w]``."""
         check_shape("images", images, ("n", 3, "H", "W"))
+        check_floating("images", images)
         if self.size is not None and tuple(images.shape[-2:]) != self.size:
             images = torch.nn.functional.interpolate(
                 images, size=self.size, mode="bilinear", align_corners=False, antialias=True
@@ -349,6 +395,7 @@ class EncodedViews(nn.Module):
         if views.ndim == 4:
             views = views[:, None]
         dims = check_shape("views", views, ("B", "V", 3, "H", "W"))
+        check_floating("views", views)
         z = self.encode(rearrange(views, "b v c h w -> (b v) c h w"), generator=generator)
         tokens = pack_latents(z) if self.pack else rearrange(z, "n c h w -> n (h w) c")
         return rearrange(tokens, "(b v) m c -> b v m c", v=dims["V"])

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["check_mask", "check_shape"]
+__all__ = ["check_floating", "check_mask", "check_shape"]
 
 Spec = Sequence[int | str | None]
 
@@ -73,3 +73,31 @@ def check_mask(name: str, mask: object, spec: Spec, dims: dict[str, int]) -> Non
     assert isinstance(mask, torch.Tensor)
     if mask.dtype != torch.bool:
         raise ValueError(f"{name} must be a bool tensor (True = valid); got dtype {mask.dtype}")
+
+
+def check_floating(name: str, x: object, *, like: torch.Tensor | torch.dtype | None = None) -> None:
+    """Check that ``x`` is a floating-point tensor, of ``like``'s dtype when given.
+
+    Args:
+        name: the argument's name, used in the error message.
+        x: the value to check.
+        like: a tensor (e.g. a module's weight) or dtype that ``x`` must match. The match is
+            not required under autocast on ``x``'s device, which casts for the module.
+
+    Raises:
+        TypeError: when ``x`` is not a tensor, not floating point, or of another dtype than
+            ``like``, naming ``name`` and both dtypes.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a floating-point torch.Tensor; got {type(x)}")
+    if not x.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor; got dtype {x.dtype}")
+    want = like.dtype if isinstance(like, torch.Tensor) else like
+    # autocast casts float32/16/bf16 inputs for the module but leaves float64 alone
+    cast = torch.is_autocast_enabled(x.device.type) and x.dtype != torch.float64
+    if want is None or x.dtype == want or cast:
+        return
+    raise TypeError(
+        f"{name} has dtype {x.dtype} but the module computes in {want}; cast it first "
+        f"(x.to({want})) or run under torch.autocast"
+    )
