@@ -32,6 +32,7 @@ All arithmetic here runs in float32 (or float64 when given), also under bf16 aut
 from __future__ import annotations
 
 import math
+import operator
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -76,9 +77,34 @@ def _float(x: Tensor) -> Tensor:
     return x if x.dtype in (torch.float32, torch.float64) else x.float()
 
 
+def _check_time(t: Tensor, name: str = "t") -> None:
+    """Raise ``ValueError`` unless every entry of ``t`` lies in ``[0, 1]`` (NaN does not).
+
+    Meta tensors carry no values and pass; the check costs one device-to-host sync.
+    """
+    if t.device.type == "meta" or t.numel() == 0:
+        return
+    if not bool(((t >= 0) & (t <= 1)).all()):
+        tf = t.detach().double()
+        raise ValueError(
+            f"{name} must lie in [0, 1] (0 = noise, 1 = data); got min {tf.min().item():.6g}, "
+            f"max {tf.max().item():.6g}, {int(tf.isnan().sum())} NaN"
+        )
+
+
+def _check_t_eps(t_eps: float | None, *, allow_off: bool = True) -> None:
+    """``t_eps`` must lie in ``(0, 1)``; ``None`` or 0 (clamps off) only where ``allow_off``."""
+    if allow_off and (t_eps is None or t_eps == 0):
+        return
+    if isinstance(t_eps, bool) or not isinstance(t_eps, int | float) or not 0.0 < t_eps < 1.0:
+        off = " (None disables the clamp)" if allow_off else ""
+        raise ValueError(f"t_eps must lie in (0, 1){off}; got {t_eps!r}")
+
+
 def _time(t: Tensor, like: Tensor) -> Tensor:
     """Check ``t [B]`` against ``like [B, ...]`` and reshape to broadcast over ``like``."""
     check_shape("t", t, (like.shape[0],))
+    _check_time(t)
     return (
         _float(t)
         .to(like.dtype if like.dtype == torch.float64 else torch.float32)
@@ -141,6 +167,7 @@ def to_action(
         ``A_hat``, ``[B, ...]`` float32.
     """
     _check_prediction(prediction)
+    _check_t_eps(t_eps)
     _same_shape("pred", pred, "x_t", x_t)
     p, x = _float(pred), _float(x_t)
     tt = _time(t, x)
@@ -167,6 +194,7 @@ def to_velocity(
         ``v_hat``, ``[B, ...]`` float32.
     """
     _check_prediction(prediction)
+    _check_t_eps(t_eps)
     _same_shape("pred", pred, "x_t", x_t)
     p, x = _float(pred), _float(x_t)
     tt = _time(t, x)
@@ -193,6 +221,7 @@ def to_noise(
         ``eps_hat``, ``[B, ...]`` float32.
     """
     _check_prediction(prediction)
+    _check_t_eps(t_eps)
     _same_shape("pred", pred, "x_t", x_t)
     p, x = _float(pred), _float(x_t)
     tt = _time(t, x)
@@ -295,15 +324,14 @@ def velocity_consistent_loss(
         x_t: same shape, the network's noisy input.
         t: ``[B]`` times.
         mask: bool, True = valid: ``[B, H, D]``, ``[B, D]`` or ``[B, H]``.
-        t_eps: clamp of ``1 - t``; must be positive.
+        t_eps: clamp of ``1 - t``, in ``(0, 1)``.
         reduction: ``"mean"`` over valid entries, ``"sum"``, or ``"none"`` (elementwise,
             masked entries zero).
 
     Returns:
         A float32 scalar (or the elementwise loss for ``"none"``).
     """
-    if not t_eps or t_eps <= 0:
-        raise ValueError(f"t_eps must be positive for the velocity-consistent loss; got {t_eps}")
+    _check_t_eps(t_eps, allow_off=False)
     _same_shape("actions", actions, "pred_action", pred_action)
     _same_shape("x_t", x_t, "pred_action", pred_action)
     m = expand_mask(mask, pred_action)
@@ -341,7 +369,7 @@ def flow_matching_loss(
         t: ``[B]`` times.
         prediction: what ``pred`` is: ``"action"``, ``"velocity"`` or ``"noise"``.
         mask: bool, True = valid: ``[B, H, D]``, ``[B, D]`` or ``[B, H]``.
-        t_eps: clamp of the ``1 - t`` (and ``t``) denominators.
+        t_eps: clamp of the ``1 - t`` (and ``t``) denominators, in ``(0, 1)``.
         reduction: ``"mean"`` over valid entries, ``"sum"`` or ``"none"``.
         space: ``"velocity"`` or ``"target"``.
 
@@ -349,6 +377,7 @@ def flow_matching_loss(
         A float32 scalar (or the elementwise loss for ``"none"``).
     """
     _check_prediction(prediction)
+    _check_t_eps(t_eps, allow_off=False)
     if space not in ("velocity", "target"):
         raise ValueError(f"space must be 'velocity' or 'target'; got {space!r}")
     _same_shape("actions", actions, "pred", pred)
@@ -374,14 +403,14 @@ def flow_matching_loss(
 
 # ----------------------------------------------------------------------------- time samplers
 
-_ONE_BELOW = math.nextafter(1.0, 0.0)
-
 
 class TimeSampler:
     """Base class: ``sampler(batch_size, *, generator=None, device=None) -> t [B]`` in ``[0, 1)``.
 
-    Subclasses are dataclasses so their configuration round-trips through JSON
-    (:meth:`to_config` / :func:`time_sampler_from_config`).
+    Draws happen on the generator's device (CPU without one) and are then moved to ``device``,
+    so a CPU generator gives the same times for any target device. Subclasses are dataclasses
+    so their configuration round-trips through JSON (:meth:`to_config` /
+    :func:`time_sampler_from_config`).
     """
 
     def __call__(
@@ -391,12 +420,16 @@ class TimeSampler:
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
     ) -> Tensor:
+        batch_size = operator.index(batch_size)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1; got {batch_size}")
-        gen_device = generator.device if generator is not None else "cpu"
+        gen_device = generator.device if generator is not None else torch.device("cpu")
         t = self._sample(batch_size, generator, gen_device)
-        # float32 rounding can reach 1.0; keep t strictly inside [0, 1).
-        return t.clamp(0.0, _ONE_BELOW).to(device=device or gen_device)
+        # Rounding (sigmoid, s * (1 - u) in float32) can reach 1.0: clamp to the largest value
+        # below 1 *in t's dtype* (a float64 nextafter would round back to 1.0 in float32).
+        one = torch.ones((), dtype=t.dtype, device=t.device)
+        t = torch.minimum(t.clamp_min(0.0), torch.nextafter(one, torch.zeros_like(one)))
+        return t.to(device=device or gen_device)
 
     def _sample(self, n: int, generator, device) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -429,6 +462,39 @@ class LogitNormalTime(TimeSampler):
         return torch.sigmoid(self.mean + self.std * z)
 
 
+_GAMMA_ROUNDS = 64  # Marsaglia-Tsang accepts > 95% per round: 64 rounds never run out
+
+
+def _log_gamma_sample(shape: float, n: int, generator, device) -> Tensor:
+    """``log X`` for ``n`` draws ``X ~ Gamma(shape, 1)``, float64, from ``generator`` only.
+
+    Marsaglia and Tsang's squeeze-free method, vectorised: every round redraws the rejected
+    entries. A shape below 1 is boosted, ``Gamma(a) = Gamma(a + 1) U^(1/a)``, in log space
+    so that tiny draws do not underflow to 0.
+    """
+    a = shape + 1.0 if shape < 1.0 else shape
+    d = a - 1.0 / 3.0
+    c = 1.0 / math.sqrt(9.0 * d)
+    out = torch.empty(n, dtype=torch.float64, device=device)
+    pending = torch.arange(n, device=device)
+    for _ in range(_GAMMA_ROUNDS):
+        if pending.numel() == 0:
+            break
+        x = torch.randn(pending.numel(), generator=generator, device=device, dtype=torch.float64)
+        u = torch.rand(pending.numel(), generator=generator, device=device, dtype=torch.float64)
+        v = (1.0 + c * x) ** 3
+        log_v = torch.log(v.clamp_min(torch.finfo(torch.float64).tiny))
+        ok = (v > 0) & (torch.log(u) < 0.5 * x**2 + d - d * v + d * log_v)
+        out[pending[ok]] = math.log(d) + log_v[ok]
+        pending = pending[~ok]
+    if pending.numel():  # pragma: no cover - probability below 1e-80 per draw
+        raise RuntimeError(f"Gamma({shape}) rejection sampling did not finish")
+    if shape < 1.0:
+        u = 1.0 - torch.rand(n, generator=generator, device=device, dtype=torch.float64)
+        out = out + torch.log(u) / shape  # u in (0, 1]
+    return out
+
+
 @dataclass(frozen=True)
 class BetaTime(TimeSampler):
     """GR00T N1.5 / pi0 time sampling: ``u ~ Beta(alpha, beta)``, ``t = s * (1 - u)``.
@@ -436,7 +502,8 @@ class BetaTime(TimeSampler):
     With the defaults ``Beta(1.5, 1)`` puts more mass near ``u = 1``, i.e. near noise
     (``t = 0``), and ``t`` lies in ``[0, s]``. GR00T writes ``t = (s - u) / s``, which is the
     same law up to the factor ``s`` but can fall to ``1 - 1/s < 0``; the pi0 form used here
-    keeps ``t`` inside ``[0, 1)``.
+    keeps ``t`` inside ``[0, 1)``. Draws come from the given generator alone: the inverse CDF
+    when ``alpha`` or ``beta`` is 1, else ``X / (X + Y)`` with Gamma draws ``X, Y``.
     """
 
     alpha: float = 1.5
@@ -444,26 +511,22 @@ class BetaTime(TimeSampler):
     s: float = 0.999
 
     def __post_init__(self) -> None:
-        if self.alpha <= 0 or self.beta <= 0:
+        if not (self.alpha > 0 and self.beta > 0):
             raise ValueError(f"alpha and beta must be positive; got {self.alpha}, {self.beta}")
         if not 0 < self.s < 1:
             raise ValueError(f"s must lie in (0, 1) so that t < 1; got {self.s}")
 
     def _sample(self, n, generator, device):
-        r = torch.rand(n, generator=generator, device=device, dtype=torch.float64)
-        if self.beta == 1.0:  # inverse CDF of Beta(a, 1) is r^(1/a)
-            u = r.pow(1.0 / self.alpha)
-        elif self.alpha == 1.0:
-            u = 1.0 - r.pow(1.0 / self.beta)
-        else:  # general case: gamma ratio under a seed drawn from the generator
-            seed = int(torch.randint(0, 2**62, (1,), generator=generator, device=device))
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                u = torch.distributions.Beta(
-                    torch.tensor(self.alpha, dtype=torch.float64),
-                    torch.tensor(self.beta, dtype=torch.float64),
-                ).sample((n,))
-            u = u.to(device)
+        if self.beta == 1.0 or self.alpha == 1.0:
+            r = torch.rand(n, generator=generator, device=device, dtype=torch.float64)
+            if self.beta == 1.0:  # inverse CDF of Beta(a, 1) is r^(1/a)
+                u = r.pow(1.0 / self.alpha)
+            else:  # Beta(1, b): 1 - r^(1/b)
+                u = 1.0 - r.pow(1.0 / self.beta)
+        else:  # X / (X + Y) = sigmoid(log X - log Y)
+            log_x = _log_gamma_sample(self.alpha, n, generator, device)
+            log_y = _log_gamma_sample(self.beta, n, generator, device)
+            u = torch.sigmoid(log_x - log_y)
         return (self.s * (1.0 - u)).float()
 
 

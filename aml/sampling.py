@@ -15,22 +15,37 @@ so that landing is exact in floating point too.
 from __future__ import annotations
 
 import itertools
+import operator
 from collections.abc import Callable
 
 import torch
 from torch import Tensor
 
-from aml.flow import _check_prediction, to_velocity
+from aml.flow import _check_prediction, _check_t_eps, to_velocity
 
-__all__ = ["euler_sample", "heun_sample", "time_grid"]
+__all__ = ["check_num_steps", "euler_sample", "heun_sample", "time_grid"]
 
 DenoiseFn = Callable[[Tensor, Tensor], Tensor]
 
 
+def check_num_steps(num_steps: int, name: str = "num_steps") -> int:
+    """``num_steps`` as an ``int`` (any integral type, e.g. ``numpy.int64``); must be >= 1."""
+    try:
+        if isinstance(num_steps, bool):
+            raise TypeError
+        n = operator.index(num_steps)
+    except TypeError:
+        raise TypeError(
+            f"{name} must be an integer >= 1; got {num_steps!r} ({type(num_steps).__name__})"
+        ) from None
+    if n < 1:
+        raise ValueError(f"{name} must be an integer >= 1; got {n}")
+    return n
+
+
 def time_grid(num_steps: int, *, device=None) -> Tensor:
     """``[N + 1]`` float32 times ``0, 1/N, ..., 1``."""
-    if not isinstance(num_steps, int) or num_steps < 1:
-        raise ValueError(f"num_steps must be an integer >= 1; got {num_steps!r}")
+    num_steps = check_num_steps(num_steps)
     return torch.arange(num_steps + 1, device=device, dtype=torch.float64).div(num_steps).float()
 
 
@@ -64,10 +79,13 @@ def _euler_step(
     return x + dt * _velocity(pred, x, t, prediction, t_eps)
 
 
-def _setup(noise: Tensor, num_steps: int, prediction: str) -> list[float]:
+def _setup(noise: Tensor, num_steps: int, prediction: str, t_eps: float | None) -> list[float]:
     _check_prediction(prediction)
+    _check_t_eps(t_eps)
     if not isinstance(noise, Tensor) or noise.ndim < 1:
         raise ValueError(f"noise must be a tensor [B, ...]; got {getattr(noise, 'shape', noise)}")
+    if not noise.is_floating_point():
+        raise TypeError(f"noise must be a floating-point tensor; got dtype {noise.dtype}")
     return time_grid(num_steps).tolist()
 
 
@@ -85,18 +103,22 @@ def euler_sample(
     Args:
         denoise_fn: ``(x_t [B, ...], t [B]) -> prediction [B, ...]``; called ``num_steps``
             times at ``t = 0, 1/N, ..., (N-1)/N``.
-        noise: ``[B, ...]`` the starting point ``x_0``.
-        num_steps: ``N >= 1``.
+        noise: ``[B, ...]`` floating-point starting point ``x_0``.
+        num_steps: ``N >= 1``, any integral type.
         prediction: what ``denoise_fn`` returns: ``"action"``, ``"velocity"`` or ``"noise"``.
-        t_eps: clamp ``1 - t >= t_eps`` in the a-prediction step (``None``: no clamp, so the
-            last step lands exactly on the prediction). Noise prediction always clamps the
-            ``t`` denominator (at ``t_eps`` or 0.05), since ``x_0`` is pure noise.
+        t_eps: clamp ``1 - t >= t_eps``, in ``(0, 1)``, in the a-prediction step (``None``: no
+            clamp, so the last step lands exactly on the prediction). Noise prediction always
+            clamps the ``t`` denominator (at ``t_eps`` or 0.05), since ``x_0`` is pure noise.
         return_trajectory: also return the ``[N + 1, B, ...]`` states.
 
     Returns:
         The sample ``[B, ...]`` in ``noise``'s dtype, or ``(sample, trajectory)``.
+
+    Raises:
+        TypeError: integer or bool ``noise`` (it would be truncated), non-integral ``num_steps``.
+        ValueError: ``num_steps < 1``, ``t_eps`` outside ``(0, 1)``, an unknown ``prediction``.
     """
-    grid = _setup(noise, num_steps, prediction)
+    grid = _setup(noise, num_steps, prediction, t_eps)
     x = noise.float()
     traj = [x]
     for t, t_next in itertools.pairwise(grid):
@@ -123,14 +145,14 @@ def heun_sample(
     velocity is undefined, so it is a plain Euler step. The network is called ``2N - 1`` times.
     Arguments and return as in :func:`euler_sample`.
     """
-    grid = _setup(noise, num_steps, prediction)
+    grid = _setup(noise, num_steps, prediction, t_eps)
     x = noise.float()
     traj = [x]
     for i, (t, t_next) in enumerate(itertools.pairwise(grid)):
         dt = t_next - t
         pred = _call(denoise_fn, x, t, noise.dtype)
         x_euler = _euler_step(pred, x, t, dt, prediction, t_eps)
-        if i == num_steps - 1:
+        if i == len(grid) - 2:
             x = x_euler
         else:
             v1 = _velocity(pred, x, t, prediction, t_eps)

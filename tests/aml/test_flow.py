@@ -237,3 +237,112 @@ def test_time_sampler_distributions():
     u = UniformTime()(n, generator=g).double()
     assert abs(u.mean().item() - 0.5) < 3e-3
     assert math.isclose(BetaTime().s, 0.999)
+
+
+# ----------------------------------------------------------------------------- t and t_eps checks
+
+_T_FUNCTIONS = {
+    "interpolate": lambda a, t: interpolate(a, a, t),
+    "to_action": lambda a, t: to_action(a, a, t, "velocity"),
+    "to_velocity": lambda a, t: to_velocity(a, a, t, "action"),
+    "to_noise": lambda a, t: to_noise(a, a, t, "action"),
+    "velocity_consistent_loss": lambda a, t: velocity_consistent_loss(a, a, a, t),
+    "flow_matching_loss": lambda a, t: flow_matching_loss(a, a, a, t, prediction="velocity"),
+}
+
+
+@pytest.mark.parametrize("fn", list(_T_FUNCTIONS), ids=list(_T_FUNCTIONS))
+@pytest.mark.parametrize(("bad", "shown"), [(1.5, "1.5"), (-0.25, "-0.25"), (float("nan"), "nan")])
+def test_t_outside_the_unit_interval_raises_naming_t(fn, bad, shown):
+    a = torch.zeros(3, 2, 2)
+    _T_FUNCTIONS[fn](a, torch.tensor([0.0, 0.5, 1.0]))  # both endpoints are legal
+    t = torch.tensor([0.2, bad, 0.4])
+    with pytest.raises(ValueError, match=rf"t must lie in \[0, 1\].*{shown}"):
+        _T_FUNCTIONS[fn](a, t)
+
+
+@pytest.mark.parametrize("t_eps", [1.5, 1.0, -0.1, float("nan")])
+def test_t_eps_outside_the_open_unit_interval_raises(t_eps):
+    a, t = torch.zeros(2, 3, 4), torch.full((2,), 0.5)
+    with pytest.raises(ValueError, match="t_eps"):
+        velocity_consistent_loss(a, a, a, t, t_eps=t_eps)
+    with pytest.raises(ValueError, match="t_eps"):
+        to_velocity(a, a, t, "action", t_eps)
+
+
+# ----------------------------------------------------------------------------- sampler extremes
+
+
+def _forced(monkeypatch, value):
+    """Make every uniform and normal draw return ``value`` (the samplers' extreme draws)."""
+
+    def fill(*size, generator=None, device=None, dtype=None, **kw):
+        shape = size[0] if len(size) == 1 and isinstance(size[0], tuple | list) else size
+        return torch.full(tuple(shape), value, dtype=dtype or torch.float32, device=device)
+
+    monkeypatch.setattr(torch, "rand", fill)
+    monkeypatch.setattr(torch, "randn", fill)
+
+
+_ONE_BELOW_F64 = math.nextafter(1.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("sampler", "value"),
+    [
+        (UniformTime(), 1.0),  # a uniform draw at its supremum
+        (LogitNormalTime(), 40.0),  # sigmoid(-0.8 + 0.8 * 40) rounds to 1.0 in float32
+        (LogitNormalTime(mean=30.0, std=0.5), 0.0),
+        (BetaTime(1.5, 1.0, s=_ONE_BELOW_F64), 0.0),  # u = 0 -> t = s, 1.0 in float32
+        (BetaTime(1.0, 2.0, s=_ONE_BELOW_F64), 1.0),  # u = 1 - (1 - r)^(1/b) = 0
+    ],
+)
+def test_every_sampler_stays_strictly_below_one_in_float32(monkeypatch, sampler, value):
+    _forced(monkeypatch, value)
+    t = sampler(8, generator=torch.Generator().manual_seed(0))
+    assert t.dtype == torch.float32
+    assert float(t.max()) < 1.0 and float(t.min()) >= 0.0
+    assert float(t.max()) == float(torch.nextafter(torch.tensor(1.0), torch.tensor(0.0)))
+
+
+def test_general_beta_sampler_at_its_extreme_stays_below_one():
+    # Beta(0.02, 5) puts almost all mass at u ~ 0, so t = s (1 - u) rounds up to 1 in float32
+    t = BetaTime(0.02, 5.0, s=_ONE_BELOW_F64)(4096, generator=torch.Generator().manual_seed(0))
+    assert t.dtype == torch.float32 and torch.isfinite(t).all()
+    assert float(t.max()) < 1.0 and float(t.min()) >= 0.0
+
+
+# ----------------------------------------------------------------------------- BetaTime's generator
+
+
+def test_general_beta_sampler_uses_only_the_generator(monkeypatch):
+    sampler = BetaTime(2.0, 3.0)
+    expected = sampler(1000, generator=torch.Generator().manual_seed(5))
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("BetaTime touched the global RNG")
+
+    monkeypatch.setattr(torch, "manual_seed", forbidden)
+    monkeypatch.setattr(torch.random, "fork_rng", forbidden)
+    monkeypatch.setattr(torch.random, "manual_seed", forbidden)
+    state = torch.get_rng_state()
+    again = sampler(1000, generator=torch.Generator().manual_seed(5))
+    other = sampler(1000, generator=torch.Generator().manual_seed(6))
+    assert torch.equal(torch.get_rng_state(), state)
+    assert torch.equal(again, expected)
+    assert not torch.equal(other, expected)
+
+
+@pytest.mark.parametrize(("alpha", "beta"), [(2.0, 3.0), (0.5, 0.7), (1.5, 4.0), (3.0, 0.4)])
+def test_general_beta_sampler_follows_the_beta_law(alpha, beta):
+    scipy_stats = pytest.importorskip("scipy.stats")
+    n, s = 20_000, 0.999
+    t = BetaTime(alpha, beta, s=s)(n, generator=torch.Generator().manual_seed(0)).double()
+    u = (1.0 - t / s).numpy()
+    # Kolmogorov-Smirnov against the exact Beta CDF: the 0.1% critical value is 1.95 / sqrt(n)
+    ks = scipy_stats.kstest(u, scipy_stats.beta(alpha, beta).cdf).statistic
+    assert ks < 1.95 / math.sqrt(n), ks
+    mean = alpha / (alpha + beta)
+    var = alpha * beta / ((alpha + beta) ** 2 * (alpha + beta + 1))
+    assert abs(u.mean() - mean) < 4 * math.sqrt(var / n)
+    assert abs(u.var() - var) < 0.05 * var
