@@ -10,14 +10,16 @@ about the scene centre, 64 px), a DPT probe (:class:`geometry.depth.dpt.DPTHead`
 and, as a control, ``g3t_no_views``: the same G3T with every view masked (G3T's geometry-only
 fallback), which has ``g3t``'s trainable parameters but none of its side-view information.
 
-Stand-ins, trained here from scratch and then frozen:
+Stand-ins, the policy's own (:mod:`examples.encoders`), trained here from scratch for a fixed
+number of steps (:func:`examples.encoders.fit_with_budget`, warm-up and cosine) and frozen:
 
-* the monocular encoder (for VGGT) is a small timm ViT (patch 8, an 8 x 8 token grid plus a
-  class token) trained on monocular depth of every view of the training scenes with a DPT
-  head that is then thrown away;
-* the view latents (for the diffusion VAE) come from a small convolutional autoencoder
-  (factor 8, 16 channels, normalised per channel) trained to reconstruct the training scenes'
-  images, packed 2 x 2 like the Flux / LongCat latents: 16 tokens of 64 channels per view.
+* the monocular encoder (for VGGT) is :class:`~examples.encoders.DepthViT` (patch 8, an 8 x 8
+  token grid) trained on monocular depth of every view of the training scenes through its own
+  DPT head, which the probes do not use;
+* the view latents (for the diffusion VAE) come from
+  :class:`~examples.encoders.ImageAutoencoder` (factor 8, 16 channels, normalised per channel)
+  trained to reconstruct the training scenes' images, packed 2 x 2 like the Flux / LongCat
+  latents: 16 tokens of 64 channels per view.
 
 The probes read one token map used at all four DPT levels (G3T returns one map). The ``g3t``
 probe reads the first ``N`` tokens of ``G3TOutput.tokens``, the VGGT part: they lie on the
@@ -33,29 +35,32 @@ depth without alignment (valid pixels: ground truth within [1e-3, 10] m), mean a
 deviation over seeds; the JSON also holds the median-aligned metrics.
 
 Run: ``python -m examples.benchmarks.depth_probe`` (about 12 minutes on 2 CPU cores);
-``--quick`` for a smoke run; ``--out DIR`` for ``table.md``, ``results.json`` and
-``depth_probe.png``. Needs the ``scenes`` extra (trimesh, embreex) and matplotlib.
+``--quick`` for a smoke run; ``--out DIR`` for ``table.md``, ``results.json`` and ``plot.png``.
+The frozen encoders (``<out>/encoders/``) and each (probe, seed) run (``<out>/units/``) are
+stored as they finish, so a killed run resumes. Needs the ``scenes`` extra (trimesh, embreex).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import torch
 import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
+from examples.benchmarks.common import finish, parser, start, unit
+from examples.encoders import DepthViT, ImageAutoencoder, fit_with_budget, to_float_image
 from examples.schedule import cosine_with_warmup
 from g3t import G3T
 from geometry.adapters.latents import pack_latents
 from geometry.depth.dpt import DPTHead
 from geometry.depth.metrics import METRICS, depth_metrics
-from geometry.io.atomic import read_json, write_json
+from geometry.io.atomic import load_tensors, read_json, save_tensors, sha256_file, write_json
 
 PROBES = ("mono", "g3t", "g3t_no_views")
 LABELS = {
@@ -86,85 +91,11 @@ def load_scenes(data_dir: Path, seeds: list[int], *, size: int, angle: float) ->
     return read_scene_dataset(data_dir)
 
 
-def images(rgb: Tensor) -> Tensor:
-    """uint8 ``[.., 3, H, W]`` -> float in [0, 1]."""
-    return rgb.float() / 255.0
-
-
-# ----------------------------------------------------------------------------- stand-ins
-
-
-class MonoEncoder(nn.Module):
-    """A small timm ViT: ``images [B, 3, H, W] -> tokens [B, 1 + h*w, C]`` (class token first)."""
-
-    def __init__(self, *, size: int, patch: int, dim: int, depth: int, heads: int) -> None:
-        super().__init__()
-        from timm.models.vision_transformer import VisionTransformer
-
-        self.vit = VisionTransformer(
-            img_size=size,
-            patch_size=patch,
-            num_classes=0,
-            embed_dim=dim,
-            depth=depth,
-            num_heads=heads,
-            mlp_ratio=2.0,
-        )
-        self.patch_start_idx = self.vit.num_prefix_tokens
-        self.grid = (size // patch, size // patch)
-        self.register_buffer("mean", torch.tensor([0.5, 0.5, 0.5])[:, None, None])
-        self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25])[:, None, None])
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.vit.forward_features((x - self.mean) / self.std)
-
-
-class TinyAutoencoder(nn.Module):
-    """Convolutional autoencoder, factor 8: ``[B, 3, H, W] -> [B, 16, H/8, W/8] -> [B, 3, H, W]``.
-
-    (``forward`` reconstructs; ``encoder`` alone gives the latent.)
-    """
-
-    def __init__(self, *, width: int = 32, latent_channels: int = 16) -> None:
-        super().__init__()
-        w = width
-        self.encoder = nn.Sequential(
-            nn.Conv2d(3, w, 3, stride=2, padding=1),
-            nn.SiLU(),
-            nn.Conv2d(w, w, 3, stride=2, padding=1),
-            nn.SiLU(),
-            nn.Conv2d(w, w, 3, stride=2, padding=1),
-            nn.SiLU(),
-            nn.Conv2d(w, latent_channels, 1),
-        )
-        self.decoder = nn.Sequential(
-            nn.Conv2d(latent_channels, w, 3, padding=1),
-            nn.SiLU(),
-            nn.Upsample(scale_factor=2),
-            nn.Conv2d(w, w, 3, padding=1),
-            nn.SiLU(),
-            nn.Upsample(scale_factor=2),
-            nn.Conv2d(w, w, 3, padding=1),
-            nn.SiLU(),
-            nn.Upsample(scale_factor=2),
-            nn.Conv2d(w, 3, 3, padding=1),
-        )
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.decoder(self.encoder(x))
-
-
 def log_l1(pred: Tensor, gt: Tensor) -> Tensor:
     """Mean ``|ln pred - ln gt|`` over pixels with ``gt > 0``; ``pred, gt [B, 1, H, W]``."""
     valid = gt > 0
     diff = torch.log(pred.clamp(min=1e-4)) - torch.log(gt.clamp(min=1e-4))
     return diff.abs()[valid].mean()
-
-
-def _schedule(opt: torch.optim.Optimizer, steps: int, warmup: int):
-    return torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda i: cosine_with_warmup(i, warmup=warmup, total=steps)
-    )
 
 
 def probe_head(dim: int, args: argparse.Namespace) -> DPTHead:
@@ -180,69 +111,134 @@ def probe_head(dim: int, args: argparse.Namespace) -> DPTHead:
     )
 
 
-def train_encoder(data: dict[str, Tensor], args: argparse.Namespace) -> MonoEncoder:
-    """Train the monocular encoder on every view's depth, then freeze it."""
-    torch.manual_seed(0)
-    g = torch.Generator().manual_seed(0)
-    enc = MonoEncoder(
-        size=args.size, patch=args.patch, dim=args.dim, depth=args.enc_depth, heads=args.heads
+def _lr_scale(steps: int, warmup: int) -> Callable[[int, float], float]:
+    """The step-budgeted schedule: warm-up, then a cosine over ``steps``."""
+    return lambda step, _progress: cosine_with_warmup(step, warmup=warmup, total=steps)
+
+
+def _fit(
+    model: nn.Module,
+    batch_loss,
+    n: int,
+    *,
+    steps: int,
+    lr: float,
+    wd: float,
+    seed: int,
+    label: str,
+    args: argparse.Namespace,
+) -> dict[str, float]:
+    """:func:`fit_with_budget` with a step budget only, so a run is reproducible."""
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=wd)
+    return fit_with_budget(
+        model,
+        batch_loss,
+        n,
+        optimizer=opt,
+        seconds=float("inf"),
+        max_steps=steps,
+        batch_size=args.batch_size,
+        seed=seed,
+        label=label,
+        lr_scale=_lr_scale(steps, args.warmup),
+        log=lambda msg: None,
     )
-    head = probe_head(args.dim, args)
+
+
+def train_encoder(data: dict[str, Tensor], args: argparse.Namespace) -> DepthViT:
+    """Train the monocular encoder on every view's depth (random flips), then freeze it."""
+    torch.manual_seed(0)
+    flips = torch.Generator().manual_seed(0)
+    enc = DepthViT(
+        image_size=args.size,
+        patch_size=args.patch,
+        dim=args.dim,
+        depth=args.enc_depth,
+        num_heads=args.heads,
+        max_depth=MAX_DEPTH,
+    ).to(args.device)
     x_all = rearrange(data["rgb"], "n v c h w -> (n v) c h w")
     d_all = rearrange(data["depth"], "n v h w -> (n v) 1 h w")
-    params = [*enc.parameters(), *head.parameters()]
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
-    sched = _schedule(opt, args.enc_steps, args.warmup)
-    for _ in range(args.enc_steps):
-        idx = torch.randint(len(x_all), (args.batch,), generator=g)
-        x, d = images(x_all[idx]), d_all[idx]
-        flip = torch.rand(len(idx), generator=g) < 0.5
-        x = torch.where(flip[:, None, None, None], x.flip(-1), x)
-        d = torch.where(flip[:, None, None, None], d.flip(-1), d)
-        tokens = enc(x)
-        loss = log_l1(head(tokens, grid=enc.grid, patch_start_idx=enc.patch_start_idx), d)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-    print(f"  encoder: final train loss {loss.item():.4f}", flush=True)
-    return enc.eval().requires_grad_(False)
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        x, d = x_all[idx].to(args.device), d_all[idx].to(args.device)
+        flip = (torch.rand(len(idx), generator=flips) < 0.5).to(args.device)[:, None, None, None]
+        x, d = torch.where(flip, x.flip(-1), x), torch.where(flip, d.flip(-1), d)
+        return log_l1(enc(x), d)
+
+    info = _fit(
+        enc,
+        batch_loss,
+        len(x_all),
+        steps=args.enc_steps,
+        lr=args.lr,
+        wd=1e-4,
+        seed=0,
+        label="encoder",
+        args=args,
+    )
+    print(f"  encoder: final train loss {info['loss']:.4f}", flush=True)
+    return enc
 
 
-def train_autoencoder(data: dict[str, Tensor], args: argparse.Namespace) -> TinyAutoencoder:
+def train_autoencoder(data: dict[str, Tensor], args: argparse.Namespace) -> ImageAutoencoder:
     """Train the image autoencoder on every view of the training scenes, then freeze it."""
     torch.manual_seed(0)
-    g = torch.Generator().manual_seed(1)
-    ae = TinyAutoencoder()
+    ae = ImageAutoencoder().to(args.device)
     x_all = rearrange(data["rgb"], "n v c h w -> (n v) c h w")
-    opt = torch.optim.AdamW(ae.parameters(), lr=2e-3, weight_decay=0.0)
-    sched = _schedule(opt, args.ae_steps, args.warmup)
-    for _ in range(args.ae_steps):
-        x = images(x_all[torch.randint(len(x_all), (args.batch,), generator=g)])
-        loss = F.mse_loss(ae(x), x)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-    print(f"  autoencoder: final reconstruction MSE {loss.item():.5f}", flush=True)
-    return ae.eval().requires_grad_(False)
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        x = x_all[idx].to(args.device)
+        return F.mse_loss(ae(x), to_float_image(x))
+
+    info = _fit(
+        ae,
+        batch_loss,
+        len(x_all),
+        steps=args.ae_steps,
+        lr=2e-3,
+        wd=0.0,
+        seed=1,
+        label="autoencoder",
+        args=args,
+    )
+    print(f"  autoencoder: final reconstruction MSE {info['loss']:.5f}", flush=True)
+    return ae
+
+
+M = TypeVar("M", DepthViT, ImageAutoencoder)
+
+
+def frozen(path: Path, cls: type[M], config: dict[str, Any], train: Callable[[], M]) -> M:
+    """The checkpoint at ``path`` if it was trained with ``config``, else ``train()`` saved there.
+
+    ``<path>.json`` (the config it was trained with) is written after the checkpoint and removed
+    before training, so a run killed while training or saving retrains.
+    """
+    meta = path.with_suffix(".json")
+    if meta.exists() and read_json(meta) == config:
+        return cls.from_pretrained(path).eval().requires_grad_(False)
+    meta.unlink(missing_ok=True)
+    model = train().cpu()
+    model.save_pretrained(path)
+    write_json(meta, config)
+    return model
 
 
 @torch.no_grad()
-def encode(data: dict[str, Tensor], enc: MonoEncoder, ae: TinyAutoencoder, chunk: int = 128):
+def encode(data: dict[str, Tensor], enc: DepthViT, ae: ImageAutoencoder, *, device: str):
     """Frozen features of every sample.
 
     Returns:
-        main-view tokens ``[n, 1 + N, C]`` and side-view latents ``[n * 2, 16, h, w]``.
+        main-view tokens ``[n, N, C]`` and side-view latents ``[n * 2, 16, h, w]``.
     """
+    enc, ae = enc.to(device), ae.to(device)
     tokens, latents = [], []
-    for i in range(0, len(data["rgb"]), chunk):
-        rgb = images(data["rgb"][i : i + chunk])
-        tokens.append(enc(rgb[:, 0]))
-        z = ae.encoder(rearrange(rgb[:, 1:], "n v c h w -> (n v) c h w"))
-        latents.append(z)
-    z = torch.cat(latents)
-    return torch.cat(tokens), z
+    for i in range(0, len(data["rgb"]), 128):
+        rgb = data["rgb"][i : i + 128].to(device)
+        tokens.append(enc.tokens(rgb[:, 0]).cpu())
+        latents.append(ae.encode(rearrange(rgb[:, 1:], "n v c h w -> (n v) c h w")).cpu())
+    return torch.cat(tokens), torch.cat(latents)
 
 
 class Probe(nn.Module):
@@ -259,58 +255,68 @@ class Probe(nn.Module):
         self.head = probe_head(args.dim, args)
 
     def forward(self, tokens: Tensor, latents: Tensor) -> tuple[Tensor, Tensor | None]:
-        """``tokens [B, 1 + N, C]``, ``latents [B, 2, M, 64]`` -> depth ``[B, 1, H, W]``, gate."""
-        patches = tokens[:, 1:]
+        """``tokens [B, N, C]``, ``latents [B, 2, M, 64]`` -> depth ``[B, 1, H, W]``, gate."""
         if self.fuser is None:
-            return self.head(patches, grid=self.grid), None
+            return self.head(tokens, grid=self.grid), None
         view_mask = None
         if self.kind == "g3t_no_views":
             view_mask = torch.zeros(len(tokens), 2, dtype=torch.bool, device=tokens.device)
-        out = self.fuser(patches, latents, view_mask=view_mask)
-        n = patches.shape[1]
+        out = self.fuser(tokens, latents, view_mask=view_mask)
+        n = tokens.shape[1]
         return self.head(out.tokens[:, :n], grid=self.grid), out.gate
 
 
-def train_probe(kind: str, seed: int, feats: dict[str, Tensor], args: argparse.Namespace):
+def train_probe(
+    kind: str, seed: int, feats: dict[str, Any], args: argparse.Namespace
+) -> tuple[dict[str, Any], dict[str, Tensor]]:
+    """Train one probe (the batches depend on the seed only) and evaluate it on the test set.
+
+    Returns:
+        the JSON result (metrics, median-aligned metrics, loss, seconds, parameters) and the
+        first ``--num-pictures`` test predictions ``pred [k, 1, H, W]`` (and ``gate [k, M, 2]``).
+    """
     torch.manual_seed(seed)
-    g = torch.Generator().manual_seed(seed)  # the same batches for every probe of a seed
-    probe = Probe(kind, args, feats["grid"])
-    opt = torch.optim.AdamW(probe.parameters(), lr=args.lr, weight_decay=1e-4)
-    sched = _schedule(opt, args.steps, args.warmup)
+    dev = args.device
+    probe = Probe(kind, args, feats["grid"]).to(dev)
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        pred, _ = probe(feats["train_tokens"][idx].to(dev), feats["train_latents"][idx].to(dev))
+        return log_l1(pred, feats["train_depth"][idx].to(dev))
+
     n = len(feats["train_tokens"])
-    t0 = time.perf_counter()
-    for _ in range(args.steps):
-        idx = torch.randint(n, (args.batch,), generator=g)
-        pred, _ = probe(feats["train_tokens"][idx], feats["train_latents"][idx])
-        loss = log_l1(pred, feats["train_depth"][idx])
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-    train_s = time.perf_counter() - t0
-    probe.eval()
+    info = _fit(
+        probe,
+        batch_loss,
+        n,
+        steps=args.steps,
+        lr=args.lr,
+        wd=1e-4,
+        seed=seed,
+        label=kind,
+        args=args,
+    )
     preds, gates = [], []
     with torch.no_grad():
         for i in range(0, len(feats["test_tokens"]), 64):
-            p, gate = probe(feats["test_tokens"][i : i + 64], feats["test_latents"][i : i + 64])
-            preds.append(p)
-            gates.append(gate)
+            p, gate = probe(
+                feats["test_tokens"][i : i + 64].to(dev), feats["test_latents"][i : i + 64].to(dev)
+            )
+            preds.append(p.cpu())
+            gates.append(None if gate is None else gate.cpu())
     pred = torch.cat(preds)
     gt = feats["test_depth"]
     kw = dict(valid_mask=gt > 0, min_depth=1e-3, max_depth=MAX_DEPTH)
-    metrics = depth_metrics(pred, gt, alignment="none", **kw)
-    median = depth_metrics(pred, gt, alignment="median", **kw)
-    trainable = sum(p.numel() for p in probe.parameters())
-    gate = torch.cat(gates) if gates[0] is not None else None
-    return {
-        "metrics": metrics,
-        "median_metrics": median,
-        "final_loss": loss.item(),
-        "train_seconds": train_s,
-        "trainable_parameters": trainable,
-        "pred": pred[: args.num_pictures],
-        "gate": None if gate is None else gate[: args.num_pictures],
+    result = {
+        "metrics": depth_metrics(pred, gt, alignment="none", **kw),
+        "median_metrics": depth_metrics(pred, gt, alignment="median", **kw),
+        "final_loss": info["loss"],
+        "train_seconds": info["seconds"],
+        "trainable_parameters": sum(p.numel() for p in probe.parameters()),
     }
+    pictures = {"pred": pred[: args.num_pictures]}
+    if gates[0] is not None:
+        pictures["gate"] = torch.cat(gates)[: args.num_pictures]
+    return result, pictures
 
 
 # ----------------------------------------------------------------------------- report
@@ -359,9 +365,6 @@ def _clear(results: dict[str, Any], m: str, a: str = "mono", b: str = "g3t") -> 
 
 
 def picture(rows: dict[str, Any], path: Path, grid_latent: tuple[int, int]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     n = len(rows["rgb"])
@@ -399,8 +402,29 @@ def picture(rows: dict[str, Any], path: Path, grid_latent: tuple[int, int]) -> N
 # ----------------------------------------------------------------------------- main
 
 
+ENCODER_ARGS = (
+    "train_scenes",
+    "size",
+    "angle",
+    "patch",
+    "dim",
+    "heads",
+    "enc_depth",
+    "enc_steps",
+    "ae_steps",
+    "batch_size",
+    "lr",
+    "warmup",
+    "device",
+)
+PROBE_ARGS = ("test_scenes", "features", "steps", "num_pictures")
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """Run the study; returns the document written to ``<out>/results.json``."""
+    ap = parser(
+        "depth_probe", __doc__.split("\n")[0], seeds=3, batch_size=32, threads=1, device=True
+    )
     ap.add_argument("--train-scenes", type=int, default=800)
     ap.add_argument("--test-scenes", type=int, default=200)
     ap.add_argument("--size", type=int, default=64)
@@ -413,32 +437,26 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--enc-steps", type=int, default=450)
     ap.add_argument("--ae-steps", type=int, default=200)
     ap.add_argument("--steps", type=int, default=250, help="probe training steps")
-    ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--warmup", type=int, default=20)
-    ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--no-control", action="store_true", help="skip probe (c)")
     ap.add_argument("--num-pictures", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest when shared)")
-    ap.add_argument("--out", type=Path, default=Path("outputs/benchmarks/depth_probe"))
     ap.add_argument(
         "--data-dir",
         type=Path,
         default=None,
         help="scene cache (default outputs/cache/depth_probe_scenes; with --quick <out>/data)",
     )
-    ap.add_argument("--quick", action="store_true", help="tiny smoke run")
     args = ap.parse_args(argv)
     if args.quick:
         args.train_scenes, args.test_scenes, args.seeds = 16, 6, 2
         args.enc_steps = args.ae_steps = args.steps = 3
-        args.batch, args.warmup, args.num_pictures = 8, 1, 2
-    torch.set_num_threads(args.threads)
+        args.batch_size, args.warmup, args.num_pictures = 8, 1, 2
+    t0 = start(args)
     probes = PROBES[:2] if args.no_control else PROBES
     data_dir = args.data_dir or (
         args.out / "data" if args.quick else Path("outputs/cache/depth_probe_scenes")
     )
-    t0 = time.perf_counter()
     print(
         f"depth probe study: {args.train_scenes} train / {args.test_scenes} test scenes, "
         f"{args.size} px, probes {probes}, {args.seeds} seeds x {args.steps} steps",
@@ -451,21 +469,31 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     test = load_scenes(data_dir / "test", test_seeds, size=args.size, angle=args.angle)
     timings = {"scenes": time.perf_counter() - t0}
     t = time.perf_counter()
-    enc = train_encoder(train, args)
-    timings["encoder"] = time.perf_counter() - t
-    t = time.perf_counter()
-    ae = train_autoencoder(train, args)
-    timings["autoencoder"] = time.perf_counter() - t
+    enc_config = {k: getattr(args, k) for k in ENCODER_ARGS}
+    enc = frozen(
+        args.out / "encoders" / "depth_vit",
+        DepthViT,
+        enc_config,
+        lambda: train_encoder(train, args),
+    )
+    ae = frozen(
+        args.out / "encoders" / "autoencoder",
+        ImageAutoencoder,
+        enc_config,
+        lambda: train_autoencoder(train, args),
+    )
+    timings["encoders"] = time.perf_counter() - t
 
-    tr_tok, tr_z = encode(train, enc, ae)
-    te_tok, te_z = encode(test, enc, ae)
+    tr_tok, tr_z = encode(train, enc, ae, device=args.device)
+    te_tok, te_z = encode(test, enc, ae, device=args.device)
     mean, std = tr_z.mean(dim=(0, 2, 3), keepdim=True), tr_z.std(dim=(0, 2, 3), keepdim=True)
 
     def tokens_of(z: Tensor) -> Tensor:  # normalise like a VAE's shift / scale, then pack
         return rearrange(pack_latents((z - mean) / std), "(n v) m c -> n v m c", v=2)
 
+    grid = (enc.grid, enc.grid)
     feats = {
-        "grid": enc.grid,
+        "grid": grid,
         "train_tokens": tr_tok,
         "train_latents": tokens_of(tr_z),
         "train_depth": train["depth"][:, :1],
@@ -475,21 +503,38 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     latent_grid = (tr_z.shape[-2] // 2, tr_z.shape[-1] // 2)
 
-    runs: dict[str, list[dict[str, Any]]] = {p: [] for p in probes}
+    # a probe's unit depends on the frozen encoders (their weights' hashes) and its own flags
+    weights = {
+        name: sha256_file(args.out / "encoders" / name / "model.safetensors")
+        for name in ("depth_vit", "autoencoder")
+    }
+    probe_config = {**enc_config, **{k: getattr(args, k) for k in PROBE_ARGS}, **weights}
+
+    def run(p: str, seed: int) -> dict[str, Any]:
+        key = f"{p}_seed{seed}"
+
+        def compute() -> dict[str, Any]:
+            result, pictures = train_probe(p, seed, feats, args)
+            save_tensors(args.out / "units" / f"{key}.safetensors", pictures)
+            return result
+
+        r = unit(args.out, key, {"probe": p, "seed": seed, **probe_config}, compute)
+        print(
+            f"  {p:13s} seed {seed}: abs_rel {r['metrics']['abs_rel']:.4f} "
+            f"rmse {r['metrics']['rmse']:.4f} delta1 {r['metrics']['delta1']:.4f} "
+            f"({r['train_seconds']:.0f} s)",
+            flush=True,
+        )
+        return r
+
     t = time.perf_counter()
+    runs = {p: [] for p in probes}
     for seed in range(args.seeds):
         for p in probes:
-            r = train_probe(p, seed, feats, args)
-            runs[p].append(r)
-            print(
-                f"  {p:13s} seed {seed}: abs_rel {r['metrics']['abs_rel']:.4f} "
-                f"rmse {r['metrics']['rmse']:.4f} delta1 {r['metrics']['delta1']:.4f} "
-                f"({r['train_seconds']:.0f} s)",
-                flush=True,
-            )
+            runs[p].append(run(p, seed))
     timings["probes"] = time.perf_counter() - t
 
-    results: dict[str, Any] = {}
+    by_probe: dict[str, Any] = {}
     for p in probes:
         entry = {m: _mean_std([r["metrics"][m] for r in runs[p]]) for m in METRICS}
         entry["median_aligned"] = {
@@ -499,44 +544,45 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         entry["train_seconds"] = _mean_std([r["train_seconds"] for r in runs[p]])
         entry["trainable_parameters"] = runs[p][0]["trainable_parameters"]
         entry["num_images"] = runs[p][0]["metrics"]["num_images"]
-        results[p] = entry
-    table = markdown_table(results, probes, args.seeds)
-    print()
-    print(table)
-    g3t_beats = beats(results)
-    args.out.mkdir(parents=True, exist_ok=True)
-    timings["total"] = time.perf_counter() - t0
-    report = {
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+        by_probe[p] = entry
+    g3t_beats = beats(by_probe)
+    results = {
         "alignment": "none",
         "max_depth": MAX_DEPTH,
         "probes": {p: LABELS[p] for p in probes},
         "g3t_beats_mono": g3t_beats,
         "g3t_beats_mono_on_every_metric": all(g3t_beats.values()),
-        "g3t_beats_mono_beyond_seed_std": {m: g3t_beats[m] and _clear(results, m) for m in METRICS},
-        "encoder_grid": list(enc.grid),
+        "g3t_beats_mono_beyond_seed_std": {
+            m: g3t_beats[m] and _clear(by_probe, m) for m in METRICS
+        },
+        "encoder_grid": list(grid),
         "latent_grid": list(latent_grid),
-        "seconds": timings,
-        "torch": torch.__version__,
-        "results": results,
+        "stage_seconds": timings,
+        "by_probe": by_probe,
     }
-    write_json(args.out / "results.json", report)
-    (args.out / "table.md").write_text(table)
-    first = {p: runs[p][0] for p in probes}
-    k = args.num_pictures
-    picture(
-        {
-            "rgb": images(test["rgb"][:k, 0]),
+
+    def plot(doc: dict, path: Path) -> None:
+        k = args.num_pictures
+        first = {p: load_tensors(args.out / "units" / f"{p}_seed0.safetensors") for p in PROBES[:2]}
+        rows = {
+            "rgb": test["rgb"][:k, 0].float() / 255.0,
             "gt": test["depth"][:k, 0],
             "mono": first["mono"]["pred"][:, 0],
             "g3t": first["g3t"]["pred"][:, 0],
             "gate": first["g3t"]["gate"][..., 0],
-        },
-        args.out / "depth_probe.png",
-        latent_grid,
+        }
+        picture(rows, path, latent_grid)
+
+    print()
+    return finish(
+        "depth_probe",
+        args,
+        argv,
+        results,
+        table=markdown_table(by_probe, probes, args.seeds),
+        started=t0,
+        plot=plot,
     )
-    print(f"wrote {args.out}/results.json, table.md, depth_probe.png ({timings['total']:.0f} s)")
-    return json.loads(json.dumps(report))
 
 
 if __name__ == "__main__":

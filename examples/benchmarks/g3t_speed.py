@@ -1,4 +1,4 @@
-"""G3T speed: forward and forward+backward time, peak memory and achieved matmul rate on CPU.
+"""G3T speed: forward and forward+backward time, peak memory and achieved matmul rate.
 
 Shapes are the paper's token counts: N = 256 VGGT patch tokens (224 px, patch 14, 2048-d),
 V = 2 views of M = 256 packed latent tokens (64-d), model width C in {512, 1024}, batch
@@ -22,20 +22,20 @@ Peak memory: after the timing, every step runs once more in one ``torch.profiler
 ``profile_memory=True``; a step's peak is the maximum of the running sum of the CPU allocator's
 allocation (+) and free (-) events inside its ``record_function`` range. It counts the tensors
 the step allocates (activations kept for backward, temporaries, gradients, autocast weight
-copies), not the parameters and inputs that exist before it, and not allocator caching.
+copies), not the parameters and inputs that exist before it, and not allocator caching. On a
+GPU (``--device cuda``) the same quantity is the CUDA allocator's peak minus its level before
+the step.
 
 The op breakdown profiles one forward of the largest configuration with ``torch.profiler``.
 
-Run: ``python -m examples.benchmarks.g3t_speed [--quick] [--out DIR] [--threads T]``.
+Run: ``python -m examples.benchmarks.g3t_speed [--quick] [--out DIR] [--threads T]
+[--device cpu]``.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
-import platform
 import statistics
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -43,8 +43,8 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
+from examples.benchmarks.common import finish, matmul_gflops, parser, start, synchronize
 from g3t import G3T
-from geometry.io.atomic import write_json
 
 DTYPES = ("float32", "bfloat16")
 MODES = ("forward", "forward_backward")
@@ -88,45 +88,40 @@ def g3t_flops(
     return {"forward": fwd, "backward": bwd}
 
 
-def matmul_rate(size: int, dtype: torch.dtype, repeats: int) -> float:
-    """Best-of-``repeats`` FLOP/s of a ``size^3`` matmul."""
-    a = torch.randn(size, size).to(dtype)
-    b = torch.randn(size, size).to(dtype)
-    a @ b  # warm-up
-    best = min(_timed(lambda: a @ b) for _ in range(repeats))
-    return 2 * size**3 / best
-
-
-def _timed(fn: Callable[[], object]) -> float:
+def _timed(fn: Callable[[], object], device: str) -> float:
+    synchronize(device)
     t0 = time.perf_counter()
     fn()
+    synchronize(device)
     return time.perf_counter() - t0
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def time_step(step: Callable[[], object], *, repeats: int, min_time: float) -> list[float]:
+def time_step(
+    step: Callable[[], object], *, repeats: int, min_time: float, device: str = "cpu"
+) -> list[float]:
     """Wall-clock seconds of ``step``: at least ``repeats`` runs and ``min_time`` s (max 50)."""
     times: list[float] = []
     while len(times) < repeats or (sum(times) < min_time and len(times) < 50):
-        times.append(_timed(step))
+        times.append(_timed(step, device))
     return times
 
 
-def peak_step_memory(steps: dict[str, Callable[[], object]]) -> dict[str, int]:
-    """Peak bytes the CPU allocator holds for each step's own tensors (see the module doc).
+def peak_step_memory(steps: dict[str, Callable[[], object]], device: str = "cpu") -> dict[str, int]:
+    """Peak bytes the allocator holds for each step's own tensors (see the module doc).
 
-    One profiler session runs every step once inside its own ``record_function`` range; the
-    allocation (+) and free (-) events inside a range are summed in time order.
+    On CPU one profiler session runs every step once inside its own ``record_function`` range;
+    the allocation (+) and free (-) events inside a range are summed in time order.
     """
+    if torch.device(device).type == "cuda":
+        peaks = {}
+        for name, step in steps.items():
+            synchronize(device)
+            torch.cuda.reset_peak_memory_stats(device)
+            base = torch.cuda.memory_allocated(device)
+            step()
+            synchronize(device)
+            peaks[name] = torch.cuda.max_memory_allocated(device) - base
+        return peaks
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         for name, step in steps.items():
             with record_function(f"step:{name}"):
@@ -139,35 +134,39 @@ def peak_step_memory(steps: dict[str, Callable[[], object]]) -> dict[str, int]:
     }
     memory = sorted((e.start_ns(), e.nbytes()) for e in events if e.name() == "[memory]")
     peaks = {}
-    for name, (start, end) in spans.items():
+    for name, (begin, end) in spans.items():
         live = peak = 0
         for t, nbytes in memory:
-            if start <= t <= end:
+            if begin <= t <= end:
                 live += nbytes
                 peak = max(peak, live)
         peaks[name] = peak
     return peaks
 
 
-def op_breakdown(step: Callable[[], object], top: int = 8) -> list[dict]:
-    """The ``top`` ops by self CPU time of one ``step``, with their share of the total."""
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+def op_breakdown(step: Callable[[], object], top: int = 8, device: str = "cpu") -> list[dict]:
+    """The ``top`` ops by self time (CPU, or the GPU's on CUDA) of one ``step``, with shares."""
+    cuda = torch.device(device).type == "cuda"
+    activities = [ProfilerActivity.CPU, *([ProfilerActivity.CUDA] if cuda else [])]
+    with profile(activities=activities) as prof:
         step()
-    rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
-    total = sum(e.self_cpu_time_total for e in rows)
+        synchronize(device)
+    attr = "self_device_time_total" if cuda else "self_cpu_time_total"
+    rows = sorted(prof.key_averages(), key=lambda e: getattr(e, attr), reverse=True)
+    total = sum(getattr(e, attr) for e in rows)
     return [
         {
             "op": e.key,
             "calls": e.count,
-            "self_ms": e.self_cpu_time_total / 1e3,
-            "share": e.self_cpu_time_total / total,
+            "self_ms": getattr(e, attr) / 1e3,
+            "share": getattr(e, attr) / total,
         }
         for e in rows[:top]
     ]
 
 
 def _steps(model: G3T, vggt: torch.Tensor, views: torch.Tensor, dtype: str):
-    autocast = dict(device_type="cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16")
+    autocast = dict(device_type=vggt.device.type, dtype=torch.bfloat16, enabled=dtype == "bfloat16")
 
     @torch.no_grad()
     def forward():
@@ -183,13 +182,15 @@ def _steps(model: G3T, vggt: torch.Tensor, views: torch.Tensor, dtype: str):
     return {"forward": forward, "forward_backward": forward_backward}
 
 
-def setup(*, dim: int, batch: int, shapes: dict) -> tuple[G3T, torch.Tensor, torch.Tensor]:
+def setup(
+    *, dim: int, batch: int, shapes: dict, device: str = "cpu"
+) -> tuple[G3T, torch.Tensor, torch.Tensor]:
     """The default G3T at width ``dim`` and random inputs of batch ``batch``."""
     torch.manual_seed(0)
     model = G3T(shapes["vggt_dim"], shapes["latent_dim"], dim, num_heads=shapes["num_heads"])
     vggt = torch.randn(batch, shapes["N"], shapes["vggt_dim"])
     views = torch.randn(batch, shapes["V"], shapes["M"], shapes["latent_dim"])
-    return model, vggt, views
+    return model.to(device), vggt.to(device), views.to(device)
 
 
 def bench(
@@ -200,9 +201,10 @@ def bench(
     shapes: dict,
     repeats: int,
     min_time: float,
+    device: str = "cpu",
 ) -> tuple[list[dict], dict[str, Callable[[], object]]]:
     """Time both modes of one configuration; returns the rows and the steps (for memory)."""
-    model, vggt, views = setup(dim=dim, batch=batch, shapes=shapes)
+    model, vggt, views = setup(dim=dim, batch=batch, shapes=shapes, device=device)
     flops = g3t_flops(
         batch=batch,
         num_vggt=shapes["N"],
@@ -218,7 +220,7 @@ def bench(
     for mode, step in steps.items():
         step()  # warm-up (oneDNN primitive creation, allocator)
         step()
-        times = time_step(step, repeats=repeats, min_time=min_time)
+        times = time_step(step, repeats=repeats, min_time=min_time, device=device)
         best, median = min(times), statistics.median(times)
         rows.append(
             {
@@ -257,12 +259,10 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
-def plot(result: dict, path: Path) -> Path | None:
-    try:
-        from matplotlib.figure import Figure
-    except ImportError:
-        print("matplotlib missing (install the 'plot' extra): no plot written", file=sys.stderr)
-        return None
+def plot(doc: dict, path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    result = doc["results"]
     rows = result["rows"]
     configs = sorted({(r["dim"], r["batch"]) for r in rows})
     labels = [f"C={c}\nB={b}" for c, b in configs]
@@ -287,60 +287,53 @@ def plot(result: dict, path: Path) -> Path | None:
     handles, names = ax_f.get_legend_handles_labels()
     fig.legend(handles, names, loc="outside lower center", ncols=len(series), fontsize=8)
     mm = result["matmul"]
+    env = doc["environment"]
     fig.suptitle(
-        f"G3T on CPU ({result['machine']['threads']} thread(s)); matmul "
+        f"G3T on {env['device']} ({env['threads']} thread(s)); matmul "
         f"{mm['float32_gflops']:.0f} GFLOP/s fp32, {mm['bfloat16_gflops']:.0f} GFLOP/s bf16"
     )
     fig.savefig(path, dpi=120)
-    return path
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """Run the benchmark; returns the document written to ``<out>/results.json``."""
+    ap = parser("g3t_speed", __doc__.split("\n")[0], batch_size=[1, 8], device=True)
     ap.add_argument("--dims", type=int, nargs="+", default=[512, 1024])
-    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--repeats", type=int, default=5, help="minimum timed runs per mode")
     ap.add_argument("--min-time", type=float, default=2.0, help="minimum seconds timed per mode")
     ap.add_argument("--matmul-size", type=int, default=2048)
-    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    ap.add_argument("--out", type=Path, default=Path("outputs/benchmarks/g3t_speed"))
-    ap.add_argument("--quick", action="store_true", help="tiny shapes, one repeat (smoke run)")
     args = ap.parse_args(argv)
     shapes = dict(N=256, V=2, M=256, vggt_dim=2048, latent_dim=64, num_heads=8)
     if args.quick:
         shapes = dict(N=16, V=2, M=16, vggt_dim=64, latent_dim=16, num_heads=4)
-        args.dims, args.batches, args.repeats, args.matmul_size = [32], [1, 2], 1, 256
+        args.dims, args.batch_size, args.repeats, args.matmul_size = [32], [1, 2], 1, 256
         args.min_time = 0.0
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
+    t0 = start(args)
+    device = args.device
 
     samples: dict[str, list[float]] = {name: [] for name in DTYPES}
 
     def sample_matmul() -> None:  # before every configuration and at the end
         for name in DTYPES:
-            samples[name].append(matmul_rate(args.matmul_size, getattr(torch, name), 3))
+            rate = matmul_gflops(size=args.matmul_size, dtype=getattr(torch, name), device=device)
+            samples[name].append(rate)
 
     result = {
-        "command": "python -m examples.benchmarks.g3t_speed " + " ".join(argv or sys.argv[1:]),
-        "quick": args.quick,
-        "machine": {
-            "processor": _cpu_name(),
-            "load_average_at_start": list(os.getloadavg()),
-            "threads": torch.get_num_threads(),
-            "torch": torch.__version__,
-            "note": "CPU wall-clock times; other processes share the machine, so they are noisy",
-        },
+        "note": "wall-clock times; other processes share the machine, so they are noisy",
+        "load_average": {"start": list(os.getloadavg())},
         "shapes": shapes,
         "matmul": {"size": args.matmul_size},
         "memory_method": (
             "torch.profiler profile_memory: peak of the running sum of CPU allocator events "
             "during one step (tensors the step allocates; parameters and inputs excluded)"
+            if torch.device(device).type == "cpu"
+            else "torch.cuda.max_memory_allocated during one step minus the level before it"
         ),
         "rows": [],
     }
     steps = {}
     for dim in args.dims:
-        for batch in args.batches:
+        for batch in args.batch_size:
             for dtype in DTYPES:
                 sample_matmul()
                 rows, config_steps = bench(
@@ -350,51 +343,56 @@ def main(argv: list[str] | None = None) -> dict:
                     shapes=shapes,
                     repeats=args.repeats,
                     min_time=args.min_time,
+                    device=device,
                 )
                 for row in rows:  # the matmul samples just before and after this config
                     row["_sample"] = len(samples["float32"]) - 1
                 result["rows"] += rows
                 steps.update({_key(r): config_steps[r["mode"]] for r in rows})
     sample_matmul()
-    result["machine"]["load_average_at_end"] = list(os.getloadavg())
+    result["load_average"]["end"] = list(os.getloadavg())
     # the machine's rate: the best matmul seen in the run (the samples show the contention)
     rates = {name: max(samples[name]) for name in DTYPES}
     result["matmul"].update(
-        {f"{name}_gflops": rates[name] / 1e9 for name in DTYPES},
-        samples_gflops={name: [r / 1e9 for r in samples[name]] for name in DTYPES},
+        {f"{name}_gflops": rates[name] for name in DTYPES}, samples_gflops=samples
     )
     for row in result["rows"]:
-        i, rate = row.pop("_sample"), row["gflops_best"] * 1e9
+        i, rate = row.pop("_sample"), row["gflops_best"]
         nearby = max(samples[row["dtype"]][i : i + 2])
         row["fraction_of_matmul"] = rate / rates[row["dtype"]]
         row["fraction_of_nearby_matmul"] = rate / nearby
-    peaks = peak_step_memory(steps)
+    peaks = peak_step_memory(steps, device)
     for row in result["rows"]:
         row["peak_memory_mb"] = peaks[_key(row)] / 2**20
-    largest = f"{max(args.dims)}/{max(args.batches)}"
+    largest = f"{max(args.dims)}/{max(args.batch_size)}"
     result["profile"] = {
         "dim": max(args.dims),
-        "batch": max(args.batches),
+        "batch": max(args.batch_size),
         "mode": "forward",
-        **{dtype: op_breakdown(steps[f"{largest}/{dtype}/forward"]) for dtype in DTYPES},
+        **{
+            dtype: op_breakdown(steps[f"{largest}/{dtype}/forward"], device=device)
+            for dtype in DTYPES
+        },
     }
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_json(args.out / "results.json", result)
-    (args.out / "table.md").write_text(format_table(result) + "\n")
-    png = plot(result, args.out / "g3t_speed.png")
     print(
-        f"matmul {args.matmul_size}^3: {result['matmul']['float32_gflops']:.0f} GFLOP/s fp32, "
-        f"{result['matmul']['bfloat16_gflops']:.0f} GFLOP/s bf16 "
-        f"({result['machine']['threads']} thread(s))"
+        f"matmul {args.matmul_size}^3: {rates['float32']:.0f} GFLOP/s fp32, "
+        f"{rates['bfloat16']:.0f} GFLOP/s bf16 ({device}, {torch.get_num_threads()} thread(s))"
     )
-    print(format_table(result))
     prof = result["profile"]
     for dtype in DTYPES:
         ops = ", ".join(f"{r['op']} {100 * r['share']:.0f}%" for r in prof[dtype][:5])
         print(f"forward C={prof['dim']} B={prof['batch']} {dtype}: {ops}")
-    print(f"wrote {args.out / 'results.json'}" + (f" and {png}" if png else ""))
-    return result
+    table = format_table(result) + "\n"
+    return finish(
+        "g3t_speed",
+        args,
+        argv,
+        result,
+        table=table,
+        started=t0,
+        plot=plot,
+        matmul_size=args.matmul_size,
+    )
 
 
 if __name__ == "__main__":

@@ -17,12 +17,12 @@ while velocity- and noise-prediction degrade, because a network of fixed width m
 carry a D-dimensional noise component through its output.
 
 Run: ``python -m examples.benchmarks.manifold`` (about 5 minutes on 2 CPU cores);
-``--quick`` for a smoke run; ``--out DIR`` for the table (Markdown), JSON and plot.
+``--quick`` for a smoke run; ``--out DIR`` for the tables (Markdown), JSON and plot. Each
+(D, prediction, seed) run is stored under ``<out>/units/`` as it finishes: a killed run resumes.
 """
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from pathlib import Path
@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from aml.flow import PREDICTIONS, LogitNormalTime, flow_matching_loss
 from aml.sampling import euler_sample
-from geometry.io.atomic import write_json
+from examples.benchmarks.common import finish, parser, start, unit
 
 DIMS = (2, 16, 64, 512)
 
@@ -83,23 +83,27 @@ def run_one(
     seed: int,
     *,
     steps: int,
-    batch: int,
+    batch_size: int,
     num_eval: int,
     lr: float,
     eval_steps: tuple[int, ...] = (4,),
+    device: str = "cpu",
 ) -> dict[str, float]:
+    """Train one denoiser and sample it; randomness is drawn on the CPU for every device."""
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     p = embedding(dim, seed)
-    model = ToyDenoiser(dim)
+    model = ToyDenoiser(dim).to(device)
+    pd = p.to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
     sampler = LogitNormalTime()
     t0 = time.perf_counter()
     for _ in range(steps):
-        a = sample_latent(batch, g) @ p.T
+        a = sample_latent(batch_size, g) @ p.T
         noise = torch.randn(a.shape, generator=g)
-        t = sampler(batch, generator=g)
+        t = sampler(batch_size, generator=g)
+        a, noise, t = a.to(device), noise.to(device), t.to(device)
         x_t = t[:, None] * a + (1 - t[:, None]) * noise
         loss = flow_matching_loss(model(x_t, t), a, noise, t, prediction=prediction)
         opt.zero_grad(set_to_none=True)
@@ -110,15 +114,15 @@ def run_one(
     model.eval()
     out: dict = {"final_loss": loss.item(), "train_seconds": train_s}
     with torch.no_grad():
-        noise = torch.randn(num_eval, dim, generator=g)
-        data = sample_latent(4 * num_eval, g) @ p.T
+        noise = torch.randn(num_eval, dim, generator=g).to(device)
+        data = (sample_latent(4 * num_eval, g) @ p.T).to(device)
         for n in eval_steps:
             x = euler_sample(model, noise, n, prediction=prediction)
             suffix = "" if n == 4 else f"@{n}"
-            out["off_manifold" + suffix] = (x - (x @ p) @ p.T).norm(dim=-1).mean().item()
+            out["off_manifold" + suffix] = (x - (x @ pd) @ pd.T).norm(dim=-1).mean().item()
             out["to_data" + suffix] = nearest_distance(x, data).mean().item()
             out["coverage" + suffix] = nearest_distance(data, x).mean().item()
-            out["samples_2d" + suffix] = (x @ p)[:400].tolist()
+            out["samples_2d" + suffix] = (x @ pd)[:400].cpu().tolist()
     return out
 
 
@@ -142,9 +146,6 @@ def markdown_table(
 
 
 def plot(results: dict, dims, path: Path, data_2d: Tensor, ref: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(
@@ -187,11 +188,10 @@ def plot(results: dict, dims, path: Path, data_2d: Tensor, ref: str) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    """Run the study; returns the document written to ``<out>/results.json``."""
+    ap = parser("manifold", __doc__.split("\n")[0], seeds=2, batch_size=256, device=True)
     ap.add_argument("--dims", type=int, nargs="+", default=list(DIMS))
-    ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=1500)
-    ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--num-eval", type=int, default=1000)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument(
@@ -201,29 +201,28 @@ def main(argv: list[str] | None = None) -> dict:
         help="also sample with this many Euler steps, to separate the prediction target from "
         "the few-step discretisation error",
     )
-    ap.add_argument("--out", type=Path, default=Path("outputs/manifold"))
-    ap.add_argument("--quick", action="store_true", help="tiny smoke run")
-    ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
     if args.quick:
         args.dims, args.seeds, args.steps, args.num_eval = [2, 16], 1, 30, 200
-    torch.set_num_threads(max(1, torch.get_num_threads()))
+    t0 = start(args)
+    kw = dict(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        num_eval=args.num_eval,
+        lr=args.lr,
+        eval_steps=(4, args.reference_steps),
+    )
     results: dict = {}
-    t0 = time.perf_counter()
     print(f"manifold study: D in {args.dims}, {args.seeds} seed(s), {args.steps} steps each")
     for d in args.dims:
         results[str(d)] = {}
         for pred in PREDICTIONS:
             runs = [
-                run_one(
-                    d,
-                    pred,
-                    s,
-                    steps=args.steps,
-                    batch=args.batch,
-                    num_eval=args.num_eval,
-                    lr=args.lr,
-                    eval_steps=(4, args.reference_steps),
+                unit(
+                    args.out,
+                    f"D{d}_{pred}_seed{s}",
+                    {"dim": d, "prediction": pred, "seed": s, **kw},
+                    lambda d=d, pred=pred, s=s: run_one(d, pred, s, device=args.device, **kw),
                 )
                 for s in range(args.seeds)
             ]
@@ -255,26 +254,20 @@ def main(argv: list[str] | None = None) -> dict:
         (f"off_manifold{ref}", f"to_data{ref}", f"coverage{ref}"),
         floor=data_floor,
     )
-    print("\n4 Euler steps:\n" + table)
     print(f"{args.reference_steps} Euler steps:\n" + table_ref)
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {
-        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-        "euler_steps": 4,
-        "total_seconds": time.perf_counter() - t0,
-        "data_floor": data_floor,
-        "torch": torch.__version__,
-        "results": results,
-    }
-    write_json(args.out / "results.json", report)
-    (args.out / "table.md").write_text(table)
     (args.out / "table_reference.md").write_text(table_ref)
-    if not args.no_plot:
-        data_2d = sample_latent(3000, torch.Generator().manual_seed(123))
-        plot(results, args.dims, args.out / "manifold.png", data_2d, ref)
-    print(f"wrote {args.out}/: results.json, table.md, table_reference.md", end="")
-    print("" if args.no_plot else ", manifold.png")
-    return report
+    data_2d = sample_latent(3000, torch.Generator().manual_seed(123))
+    print("4 Euler steps:")
+    return finish(
+        "manifold",
+        args,
+        argv,
+        {"euler_steps": 4, "data_floor": data_floor, "by_dim": results},
+        table=table,
+        started=t0,
+        plot=lambda doc, path: plot(results, args.dims, path, data_2d, ref),
+    )
 
 
 if __name__ == "__main__":

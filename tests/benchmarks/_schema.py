@@ -1,0 +1,26 @@
+"""The results-file schema every benchmark shares (examples.benchmarks.common)."""
+
+import json
+from pathlib import Path
+
+import torch
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def check_document(doc: dict, out: Path, name: str, argv: list[str]) -> dict:
+    """``doc`` (what ``main`` returned) is ``<out>/results.json`` and has the shared shape."""
+    saved = json.loads((out / "results.json").read_text())
+    assert saved == doc
+    assert set(saved) == {"command", "config", "environment", "results", "seconds"}
+    assert saved["command"] == ["python", "-m", f"examples.benchmarks.{name}", *argv]
+    assert saved["config"]["out"] == str(out) and saved["config"]["quick"] is True
+    env = saved["environment"]
+    assert env["torch"] == torch.__version__ and env["threads"] >= 1
+    assert env["matmul_gflops"]["float32"] > 0 and env["matmul_gflops"]["bfloat16"] > 0
+    if "device" in saved["config"]:
+        assert env["device"] == saved["config"]["device"]
+    assert saved["seconds"] > 0
+    assert (out / "table.md").read_text().startswith("|")
+    assert (out / "plot.png").read_bytes()[:8] == PNG
+    return saved["results"]
