@@ -50,7 +50,7 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from geometry.io.checkpoint import PretrainedMixin
-from geometry.layers.shapes import check_shape
+from geometry.layers.shapes import check_floating, check_shape
 
 __all__ = [
     "ACTIVATIONS",
@@ -194,13 +194,25 @@ class DPTHead(PretrainedMixin, nn.Module):
         frames_chunk_size: int | None = 8,
     ) -> None:
         super().__init__()
+        sizes = dict(
+            in_dim=in_dim,
+            features=features,
+            out_dim=out_dim,
+            patch_size=patch_size,
+            head_dim=head_dim,
+        )
+        for name, value in sizes.items():
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise TypeError(f"{name} must be an int; got {type(value).__name__} {value!r}")
+            if value < 1:
+                raise ValueError(f"{name} must be a positive int; got {value}")
         out_channels = (
             (features, 2 * features, 4 * features, 4 * features)
             if out_channels is None
             else tuple(int(c) for c in out_channels)
         )
-        if len(out_channels) != 4:
-            raise ValueError(f"out_channels must have four entries; got {out_channels}")
+        if len(out_channels) != 4 or min(out_channels) < 1:
+            raise ValueError(f"out_channels must be four positive ints; got {out_channels}")
         if activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {ACTIVATIONS}; got {activation!r}")
         if (activation == "sigmoid") != (max_depth is not None):
@@ -311,11 +323,13 @@ class DPTHead(PretrainedMixin, nn.Module):
 
         Returns:
             ``[B, k, H, W]`` (``[B, S, k, H, W]`` for frame inputs); with ``feature_only``
-            ``k = features``.
+            ``k = features``. An empty batch (``B = 0``) gives an empty output of that shape.
 
         Raises:
             ValueError: on a wrongly shaped token tensor, a grid that does not match the
                 token count, or a token list of the wrong length.
+            TypeError: on non-floating tokens, or tokens of another dtype than the head's
+                weights outside autocast.
         """
         maps = self._select(tokens)
         frames = maps[0].ndim == 4
@@ -323,6 +337,7 @@ class DPTHead(PretrainedMixin, nn.Module):
         dims: dict[str, int] = {}
         for i, t in enumerate(maps):
             check_shape(f"tokens[{i}]", t, spec, dims)
+            check_floating(f"tokens[{i}]", t, like=self.projects[0].weight)
         if not 0 <= patch_start_idx < dims["N"]:
             raise ValueError(f"patch_start_idx must be in [0, {dims['N']}); got {patch_start_idx}")
         grid_hw = self._grid(
@@ -336,15 +351,17 @@ class DPTHead(PretrainedMixin, nn.Module):
         if frames:
             flat = [rearrange(t, "b s n c -> (b s) n c") for t in flat]
         total = flat[0].shape[0]
-        chunk = self.frames_chunk_size or total
+        chunk = self.frames_chunk_size or max(total, 1)
         out = torch.cat(
-            [
+            [  # an empty batch runs once, giving an empty output [0, k, H, W]
                 self._forward_frames([t[i : i + chunk] for t in flat], grid_hw, out_hw)
-                for i in range(0, total, chunk)
+                for i in range(0, max(total, 1), chunk)
             ]
         )
         if frames:
-            out = rearrange(out, "(b s) k h w -> b s k h w", b=dims["B"])
+            out = out.reshape(
+                dims["B"], dims["S"], *out.shape[1:]
+            )  # [B, S, k, H, W]; B or S may be 0
         return out
 
     def _forward_frames(

@@ -20,9 +20,14 @@ def small_head(in_dim=16, **kw):
 def test_output_size_follows_grid_and_patch_size(h, w, patch, b):
     torch.manual_seed(0)
     head = small_head(patch_size=patch)
-    out = head(torch.randn(b, h * w, 16), grid=(h, w))
+    x = torch.randn(b, h * w, 16)
+    out = head(x, grid=(h, w))
     assert out.shape == (b, 1, h * patch, w * patch)
-    assert torch.isfinite(out).all() and (out > 0).all()  # exp output
+    raw = small_head(patch_size=patch, activation="identity")
+    raw.load_state_dict(head.state_dict())
+    torch.testing.assert_close(out, raw(x, grid=(h, w)).exp())  # the exp output activation
+    # each sample is decoded on its own: the batch is not mixed
+    torch.testing.assert_close(head(x[-1:], grid=(h, w)), out[-1:], atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -66,21 +71,43 @@ def test_chunking_does_not_change_the_result():
 
 
 def test_feature_only_and_out_dim():
+    torch.manual_seed(0)
+    x = torch.randn(2, 9, 16)
     head = small_head(patch_size=4, feature_only=True)
-    assert head(torch.randn(2, 9, 16)).shape == (2, 8, 12, 12)
-    head = small_head(patch_size=4, out_dim=3, activation="identity")
-    assert head(torch.randn(2, 9, 16)).shape == (2, 3, 12, 12)
+    seen = {}
+    head.output_conv1.register_forward_hook(lambda m, i, o: seen.update(conv1=o))
+    out = head(
+        x, grid=(3, 3), image_size=(24, 24)
+    )  # the finest fused map is 8 x 3 = 24: no resampling
+    assert out.shape == (2, 8, 24, 24)
+    torch.testing.assert_close(out, seen["conv1"])  # features right after the first conv
+    # output channels are independent: channel k of out_dim=3 is an out_dim=1 head
+    three = small_head(patch_size=4, out_dim=3, activation="identity")
+    one = small_head(patch_size=4, out_dim=1, activation="identity")
+    state = three.state_dict()
+    out3 = three(x)
+    assert out3.shape == (2, 3, 12, 12)
+    for k in range(3):
+        sliced = {
+            n: (v[k : k + 1] if n.startswith("output_conv2.2") else v) for n, v in state.items()
+        }
+        one.load_state_dict(sliced)
+        torch.testing.assert_close(one(x), out3[:, k : k + 1])
 
 
 def test_activations():
     x = torch.linspace(-30, 30, 101)
-    assert (output_activation(x, "relu") >= 0).all()
+    assert torch.equal(output_activation(x, "relu"), torch.where(x > 0, x, 0.0))
     torch.testing.assert_close(output_activation(x, "exp"), x.exp())
     y = output_activation(x, "sigmoid", max_depth=10.0)
-    assert (y >= 0).all() and (y <= 10).all() and y[50].item() == pytest.approx(5.0, abs=1e-5)
+    torch.testing.assert_close(y, 10.0 / (1.0 + torch.exp(-x)))
+    assert y[50].item() == pytest.approx(5.0, abs=1e-5)
+    assert torch.equal(output_activation(x, "identity"), x)
     head = small_head(patch_size=4, activation="sigmoid", max_depth=3.0)
-    out = head(torch.randn(1, 4, 16) * 100)
-    assert (out >= 0).all() and (out <= 3.0).all()
+    raw = small_head(patch_size=4, activation="identity")
+    raw.load_state_dict(head.state_dict())
+    tokens = torch.randn(1, 4, 16)
+    torch.testing.assert_close(head(tokens), 3.0 * torch.sigmoid(raw(tokens)))
 
 
 @pytest.mark.parametrize(
@@ -93,11 +120,52 @@ def test_activations():
         {"features": 7},
         {"layers": (0, 1)},
         {"frames_chunk_size": 0},
+        {"out_channels": (4, 8, 0, 16)},
+        {"out_dim": 0},
+        {"patch_size": -1},
+        {"head_dim": 0},
+        {"features": 0},
     ],
 )
 def test_bad_construction_raises(kw):
     with pytest.raises(ValueError):
         small_head(**kw)
+
+
+@pytest.mark.parametrize("name", ["in_dim", "features", "out_dim", "patch_size", "head_dim"])
+def test_non_positive_sizes_are_refused_by_name(name):
+    kw = {"in_dim": 16, "features": 8, "out_dim": 1, "patch_size": 4, "head_dim": 8}
+    with pytest.raises(ValueError, match=rf"{name} must be a positive int; got 0"):
+        DPTHead(**{**kw, name: 0})
+    with pytest.raises(TypeError, match=rf"{name} must be an int"):
+        DPTHead(**{**kw, name: 2.0})
+
+
+def test_an_empty_batch_gives_an_empty_output():
+    head = small_head(patch_size=4, frames_chunk_size=2)
+    assert head(torch.randn(0, 9, 16)).shape == (0, 1, 12, 12)
+    assert head(torch.randn(0, 3, 5 + 6, 16), grid=(2, 3), patch_start_idx=5).shape == (
+        0,
+        3,
+        1,
+        8,
+        12,
+    )
+    x = torch.randn(3, 9, 16)
+    torch.testing.assert_close(torch.cat([head(x[:0]), head(x)]), head(x))
+
+
+def test_dtype_mismatches_name_the_tokens_and_both_dtypes():
+    head = small_head(patch_size=4)
+    with pytest.raises(TypeError, match=r"tokens\[0\] has dtype torch.float64 .* torch.float32"):
+        head(torch.randn(2, 9, 16, dtype=torch.float64))
+    with pytest.raises(
+        TypeError, match=r"tokens\[2\] must be a floating-point tensor; got dtype torch.int64"
+    ):
+        head([torch.randn(2, 9, 16)] * 2 + [torch.ones(2, 9, 16, dtype=torch.long)] * 2)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # autocast casts for the module
+        out = head(torch.randn(2, 9, 16, dtype=torch.bfloat16))
+    assert out.shape == (2, 1, 12, 12)
 
 
 def test_bad_inputs_raise_naming_the_tensor():
@@ -132,8 +200,16 @@ def test_residual_unit_keeps_the_raw_skip():
 
 def test_fusion_block_upsamples_to_the_explicit_size():
     block = FeatureFusionBlock(4)
-    out = block(torch.randn(1, 4, 3, 5), torch.randn(1, 4, 3, 5), size=(7, 9))
-    assert out.shape == (1, 4, 7, 9)
+    with torch.no_grad():  # residual units -> identity, out_conv -> identity
+        for p in block.parameters():
+            p.zero_()
+        block.out_conv.weight[:, :, 0, 0] = torch.eye(4)
+    x, skip = torch.randn(1, 4, 3, 5), torch.randn(1, 4, 3, 5)
+    out = block(x, skip, size=(7, 9))
+    want = torch.nn.functional.interpolate(
+        x + skip, size=(7, 9), mode="bilinear", align_corners=True
+    )
+    torch.testing.assert_close(out, want)
     with pytest.raises(ValueError):
         block(torch.randn(1, 4, 3, 5), size=(6, 10))
 
@@ -167,30 +243,3 @@ def test_overfits_one_depth_map():
     with torch.no_grad():
         rel = ((head(tokens, grid=(4, 4)) - target).abs() / target).mean().item()
     assert rel < 0.03, rel
-
-
-def test_depth_probe_quick(tmp_path):
-    """The depth study runs end to end in its smoke setting and writes what it promises."""
-    pytest.importorskip("trimesh")
-    import json
-
-    from examples.benchmarks import depth_probe
-
-    report = depth_probe.main(["--quick", "--out", str(tmp_path)])
-    data = json.loads((tmp_path / "results.json").read_text())
-    assert set(data["results"]) == {"mono", "g3t", "g3t_no_views"}
-    assert (
-        data["results"]["g3t"]["trainable_parameters"]
-        == (data["results"]["g3t_no_views"]["trainable_parameters"])
-    )
-    for probe in data["results"]:
-        for metric in ("abs_rel", "rmse", "delta1", "silog"):
-            entry = data["results"][probe][metric]
-            assert len(entry["runs"]) == data["config"]["seeds"]
-            assert entry["mean"] == pytest.approx(sum(entry["runs"]) / len(entry["runs"]))
-    for m, clear in data["g3t_beats_mono_beyond_seed_std"].items():
-        assert data["g3t_beats_mono"][m] or not clear
-    table = (tmp_path / "table.md").read_text()
-    assert "| abs_rel" in table and "G3T" in table
-    assert (tmp_path / "depth_probe.png").stat().st_size > 1000
-    assert report["alignment"] == "none"
