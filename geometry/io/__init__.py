@@ -1,9 +1,13 @@
-"""Files: atomic writes, safetensors + JSON checkpoints, content digests, the latent cache."""
+"""Files: atomic writes, safetensors + JSON checkpoints (Hub layout), content digests, the latent
+cache."""
 
 from geometry.io.atomic import (
     atomic_write,
+    fsync_dir,
     load_tensors,
     read_json,
+    remove_stale_temporaries,
+    replace_dir,
     save_tensors,
     sha256_file,
     write_json,
@@ -18,9 +22,12 @@ __all__ = [
     "StaleCacheError",
     "atomic_write",
     "fingerprint_digest",
+    "fsync_dir",
     "load_tensors",
     "module_digest",
     "read_json",
+    "remove_stale_temporaries",
+    "replace_dir",
     "save_tensors",
     "sha256_file",
     "write_json",

@@ -1,15 +1,24 @@
-"""Atomic file writes: a temporary file in the same folder, fsynced, then renamed over the target.
+"""Atomic writes of files and folders: build under a temporary name, fsync, rename into place.
 
-A crash never leaves a half-written file under the real name. Nothing is pickled: tensors go
-through safetensors, everything else through JSON.
+A crash never leaves a half-written file under the real name, and every rename is followed by an
+fsync of the folder that holds it, so a power loss cannot undo it. Temporaries are named
+``.<name>.<pid>.<unix time>.<random>.tmp``: :func:`remove_stale_temporaries` deletes those whose
+writer is dead (or that are older than an hour), never a live writer's. Nothing is pickled:
+tensors go through safetensors, everything else through JSON.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
 import hashlib
 import json
 import os
-import tempfile
+import re
+import secrets
+import shutil
+import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -17,23 +26,171 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
+#: Temporaries older than this (seconds) are stale even if their pid is alive (pids are reused).
+STALE_AFTER = 3600.0
+
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<time>\d+)\.[0-9a-f]{8}\.(?P<kind>tmp|old)$")
+
+
+def temporary_name(path: str | os.PathLike, *, kind: str = "tmp") -> Path:
+    """A fresh sibling name for ``path`` that records this writer's pid and the time."""
+    path = Path(path)
+    stamp = f"{os.getpid()}.{int(time.time())}.{secrets.token_hex(4)}"
+    return path.with_name(f".{path.name}.{stamp}.{kind}")
+
+
+def fsync_dir(path: str | os.PathLike) -> None:
+    """fsync a folder, so that the renames and creations inside it survive a power loss."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's live process
+    return True
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
+
+
+def remove_stale_temporaries(
+    folder: str | os.PathLike, *, name: str | None = None, max_age: float = STALE_AFTER
+) -> list[Path]:
+    """Delete the temporaries in ``folder`` whose writer is dead or that are older than ``max_age``.
+
+    Args:
+        folder: where to look (not recursive).
+        name: only the temporaries of this target name (None: all of them).
+        max_age: seconds after which a temporary is stale even if its writer's pid is alive.
+
+    Returns:
+        The paths removed. An aside copy (``.old``) of a target that no longer exists is the only
+        committed copy of it: it is renamed back to the target instead of being removed.
+    """
+    folder = Path(folder)
+    removed = []
+    now = time.time()
+    try:
+        entries = list(folder.iterdir())
+    except FileNotFoundError:
+        return removed
+    for entry in entries:
+        match = _TEMP.match(entry.name)
+        if match is None or (name is not None and match["name"] != name):
+            continue
+        if _pid_alive(int(match["pid"])) and now - int(match["time"]) <= max_age:
+            continue
+        if match["kind"] == "old":
+            target = folder / match["name"]
+            if not target.exists():
+                try:
+                    os.rename(entry, target)  # restore the last committed copy
+                    fsync_dir(folder)
+                    continue
+                except OSError:
+                    continue  # another process restored or recreated it first
+        _remove(entry)
+        removed.append(entry)
+    return removed
+
 
 def atomic_write(path: str | os.PathLike, write: Callable[[str], None]) -> Path:
-    """Call ``write(tmp_path)`` then atomically rename ``tmp_path`` to ``path``."""
+    """Call ``write(tmp_path)`` then atomically rename ``tmp_path`` to ``path``.
+
+    The file is fsynced before the rename and its folder after it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = temporary_name(path)
+    os.close(os.open(tmp, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
     try:
-        write(tmp)
+        write(str(tmp))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        tmp.unlink(missing_ok=True)
         raise
+    fsync_dir(path.parent)
     return path
+
+
+_RENAME_EXCHANGE = 2
+_AT_FDCWD = -100
+
+
+def _exchange(a: str | os.PathLike, b: str | os.PathLike) -> None:
+    """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); OSError if unsupported."""
+    if not sys.platform.startswith("linux"):
+        raise OSError(errno.ENOSYS, "renameat2 is Linux only")
+    libc = ctypes.CDLL(None, use_errno=True)
+    renameat2 = getattr(libc, "renameat2", None)
+    if renameat2 is None:
+        raise OSError(errno.ENOSYS, "this C library has no renameat2")
+    renameat2.argtypes = [
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_uint,
+    ]
+    rc = renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
+    if rc != 0:
+        code = ctypes.get_errno()
+        raise OSError(code, os.strerror(code), str(a), None, str(b))
+
+
+def replace_dir(staged: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """Atomically put the complete folder ``staged`` in place of ``target`` (a folder or nothing).
+
+    On Linux the two folders are exchanged in one ``renameat2(RENAME_EXCHANGE)`` and the old one
+    is deleted. Elsewhere (or on a file system without it) the old folder is first renamed aside
+    to ``.<target>.<pid>.<time>.<random>.old``; a crash before the second rename leaves that
+    complete copy, which readers fall back to and :func:`remove_stale_temporaries` restores.
+    """
+    staged, target = Path(staged), Path(target)
+    for _ in range(100):  # a concurrent writer can make target appear or vanish between steps
+        if not target.exists():
+            try:
+                os.rename(staged, target)
+            except OSError as err:
+                if err.errno in (errno.ENOTEMPTY, errno.EEXIST):
+                    continue  # someone committed first: swap with theirs
+                raise
+            fsync_dir(target.parent)
+            return target
+        try:
+            _exchange(staged, target)
+        except FileNotFoundError:
+            continue
+        except OSError as err:
+            if err.errno not in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+                raise
+            aside = temporary_name(target, kind="old")
+            try:
+                os.rename(target, aside)
+            except FileNotFoundError:
+                continue
+            os.rename(staged, target)
+            fsync_dir(target.parent)
+            _remove(aside)
+            return target
+        fsync_dir(target.parent)
+        _remove(staged)  # now the old folder
+        return target
+    raise OSError(f"could not replace {target}: it keeps changing under concurrent writers")
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
