@@ -3,7 +3,8 @@
 Glossary: b batch, n VGGT tokens, v views, m latent tokens per view, c channels.
 
 Masks are bool with True = valid. ``None`` means "all valid" and is kept as ``None`` all the way
-to attention, so the unmasked call takes SDPA's fastest path.
+to attention, so the unmasked call takes SDPA's fastest path. Masked entries are replaced by zeros
+(:func:`geometry.layers.zero_masked`) before any arithmetic.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor
 
-from geometry.layers.shapes import check_mask, check_shape
+from geometry.layers.masking import zero_masked
+from geometry.layers.shapes import check_floating, check_mask, check_shape
 
 ViewLatents = Tensor | Sequence[Tensor]
 
@@ -29,15 +31,21 @@ class FuserInputs(NamedTuple):
 
 
 def stack_views(
-    view_latents: ViewLatents, *, num_views: int, latent_dim: int, dims: dict[str, int]
+    view_latents: ViewLatents,
+    *,
+    num_views: int,
+    latent_dim: int,
+    dims: dict[str, int],
+    dtype: torch.dtype,
 ) -> Tensor:
     """``view_latents`` as one ``[B, V, M, Cz]`` tensor.
 
     A sequence of per-view ``[B, M, Cz]`` tensors is checked view by view (so views with
-    different ``M`` fail naming ``view_latents[i]``) and stacked.
+    different ``M`` or dtype fail naming ``view_latents[i]``) and stacked.
     """
     if isinstance(view_latents, Tensor):
         check_shape("view_latents", view_latents, ("B", num_views, "M", latent_dim), dims)
+        check_floating("view_latents", view_latents, like=dtype)
         return view_latents
     if not isinstance(view_latents, Sequence) or isinstance(view_latents, str):
         raise ValueError(
@@ -50,6 +58,7 @@ def stack_views(
         )
     for i, z in enumerate(view_latents):
         check_shape(f"view_latents[{i}]", z, ("B", "M", latent_dim), dims)
+        check_floating(f"view_latents[{i}]", z, like=dtype)
     return torch.stack(list(view_latents), dim=1)
 
 
@@ -62,32 +71,24 @@ def check_fuser_inputs(
     vggt_dim: int,
     latent_dim: int,
     num_views: int,
+    dtype: torch.dtype,
 ) -> FuserInputs:
-    """Check shapes and masks; replace masked inputs by zeros.
+    """Check shapes, dtypes (against the module's ``dtype``) and masks; zero masked inputs.
 
-    Zeroing masked tokens at the boundary means padding may hold anything (even NaN) without
-    reaching the output: attention weights of masked keys are exactly zero, but ``0 * NaN``
-    would still be NaN.
+    Zeroing at the boundary means padding may hold anything (even NaN or inf) without reaching
+    the output or any gradient: the projections never see it.
     """
     dims = check_shape("vggt_tokens", vggt_tokens, ("B", "N", vggt_dim))
-    views = stack_views(view_latents, num_views=num_views, latent_dim=latent_dim, dims=dims)
+    check_floating("vggt_tokens", vggt_tokens, like=dtype)
+    views = stack_views(
+        view_latents, num_views=num_views, latent_dim=latent_dim, dims=dims, dtype=dtype
+    )
     if vggt_mask is not None:
         check_mask("vggt_mask", vggt_mask, ("B", "N"), dims)
-        vggt_tokens = zero_invalid(vggt_tokens, vggt_mask)
     if view_mask is not None:
         check_mask("view_mask", view_mask, ("B", num_views), dims)
-        views = zero_masked_views(views, view_mask)
-    return FuserInputs(vggt_tokens, views, vggt_mask, view_mask, dims)
-
-
-def zero_invalid(x: Tensor, mask: Tensor | None) -> Tensor:
-    """``x [B, n, C]`` with the tokens where ``mask [B, n]`` is False set to zero."""
-    return x if mask is None else torch.where(mask[..., None], x, 0)
-
-
-def zero_masked_views(z: Tensor, view_mask: Tensor | None) -> Tensor:
-    """``z [B, V, M, C]`` with the views where ``view_mask [B, V]`` is False set to zero."""
-    return z if view_mask is None else torch.where(view_mask[:, :, None, None], z, 0)
+    views = zero_masked(views, view_mask)
+    return FuserInputs(zero_masked(vggt_tokens, vggt_mask), views, vggt_mask, view_mask, dims)
 
 
 def joint_mask(

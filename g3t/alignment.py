@@ -16,21 +16,17 @@ any valid token, and are returned as zeros.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
+from typing import Any
 
 from einops import rearrange
 from torch import Tensor, nn
 
-from g3t._inputs import (
-    ViewLatents,
-    cat_tokens,
-    check_fuser_inputs,
-    joint_mask,
-    zero_invalid,
-    zero_masked_views,
-)
+from g3t._inputs import ViewLatents, cat_tokens, check_fuser_inputs, joint_mask
 from g3t.blocks import SelfAttentionBlock
 from g3t.embeddings import InputEmbedding
+from g3t.options import BlockOptions, EmbeddingOptions
+from geometry.layers.masking import zero_masked
 
 __all__ = ["CrossViewAlignment"]
 
@@ -44,15 +40,8 @@ class CrossViewAlignment(nn.Module):
         dim: model channels ``C``.
         num_heads: attention heads.
         num_views: views ``V``.
-        qkv_bias: bias in the Q, K, V projections.
-        pre_norm: LayerNorm before attention (option; the paper has none).
-        ffn: residual feed-forward after attention (option).
-        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
-        source_embed: learned embedding per source, VGGT and each view (option).
-        pos_embed: 2-D sin-cos positional embeddings over the token grids (option).
-        vggt_grid: ``(h, w)`` of the VGGT tokens; ``None`` infers a square grid.
-        latent_grid: ``(h, w)`` of each view's latent tokens; ``None`` infers a square grid.
-        fused_attn: SDPA (True) or the plain-math reference path.
+        block: :class:`~g3t.options.BlockOptions` of the attention block (or a dict).
+        embedding: :class:`~g3t.options.EmbeddingOptions` of the input embedding (or a dict).
 
     Attributes:
         embed: :class:`~g3t.embeddings.InputEmbedding` holding ``W_v`` (``embed.proj_vggt``)
@@ -68,44 +57,17 @@ class CrossViewAlignment(nn.Module):
         *,
         num_heads: int = 8,
         num_views: int = 2,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        source_embed: bool = False,
-        pos_embed: bool = False,
-        vggt_grid: Sequence[int] | None = None,
-        latent_grid: Sequence[int] | None = None,
-        fused_attn: bool = True,
+        block: BlockOptions | Mapping[str, Any] | None = None,
+        embedding: EmbeddingOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1; got {num_views}")
-        self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
-            vggt_dim,
-            latent_dim,
-            dim,
-            num_views,
-        )
+        self.vggt_dim, self.latent_dim, self.num_views = vggt_dim, latent_dim, num_views
         self.embed = InputEmbedding(
-            vggt_dim,
-            latent_dim,
-            dim,
-            num_views=num_views,
-            source_embed=source_embed,
-            pos_embed=pos_embed,
-            vggt_grid=vggt_grid,
-            latent_grid=latent_grid,
+            vggt_dim, latent_dim, dim, num_views=num_views, options=embedding
         )
-        self.block = SelfAttentionBlock(
-            dim,
-            num_heads=num_heads,
-            qkv_bias=qkv_bias,
-            pre_norm=pre_norm,
-            ffn=ffn,
-            mlp_ratio=mlp_ratio,
-            fused_attn=fused_attn,
-        )
+        self.block = SelfAttentionBlock(dim, num_heads=num_heads, options=block)
 
     def forward(
         self,
@@ -135,21 +97,19 @@ class CrossViewAlignment(nn.Module):
             vggt_dim=self.vggt_dim,
             latent_dim=self.latent_dim,
             num_views=self.num_views,
+            dtype=self.embed.proj_vggt.weight.dtype,
         )
         b, n, m = inp.dims["B"], inp.dims["N"], inp.dims["M"]
         v, z = self.embed(inp.vggt, inp.views)
-        x = self.block(
-            cat_tokens(v, z),
-            key_mask=joint_mask(
-                inp.vggt_mask,
-                inp.view_mask,
-                batch=b,
-                num_vggt=n,
-                num_views=self.num_views,
-                num_latent=m,
-                device=v.device,
-            ),
+        key_mask = joint_mask(
+            inp.vggt_mask,
+            inp.view_mask,
+            batch=b,
+            num_vggt=n,
+            num_views=self.num_views,
+            num_latent=m,
+            device=v.device,
         )
-        v = zero_invalid(x[:, :n], inp.vggt_mask)
+        x = self.block(cat_tokens(v, z), key_mask=key_mask)
         z = rearrange(x[:, n:], "b (v m) c -> b v m c", v=self.num_views)
-        return v, zero_masked_views(z, inp.view_mask)
+        return zero_masked(x[:, :n], inp.vggt_mask), zero_masked(z, inp.view_mask)

@@ -4,9 +4,10 @@ Glossary: b batch, n VGGT tokens, v views, m latent tokens per view, c model cha
 cv VGGT channels, cz latent channels.
 
 Every fuser projects with ``W_v`` and a shared ``W_z`` (the same :class:`InputEmbedding` as G3T,
-with the same options), mixes the views with a *uniform* weight over the valid views (none of
-them has a learned gate; ``G3TOutput.gate`` reports that uniform mixture) and returns
-``tokens [b, n + m, c]``:
+with the same :class:`~g3t.options.EmbeddingOptions`; its attention blocks take G3T's
+:class:`~g3t.options.BlockOptions`), mixes the views with a *uniform* weight over the valid
+views (none of them has a learned gate; ``G3TOutput.gate`` reports that uniform mixture) and
+returns ``tokens [b, n + m, c]``:
 
 - :class:`ConcatFuser`: no interaction, ``[W_v phi ; mean_v W_z z_v]``.
 - :class:`CrossAttentionFuser`: VGGT tokens query all views' latents,
@@ -22,28 +23,23 @@ positions are zero, a sample with no valid view keeps only its VGGT tokens.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
-from g3t._inputs import (
-    FuserInputs,
-    ViewLatents,
-    check_fuser_inputs,
-    concat_mask,
-    latent_mask,
-    zero_invalid,
-    zero_masked_views,
-)
+from g3t._inputs import FuserInputs, ViewLatents, check_fuser_inputs, concat_mask, latent_mask
 from g3t.alignment import CrossViewAlignment
 from g3t.blocks import CrossAttentionBlock
 from g3t.embeddings import InputEmbedding
 from g3t.gating import mix_views, softmax_gate
-from g3t.model import G3TOutput, _grid
+from g3t.model import G3TOutput
+from g3t.options import BlockOptions, EmbeddingOptions
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.masking import zero_masked
 
 __all__ = [
     "BASELINES",
@@ -83,8 +79,9 @@ def uniform_gate(
 class _Fuser(PretrainedMixin, nn.Module):
     """Shared constructor, boundary checks and output assembly of the ablation fusers.
 
-    Subclasses build their layers in ``_build`` and implement ``_align`` (first stage) and
-    optionally ``_refine`` (after the uniform view mixture).
+    The arguments are :class:`~g3t.G3T`'s without the gate's. Subclasses build their layers in
+    ``_build`` and implement ``_align`` (first stage) and optionally ``_refine`` (after the
+    uniform view mixture).
     """
 
     def __init__(
@@ -95,48 +92,30 @@ class _Fuser(PretrainedMixin, nn.Module):
         *,
         num_heads: int = 8,
         num_views: int = 2,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        source_embed: bool = False,
-        pos_embed: bool = False,
-        vggt_grid: Sequence[int] | None = None,
-        latent_grid: Sequence[int] | None = None,
-        fused_attn: bool = True,
+        block: BlockOptions | Mapping[str, Any] | None = None,
+        embedding: EmbeddingOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         if num_views < 1:
             raise ValueError(f"num_views must be >= 1; got {num_views}")
-        vggt_grid, latent_grid = _grid(vggt_grid), _grid(latent_grid)
-        self.config.update(vggt_grid=vggt_grid, latent_grid=latent_grid)
+        block = BlockOptions.resolve(block, name="block")
+        embedding = EmbeddingOptions.resolve(embedding, name="embedding")
+        self.config.update(block=block, embedding=embedding)  # saved in full
         self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
             vggt_dim,
             latent_dim,
             dim,
             num_views,
         )
-        self._build(**self.config)
+        self._build(num_heads=num_heads, block=block, embedding=embedding)
 
-    def _build(self, **config) -> None:
+    def _build(self, *, num_heads: int, block: BlockOptions, embedding: EmbeddingOptions) -> None:
         raise NotImplementedError
 
-    def _embedding(self, config: dict) -> InputEmbedding:
+    def _embedding(self, embedding: EmbeddingOptions) -> InputEmbedding:
         return InputEmbedding(
-            config["vggt_dim"],
-            config["latent_dim"],
-            config["dim"],
-            num_views=config["num_views"],
-            source_embed=config["source_embed"],
-            pos_embed=config["pos_embed"],
-            vggt_grid=config["vggt_grid"],
-            latent_grid=config["latent_grid"],
+            self.vggt_dim, self.latent_dim, self.dim, num_views=self.num_views, options=embedding
         )
-
-    @staticmethod
-    def _attn_kwargs(config: dict) -> dict:
-        keys = ("num_heads", "qkv_bias", "pre_norm", "ffn", "mlp_ratio", "fused_attn")
-        return {k: config[k] for k in keys}
 
     def _align(self, inp: FuserInputs) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
@@ -146,7 +125,7 @@ class _Fuser(PretrainedMixin, nn.Module):
     ) -> Tensor:
         b, n, m = vggt.shape[0], vggt.shape[1], fused.shape[1]
         mask = concat_mask(vggt_mask, z_mask, batch=b, sizes=(n, m), device=vggt.device)
-        return zero_invalid(torch.cat([vggt, fused], dim=1), mask)
+        return zero_masked(torch.cat([vggt, fused], dim=1), mask)
 
     def forward(
         self,
@@ -177,10 +156,11 @@ class _Fuser(PretrainedMixin, nn.Module):
             vggt_dim=self.vggt_dim,
             latent_dim=self.latent_dim,
             num_views=self.num_views,
+            dtype=next(self.parameters()).dtype,
         )
         b, n, m = inp.dims["B"], inp.dims["N"], inp.dims["M"]
         v, z = self._align(inp)
-        v, z = zero_invalid(v, inp.vggt_mask), zero_masked_views(z, inp.view_mask)
+        v, z = zero_masked(v, inp.vggt_mask), zero_masked(z, inp.view_mask)
         gate = uniform_gate(
             inp.view_mask, batch=b, num_latent=m, num_views=self.num_views, device=v.device
         )
@@ -194,12 +174,12 @@ class _Fuser(PretrainedMixin, nn.Module):
 class ConcatFuser(_Fuser):
     """Concatenation: ``[W_v phi ; mean_v W_z z_v]``, no attention.
 
-    Args are those of :class:`~g3t.G3T` without the gate's; the attention options are
+    Args are those of :class:`~g3t.G3T` without the gate's; ``num_heads`` and ``block`` are
     accepted (and unused) so every fuser builds from one config.
     """
 
-    def _build(self, **config) -> None:
-        self.embed = self._embedding(config)
+    def _build(self, *, num_heads: int, block: BlockOptions, embedding: EmbeddingOptions) -> None:
+        self.embed = self._embedding(embedding)
 
     def _align(self, inp: FuserInputs) -> tuple[Tensor, Tensor]:
         return self.embed(inp.vggt, inp.views)
@@ -212,9 +192,9 @@ class CrossAttentionFuser(_Fuser):
     ``[phi' ; mean_v W_z z_v]``. Args are those of :class:`~g3t.G3T` without the gate's.
     """
 
-    def _build(self, **config) -> None:
-        self.embed = self._embedding(config)
-        self.block = CrossAttentionBlock(config["dim"], **self._attn_kwargs(config))
+    def _build(self, *, num_heads: int, block: BlockOptions, embedding: EmbeddingOptions) -> None:
+        self.embed = self._embedding(embedding)
+        self.block = CrossAttentionBlock(self.dim, num_heads=num_heads, options=block)
 
     def _align(self, inp: FuserInputs) -> tuple[Tensor, Tensor]:
         v, z = self.embed(inp.vggt, inp.views)
@@ -232,9 +212,9 @@ class InverseCrossAttentionFuser(_Fuser):
     those of :class:`~g3t.G3T` without the gate's.
     """
 
-    def _build(self, **config) -> None:
-        self.embed = self._embedding(config)
-        self.block = CrossAttentionBlock(config["dim"], **self._attn_kwargs(config))
+    def _build(self, *, num_heads: int, block: BlockOptions, embedding: EmbeddingOptions) -> None:
+        self.embed = self._embedding(embedding)
+        self.block = CrossAttentionBlock(self.dim, num_heads=num_heads, options=block)
 
     def _align(self, inp: FuserInputs) -> tuple[Tensor, Tensor]:
         v, z = self.embed(inp.vggt, inp.views)
@@ -253,20 +233,17 @@ class SelfAttentionFuser(_Fuser):
         refinement: :class:`~g3t.refinement.ConsistencyRefinement`.
     """
 
-    def _build(self, **config) -> None:
-        attn = self._attn_kwargs(config)
+    def _build(self, *, num_heads: int, block: BlockOptions, embedding: EmbeddingOptions) -> None:
         self.alignment = CrossViewAlignment(
-            config["vggt_dim"],
-            config["latent_dim"],
-            config["dim"],
-            num_views=config["num_views"],
-            source_embed=config["source_embed"],
-            pos_embed=config["pos_embed"],
-            vggt_grid=config["vggt_grid"],
-            latent_grid=config["latent_grid"],
-            **attn,
+            self.vggt_dim,
+            self.latent_dim,
+            self.dim,
+            num_heads=num_heads,
+            num_views=self.num_views,
+            block=block,
+            embedding=embedding,
         )
-        self.refinement = ConsistencyRefinement(config["dim"], **attn)
+        self.refinement = ConsistencyRefinement(self.dim, num_heads=num_heads, block=block)
 
     def _align(self, inp: FuserInputs) -> tuple[Tensor, Tensor]:
         return self.alignment(inp.vggt, inp.views, vggt_mask=inp.vggt_mask, view_mask=inp.view_mask)

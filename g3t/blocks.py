@@ -2,18 +2,20 @@
 
 Glossary: b batch, n query tokens, m key tokens, c channels.
 
-The paper's stages are a bare residual attention, ``x = MHSA(x) + x``. Two options deviate from
-it, both off by default: a pre-LayerNorm before attention (``pre_norm``) and a residual
-feed-forward after it (``ffn``, ``x = x + FFN(LN(x))`` with ``pre_norm``, ``x + FFN(x)``
-without). A disabled part is ``nn.Identity`` so ``forward`` has no branches. Attention is
-:class:`geometry.layers.MultiHeadAttention`, so every block has its own ``fused_attn`` switch
-between SDPA and the plain-math reference path.
+The paper's stages are a bare residual attention, ``x = MHSA(x) + x``. The deviations, a
+pre-LayerNorm and a residual feed-forward (``x + FFN(LN(x))`` with ``pre_norm``, ``x + FFN(x)``
+without), come from :class:`~g3t.options.BlockOptions`, off by default. A disabled part is
+``nn.Identity`` so ``forward`` has no branches.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from torch import Tensor, nn
 
+from g3t.options import BlockOptions
 from geometry.layers import FeedForward, MultiHeadAttention
 
 __all__ = ["CrossAttentionBlock", "Residual", "SelfAttentionBlock"]
@@ -30,11 +32,15 @@ class Residual(nn.Module):
         return x + self.fn(x)
 
 
-def _ffn(dim: int, *, ffn: bool, pre_norm: bool, mlp_ratio: float, norm_layer) -> nn.Module:
-    if not ffn:
+def _norm(dim: int, options: BlockOptions) -> nn.Module:
+    return nn.LayerNorm(dim) if options.pre_norm else nn.Identity()
+
+
+def _ffn(dim: int, options: BlockOptions) -> nn.Module:
+    if not options.ffn:
         return nn.Identity()
-    norm = norm_layer(dim) if pre_norm else nn.Identity()
-    return Residual(nn.Sequential(norm, FeedForward(dim, int(dim * mlp_ratio))))
+    hidden = int(dim * options.mlp_ratio)
+    return Residual(nn.Sequential(_norm(dim, options), FeedForward(dim, hidden)))
 
 
 class SelfAttentionBlock(nn.Module):
@@ -43,12 +49,7 @@ class SelfAttentionBlock(nn.Module):
     Args:
         dim: channels ``c``.
         num_heads: attention heads.
-        qkv_bias: bias in the Q, K, V projections.
-        pre_norm: LayerNorm before attention (and before the FFN).
-        ffn: residual feed-forward after attention.
-        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
-        fused_attn: SDPA (True) or the plain-math reference path.
-        norm_layer: the norm class used when ``pre_norm``.
+        options: :class:`~g3t.options.BlockOptions` (or a dict of its fields).
     """
 
     def __init__(
@@ -56,19 +57,13 @@ class SelfAttentionBlock(nn.Module):
         dim: int,
         *,
         num_heads: int = 8,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        fused_attn: bool = True,
-        norm_layer: type[nn.Module] = nn.LayerNorm,
+        options: BlockOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        self.norm = norm_layer(dim) if pre_norm else nn.Identity()
-        self.attn = MultiHeadAttention(
-            dim, num_heads=num_heads, qkv_bias=qkv_bias, fused_attn=fused_attn
-        )
-        self.ffn = _ffn(dim, ffn=ffn, pre_norm=pre_norm, mlp_ratio=mlp_ratio, norm_layer=norm_layer)
+        options = BlockOptions.resolve(options, name="options")
+        self.norm = _norm(dim, options)
+        self.attn = MultiHeadAttention(dim, num_heads=num_heads, fused_attn=options.fused_attn)
+        self.ffn = _ffn(dim, options)
 
     def forward(self, x: Tensor, *, key_mask: Tensor | None = None) -> Tensor:
         """Self-attention over ``x [B, n, C]``.
@@ -90,12 +85,8 @@ class CrossAttentionBlock(nn.Module):
     Args:
         dim: channels ``c`` of queries and context.
         num_heads: attention heads.
-        qkv_bias: bias in the Q, K, V projections.
-        pre_norm: LayerNorm on queries and on the context before attention.
-        ffn: residual feed-forward after attention.
-        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
-        fused_attn: SDPA (True) or the plain-math reference path.
-        norm_layer: the norm class used when ``pre_norm``.
+        options: :class:`~g3t.options.BlockOptions` (or a dict of its fields); ``pre_norm``
+            normalises the queries and the context.
     """
 
     def __init__(
@@ -103,20 +94,14 @@ class CrossAttentionBlock(nn.Module):
         dim: int,
         *,
         num_heads: int = 8,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        fused_attn: bool = True,
-        norm_layer: type[nn.Module] = nn.LayerNorm,
+        options: BlockOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        self.norm = norm_layer(dim) if pre_norm else nn.Identity()
-        self.norm_context = norm_layer(dim) if pre_norm else nn.Identity()
-        self.attn = MultiHeadAttention(
-            dim, num_heads=num_heads, qkv_bias=qkv_bias, fused_attn=fused_attn
-        )
-        self.ffn = _ffn(dim, ffn=ffn, pre_norm=pre_norm, mlp_ratio=mlp_ratio, norm_layer=norm_layer)
+        options = BlockOptions.resolve(options, name="options")
+        self.norm = _norm(dim, options)
+        self.norm_context = _norm(dim, options)
+        self.attn = MultiHeadAttention(dim, num_heads=num_heads, fused_attn=options.fused_attn)
+        self.ffn = _ffn(dim, options)
 
     def forward(self, x: Tensor, context: Tensor, *, key_mask: Tensor | None = None) -> Tensor:
         """Attend from ``x [B, n, C]`` to ``context [B, m, C]``.

@@ -15,12 +15,14 @@ The paper's equations project VGGT tokens with a dedicated ``W_v`` and every vie
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from einops import rearrange
 from torch import Tensor, nn
 
+from g3t.options import EmbeddingOptions
 from geometry.layers.shapes import check_shape
 
 __all__ = [
@@ -155,11 +157,8 @@ class InputEmbedding(nn.Module):
         latent_dim: latent channels ``cz``.
         dim: model channels ``c``.
         num_views: number of views ``v`` (sizes the source embeddings).
-        source_embed: add a learned embedding per source (VGGT, each view).
-        pos_embed: add 2-D sin-cos positional embeddings over the token grids; every view uses
-            the same latent grid.
-        vggt_grid: ``(h, w)`` of the VGGT tokens; ``None`` infers a square grid.
-        latent_grid: ``(h, w)`` of each view's latent tokens; ``None`` infers a square grid.
+        options: :class:`~g3t.options.EmbeddingOptions` (or a dict of its fields); with
+            ``pos_embed`` every view uses the same latent grid.
     """
 
     def __init__(
@@ -169,12 +168,10 @@ class InputEmbedding(nn.Module):
         dim: int,
         *,
         num_views: int = 2,
-        source_embed: bool = False,
-        pos_embed: bool = False,
-        vggt_grid: Sequence[int] | None = None,
-        latent_grid: Sequence[int] | None = None,
+        options: EmbeddingOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
+        options = EmbeddingOptions.resolve(options, name="options")
         self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
             vggt_dim,
             latent_dim,
@@ -183,14 +180,15 @@ class InputEmbedding(nn.Module):
         )
         self.proj_vggt = nn.Linear(vggt_dim, dim)  # W_v
         self.proj_latent = nn.Linear(latent_dim, dim)  # W_z, shared by all views
-        self.vggt_source = LearnedOffset(dim) if source_embed else nn.Identity()
-        self.view_source = LearnedOffset(num_views, 1, dim) if source_embed else nn.Identity()
-        if pos_embed:
+        source = options.source_embed
+        self.vggt_source = LearnedOffset(dim) if source else nn.Identity()
+        self.view_source = LearnedOffset(num_views, 1, dim) if source else nn.Identity()
+        if options.pos_embed:
             self.vggt_pos = GridPositionEmbedding(
-                dim, grid=vggt_grid, name="vggt_tokens", option="vggt_grid"
+                dim, grid=options.vggt_grid, name="vggt_tokens", option="vggt_grid"
             )
             self.latent_pos = GridPositionEmbedding(
-                dim, grid=latent_grid, name="view_latents", option="latent_grid"
+                dim, grid=options.latent_grid, name="view_latents", option="latent_grid"
             )
         else:
             self.vggt_pos = nn.Identity()

@@ -25,7 +25,7 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from g3t._inputs import zero_masked_views
+from geometry.layers.masking import zero_masked
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["AdaptiveViewGate", "mix_views", "sigmoid_gate", "softmax_gate"]
@@ -50,6 +50,7 @@ def sigmoid_gate(logit: Tensor, view_mask: Tensor | None = None) -> Tensor:
     if view_mask is None:
         return weights
     check_mask("view_mask", view_mask, ("B", 2), dims)
+    # The gate's own rule, not zero_masked: the surviving view takes weight 1, not G or 1 - G.
     both = view_mask.all(dim=-1)[:, None, None]
     return torch.where(both, weights, view_mask[:, None, :].to(weights.dtype))
 
@@ -71,7 +72,9 @@ def softmax_gate(logits: Tensor, view_mask: Tensor | None = None) -> Tensor:
     check_mask("view_mask", view_mask, ("B", "V"), dims)
     valid = view_mask[:, None, :]
     any_valid = view_mask.any(dim=-1)[:, None, None]
-    safe = valid | ~any_valid  # all-masked rows: a finite softmax, zeroed below
+    # The gate's own rule: masked views leave the softmax (-inf logits); a sample with no valid
+    # view takes a finite softmax over all views, zeroed below, so no NaN reaches the gradient.
+    safe = valid | ~any_valid
     weights = logits.masked_fill(~safe, float("-inf")).softmax(dim=-1)
     return torch.where(valid, weights, 0)
 
@@ -147,7 +150,7 @@ class AdaptiveViewGate(nn.Module):
         dims = check_shape("aligned_views", aligned_views, ("B", self.num_views, "M", self.dim))
         if view_mask is not None:
             check_mask("view_mask", view_mask, ("B", self.num_views), dims)
-        z = zero_masked_views(aligned_views, view_mask)
+        z = zero_masked(aligned_views, view_mask)
         return self.mlp(rearrange(z, "b v m c -> b m (v c)")).float()
 
     def forward(
@@ -167,5 +170,5 @@ class AdaptiveViewGate(nn.Module):
             gate = sigmoid_gate(logits, view_mask)
         else:
             gate = softmax_gate(logits, view_mask)
-        z = zero_masked_views(aligned_views, view_mask)
+        z = zero_masked(aligned_views, view_mask)
         return mix_views(gate, z), gate

@@ -17,14 +17,16 @@ them invalid for the next layer.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from torch import Tensor, nn
 
 from g3t._inputs import ViewLatents, check_fuser_inputs, concat_mask, latent_mask
 from g3t.alignment import CrossViewAlignment
 from g3t.gating import AdaptiveViewGate
+from g3t.options import BlockOptions, EmbeddingOptions
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
 
@@ -55,19 +57,12 @@ class G3TOutput:
     mask: Tensor | None = None
 
 
-def _grid(grid: Sequence[int] | None) -> list[int] | None:
-    if grid is None:
-        return None
-    if len(grid) != 2:
-        raise ValueError(f"a token grid is (height, width); got {tuple(grid)}")
-    return [int(grid[0]), int(grid[1])]
-
-
 class G3T(PretrainedMixin, nn.Module):
     """Geometry-Guided Gated Transformer.
 
     The defaults are the paper's equations: no norms, no feed-forward, no embeddings besides
-    the projections ``W_v`` and ``W_z``. Each deviation is a keyword, off by default.
+    the projections ``W_v`` and ``W_z``. The deviations are fields of the two options objects,
+    each off by default and documented once there.
 
     Args:
         vggt_dim: VGGT channels ``Cv`` (2048 for VGGT's last layer).
@@ -78,15 +73,10 @@ class G3T(PretrainedMixin, nn.Module):
         gate_form: ``"sigmoid"`` (paper, two views) or ``"softmax"`` (any ``V``); ``None``
             picks sigmoid for two views, softmax otherwise.
         gate_hidden_dim: hidden channels of the gate MLP (defaults to ``dim``).
-        qkv_bias: bias in the Q, K, V projections.
-        pre_norm: LayerNorm before each attention (option).
-        ffn: residual feed-forward after each attention (option).
-        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
-        source_embed: learned embedding per source, VGGT and each view (option).
-        pos_embed: 2-D sin-cos positional embeddings over the token grids (option).
-        vggt_grid: ``(h, w)`` of the VGGT tokens; ``None`` infers a square grid.
-        latent_grid: ``(h, w)`` of each view's latent tokens; ``None`` infers a square grid.
-        fused_attn: SDPA (True) or the plain-math reference path, in every attention.
+        block: :class:`~g3t.options.BlockOptions` of both attention blocks (or a dict of its
+            fields); ``None`` is the paper's bare ``x = MHSA(x) + x``.
+        embedding: :class:`~g3t.options.EmbeddingOptions` of the input embedding (or a dict);
+            ``None`` is the paper's projections alone.
 
     Attributes:
         alignment: :class:`~g3t.alignment.CrossViewAlignment`.
@@ -95,7 +85,8 @@ class G3T(PretrainedMixin, nn.Module):
 
     Example:
         >>> import torch
-        >>> model = G3T(32, 16, 64, num_heads=4)
+        >>> from g3t import G3T, BlockOptions
+        >>> model = G3T(32, 16, 64, num_heads=4, block=BlockOptions(ffn=True))
         >>> out = model(torch.randn(2, 9, 32), torch.randn(2, 2, 4, 16))
         >>> tuple(out.tokens.shape), tuple(out.gate.shape)
         ((2, 13, 64), (2, 4, 2))
@@ -111,48 +102,32 @@ class G3T(PretrainedMixin, nn.Module):
         num_views: int = 2,
         gate_form: str | None = None,
         gate_hidden_dim: int | None = None,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        source_embed: bool = False,
-        pos_embed: bool = False,
-        vggt_grid: Sequence[int] | None = None,
-        latent_grid: Sequence[int] | None = None,
-        fused_attn: bool = True,
+        block: BlockOptions | Mapping[str, Any] | None = None,
+        embedding: EmbeddingOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
-        vggt_grid, latent_grid = _grid(vggt_grid), _grid(latent_grid)
-        self.config.update(vggt_grid=vggt_grid, latent_grid=latent_grid)
+        block = BlockOptions.resolve(block, name="block")
+        embedding = EmbeddingOptions.resolve(embedding, name="embedding")
+        self.config.update(block=block, embedding=embedding)  # saved in full
         self.vggt_dim, self.latent_dim, self.dim, self.num_views = (
             vggt_dim,
             latent_dim,
             dim,
             num_views,
         )
-        attn = dict(
-            num_heads=num_heads,
-            qkv_bias=qkv_bias,
-            pre_norm=pre_norm,
-            ffn=ffn,
-            mlp_ratio=mlp_ratio,
-            fused_attn=fused_attn,
-        )
         self.alignment = CrossViewAlignment(
             vggt_dim,
             latent_dim,
             dim,
+            num_heads=num_heads,
             num_views=num_views,
-            source_embed=source_embed,
-            pos_embed=pos_embed,
-            vggt_grid=vggt_grid,
-            latent_grid=latent_grid,
-            **attn,
+            block=block,
+            embedding=embedding,
         )
         self.gate = AdaptiveViewGate(
             dim, num_views=num_views, form=gate_form, hidden_dim=gate_hidden_dim
         )
-        self.refinement = ConsistencyRefinement(dim, **attn)
+        self.refinement = ConsistencyRefinement(dim, num_heads=num_heads, block=block)
 
     def forward(
         self,
@@ -176,6 +151,8 @@ class G3T(PretrainedMixin, nn.Module):
 
         Raises:
             ValueError: on any wrongly shaped input or a non-bool mask, naming the tensor.
+            TypeError: on an input whose dtype is not the module's (outside autocast), naming
+                the tensor and both dtypes.
         """
         inp = check_fuser_inputs(
             vggt_tokens,
@@ -185,6 +162,7 @@ class G3T(PretrainedMixin, nn.Module):
             vggt_dim=self.vggt_dim,
             latent_dim=self.latent_dim,
             num_views=self.num_views,
+            dtype=self.alignment.embed.proj_vggt.weight.dtype,
         )
         b, n, m = inp.dims["B"], inp.dims["N"], inp.dims["M"]
         phi_v, z = self.alignment(

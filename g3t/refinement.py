@@ -11,11 +11,16 @@ Masked tokens are removed from the attention keys and returned as zeros.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 
-from g3t._inputs import concat_mask, zero_invalid
+from g3t._inputs import concat_mask
 from g3t.blocks import SelfAttentionBlock
+from g3t.options import BlockOptions
+from geometry.layers.masking import zero_masked
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ConsistencyRefinement"]
@@ -27,11 +32,7 @@ class ConsistencyRefinement(nn.Module):
     Args:
         dim: channels ``C``.
         num_heads: attention heads.
-        qkv_bias: bias in the Q, K, V projections.
-        pre_norm: LayerNorm before attention (option; the paper has none).
-        ffn: residual feed-forward after attention (option).
-        mlp_ratio: FFN hidden channels as a multiple of ``dim``.
-        fused_attn: SDPA (True) or the plain-math reference path.
+        block: :class:`~g3t.options.BlockOptions` of the attention block (or a dict).
 
     Attributes:
         block: the residual attention block.
@@ -42,23 +43,11 @@ class ConsistencyRefinement(nn.Module):
         dim: int,
         *,
         num_heads: int = 8,
-        qkv_bias: bool = True,
-        pre_norm: bool = False,
-        ffn: bool = False,
-        mlp_ratio: float = 4.0,
-        fused_attn: bool = True,
+        block: BlockOptions | Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.dim = dim
-        self.block = SelfAttentionBlock(
-            dim,
-            num_heads=num_heads,
-            qkv_bias=qkv_bias,
-            pre_norm=pre_norm,
-            ffn=ffn,
-            mlp_ratio=mlp_ratio,
-            fused_attn=fused_attn,
-        )
+        self.block = SelfAttentionBlock(dim, num_heads=num_heads, options=block)
 
     def forward(
         self,
@@ -92,5 +81,5 @@ class ConsistencyRefinement(nn.Module):
             sizes=(dims["N"], dims["M"]),
             device=vggt_tokens.device,
         )
-        x = zero_invalid(torch.cat([vggt_tokens, fused_latents], dim=1), mask)
-        return zero_invalid(self.block(x, key_mask=mask), mask)
+        x = zero_masked(torch.cat([vggt_tokens, fused_latents], dim=1), mask)
+        return zero_masked(self.block(x, key_mask=mask), mask)

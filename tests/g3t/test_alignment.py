@@ -1,19 +1,27 @@
+from dataclasses import replace
+
 import pytest
 import torch
 from hypothesis import given
 
-from g3t import CrossViewAlignment
+from g3t import BlockOptions, CrossViewAlignment
 from tests.g3t._helpers import make_inputs, random_mask, reference_mhsa, sizes
 
 
 @given(s=sizes())
-def test_shapes(s):
+def test_matches_the_equation_at_any_size(s):
+    """x = [W_v phi ; W_z z_1 ; ... ; W_z z_V]; x = MHSA(x) + x; split, for drawn sizes."""
     torch.manual_seed(0)
-    vggt, views = make_inputs(s["b"], s["n"], s["m"], s["v"], s["cv"], s["cz"])
-    stage = CrossViewAlignment(s["cv"], s["cz"], s["dim"], num_heads=s["heads"], num_views=s["v"])
+    b, n, m, v = s["b"], s["n"], s["m"], s["v"]
+    vggt, views = make_inputs(b, n, m, v, s["cv"], s["cz"])
+    stage = CrossViewAlignment(s["cv"], s["cz"], s["dim"], num_heads=s["heads"], num_views=v)
     phi, z = stage(vggt, views)
-    assert phi.shape == (s["b"], s["n"], s["dim"])
-    assert z.shape == (s["b"], s["v"], s["m"], s["dim"])
+    w_v, w_z = stage.embed.proj_vggt, stage.embed.proj_latent
+    x = torch.cat([w_v(vggt), *(w_z(views[:, i]) for i in range(v))], dim=1)
+    x = reference_mhsa(stage.block.attn, x) + x
+    torch.testing.assert_close(phi, x[:, :n], atol=1e-5, rtol=1e-5)
+    for i in range(v):
+        torch.testing.assert_close(z[:, i], x[:, n + i * m : n + (i + 1) * m], atol=1e-5, rtol=1e-5)
 
 
 def test_matches_the_equation():
@@ -30,10 +38,16 @@ def test_matches_the_equation():
     torch.testing.assert_close(z[:, 1], x[:, 8:], atol=1e-5, rtol=1e-5)
 
 
-def test_w_z_is_shared_by_all_views():
-    stage = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=3)
-    linears = [m for m in stage.embed.modules() if isinstance(m, torch.nn.Linear)]
-    assert len(linears) == 2  # W_v and one W_z
+def test_permuting_views_permutes_the_aligned_views():
+    """One shared W_z and a joint attention: the views are exchangeable (no source embedding)."""
+    torch.manual_seed(0)
+    stage = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=3, block=dict(ffn=True))
+    vggt, views = make_inputs(v=3)
+    perm = [2, 0, 1]
+    phi, z = stage(vggt, views)
+    phi_p, z_p = stage(vggt, views[:, perm])
+    torch.testing.assert_close(phi_p, phi, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(z_p, z[:, perm], atol=1e-6, rtol=1e-5)
 
 
 def test_sequence_of_views_equals_stacked_tensor():
@@ -97,8 +111,9 @@ def test_sdpa_matches_reference_path():
     torch.manual_seed(0)
     vggt, views = make_inputs(b=2, n=7, m=5)
     kw = dict(vggt_mask=random_mask((2, 7)), view_mask=torch.tensor([[True, False], [True, True]]))
-    fused = CrossViewAlignment(12, 8, 16, num_heads=4, pre_norm=True, ffn=True)
-    ref = CrossViewAlignment(12, 8, 16, num_heads=4, pre_norm=True, ffn=True, fused_attn=False)
+    block = BlockOptions(pre_norm=True, ffn=True)
+    fused = CrossViewAlignment(12, 8, 16, num_heads=4, block=block)
+    ref = CrossViewAlignment(12, 8, 16, num_heads=4, block=replace(block, fused_attn=False))
     ref.load_state_dict(fused.state_dict())
     for a, b in zip(fused(vggt, views, **kw), ref(vggt, views, **kw)):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
@@ -108,8 +123,8 @@ def test_masked_view_is_as_if_absent():
     """A masked view is removed from the attention keys, not just zeroed."""
     torch.manual_seed(0)
     vggt, views = make_inputs(b=2, n=5, m=3, v=3)
-    three = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=3, ffn=True)
-    two = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=2, ffn=True)
+    three = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=3, block=dict(ffn=True))
+    two = CrossViewAlignment(12, 8, 16, num_heads=2, num_views=2, block=dict(ffn=True))
     two.load_state_dict(three.state_dict())  # no per-view parameters by default
     mask = torch.tensor([[True, False, True]] * 2)
     phi, z = three(vggt, views, view_mask=mask)

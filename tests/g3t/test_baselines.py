@@ -3,23 +3,22 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from g3t import (
-    BASELINES,
-    G3T,
-    ConcatFuser,
-    CrossAttentionFuser,
-    G3TOutput,
-    InverseCrossAttentionFuser,
-    SelfAttentionFuser,
+from g3t import BASELINES, G3T, G3TOutput
+from tests.g3t._helpers import (
+    dtype_error,
+    make_inputs,
+    random_mask,
+    reference_mhsa,
+    sizes,
+    split_options,
 )
-from tests.g3t._helpers import make_inputs, random_mask, reference_mhsa, sizes
 
 FUSERS = sorted(BASELINES)
 
 
 def build(name, **kw):
     torch.manual_seed(0)
-    return BASELINES[name](12, 8, 16, num_heads=4, **kw)
+    return BASELINES[name](12, 8, 16, num_heads=4, **split_options(kw))
 
 
 @given(s=sizes(), name=st.sampled_from(FUSERS))
@@ -148,7 +147,7 @@ def test_inverse_cross_attention_latents_query_vggt():
 def test_self_attention_fuser_is_g3t_with_a_half_gate():
     """With the gate's last layer at zero, G = 1/2: G3T reduces to the no-gating baseline."""
     fuser = build("self_attention", ffn=True)
-    g3t = G3T(12, 8, 16, num_heads=4, ffn=True)
+    g3t = G3T(12, 8, 16, num_heads=4, block=dict(ffn=True))
     g3t.alignment.load_state_dict(fuser.alignment.state_dict())
     g3t.refinement.load_state_dict(fuser.refinement.state_dict())
     with torch.no_grad():
@@ -158,13 +157,14 @@ def test_self_attention_fuser_is_g3t_with_a_half_gate():
     torch.testing.assert_close(fuser(vggt, views).tokens, g3t(vggt, views).tokens)
 
 
-def test_registry():
-    assert BASELINES == {
-        "concat": ConcatFuser,
-        "cross_attention": CrossAttentionFuser,
-        "inverse_cross_attention": InverseCrossAttentionFuser,
-        "self_attention": SelfAttentionFuser,
-    }
+@pytest.mark.parametrize("name", FUSERS)
+def test_every_fuser_builds_from_a_g3t_config_less_the_gate(name):
+    """The documented promise: ``cls(vggt_dim, latent_dim, dim, **options)`` with G3T's options."""
+    g3t = G3T(12, 8, 16, num_heads=2, num_views=3, block=dict(pre_norm=True, ffn=True))
+    config = {k: v for k, v in g3t.config.items() if not k.startswith("gate_")}
+    fuser = BASELINES[name](**config)
+    assert fuser.config == config
+    assert fuser(*make_inputs(v=3)).tokens.shape == g3t(*make_inputs(v=3)).tokens.shape
 
 
 @pytest.mark.parametrize("name", FUSERS)
@@ -183,3 +183,24 @@ def test_masks_are_as_if_absent(name):
     ref = two(vggt[:, :5], views[:, [0, 2]])
     torch.testing.assert_close(out.tokens[:, :5], ref.tokens[:, :5], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.tokens[:, 7:], ref.tokens[:, 5:], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("name", FUSERS)
+def test_nan_and_inf_under_masks_never_reach_output_or_gradients(name):
+    from tests.g3t._helpers import assert_masked_values_unseen
+
+    fuser = build(name, num_views=3)
+    vggt, views = make_inputs(b=3, n=4, m=4, v=3)
+    vggt_mask = torch.tensor([[True, False, True, True], [True] * 4, [False, True, True, False]])
+    view_mask = torch.tensor([[True, False, True], [False, False, False], [True, True, False]])
+    assert_masked_values_unseen(fuser, vggt, views, vggt_mask, view_mask)
+
+
+@pytest.mark.parametrize("name", FUSERS)
+def test_dtype_mismatch_names_the_tensor_and_both_dtypes(name):
+    fuser = build(name)
+    vggt, views = make_inputs()
+    with pytest.raises(TypeError, match=dtype_error("vggt_tokens", torch.float64)):
+        fuser(vggt.double(), views)
+    with pytest.raises(TypeError, match=dtype_error("view_latents", torch.int64)):
+        fuser(vggt, views.long())

@@ -37,27 +37,26 @@ def test_resolve_grid():
 
 def test_pos_embed_non_square_count_needs_a_grid():
     vggt, views = make_inputs(n=6, m=4)
-    model = G3T(12, 8, 16, num_heads=2, pos_embed=True)
+    model = G3T(12, 8, 16, num_heads=2, embedding=dict(pos_embed=True))
     with pytest.raises(ValueError, match=r"vggt_tokens has 6 tokens.*vggt_grid=\(h, w\)"):
         model(vggt, views)
-    model = G3T(12, 8, 16, num_heads=2, pos_embed=True, vggt_grid=(2, 3))
+    model = G3T(12, 8, 16, num_heads=2, embedding=dict(pos_embed=True, vggt_grid=(2, 3)))
     assert model(vggt, views).tokens.shape == (2, 10, 16)
     with pytest.raises(ValueError, match=r"latent_grid=\(1, 3\) covers 3 tokens"):
-        G3T(12, 8, 16, num_heads=2, pos_embed=True, vggt_grid=(2, 3), latent_grid=(1, 3))(
-            vggt, views
-        )
+        grids = dict(vggt_grid=(2, 3), latent_grid=(1, 3))
+        G3T(12, 8, 16, num_heads=2, embedding=dict(pos_embed=True, **grids))(vggt, views)
 
 
 def test_pos_embed_needs_dim_divisible_by_four():
     with pytest.raises(ValueError, match="pos_embed=True needs dim divisible by 4"):
-        G3T(12, 8, 6, num_heads=2, pos_embed=True)
+        G3T(12, 8, 6, num_heads=2, embedding=dict(pos_embed=True))
 
 
 def test_pos_embed_adds_the_table_to_every_view():
     torch.manual_seed(0)
     vggt, views = make_inputs(n=4, m=9)
     plain = InputEmbedding(12, 8, 16)
-    pos = InputEmbedding(12, 8, 16, pos_embed=True)
+    pos = InputEmbedding(12, 8, 16, options=dict(pos_embed=True))
     pos.load_state_dict(plain.state_dict())
     (v0, z0), (v1, z1) = plain(vggt, views), pos(vggt, views)
     torch.testing.assert_close(v1 - v0, sincos_2d_embedding(2, 2, 16).expand_as(v0))
@@ -71,7 +70,7 @@ def test_source_embed_tells_views_apart():
     plain = InputEmbedding(12, 8, 16)
     _, z = plain(vggt, same)
     assert torch.equal(z[:, 0], z[:, 1])
-    src = InputEmbedding(12, 8, 16, source_embed=True)
+    src = InputEmbedding(12, 8, 16, options=dict(source_embed=True))
     _, z = src(vggt, same)
     assert not torch.allclose(z[:, 0], z[:, 1])
     assert {n for n, _ in src.named_parameters()} >= {"vggt_source.offset", "view_source.offset"}

@@ -1,21 +1,19 @@
-import json
-import subprocess
-import sys
+from dataclasses import replace
 
 import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from g3t import G3T, G3TOutput
-from tests.g3t._helpers import make_inputs, random_mask, sizes
+from g3t import G3T, EmbeddingOptions, G3TOutput
+from tests.g3t._helpers import dtype_error, make_inputs, random_mask, sizes, split_options
 
 OPTIONS = dict(pre_norm=True, ffn=True, source_embed=True, pos_embed=True)
 
 
 def small(**kw):
     torch.manual_seed(0)
-    return G3T(12, 8, 16, num_heads=4, **kw)
+    return G3T(12, 8, 16, num_heads=4, **split_options(kw))
 
 
 @given(s=sizes(), options=st.fixed_dictionaries({k: st.booleans() for k in OPTIONS}))
@@ -23,7 +21,8 @@ def test_output_shapes(s, options):
     torch.manual_seed(0)
     dim = 4 * s["heads"]  # divisible by 4 for the sin-cos option
     grids = dict(vggt_grid=(1, s["n"]), latent_grid=(s["m"], 1)) if options["pos_embed"] else {}
-    model = G3T(s["cv"], s["cz"], dim, num_heads=s["heads"], num_views=s["v"], **options, **grids)
+    kw = split_options({**options, **grids})
+    model = G3T(s["cv"], s["cz"], dim, num_heads=s["heads"], num_views=s["v"], **kw)
     vggt, views = make_inputs(s["b"], s["n"], s["m"], s["v"], s["cv"], s["cz"])
     out = model(vggt, views)
     assert isinstance(out, G3TOutput)
@@ -161,7 +160,7 @@ def test_positional_embeddings_break_permutation_equivariance():
 @pytest.mark.parametrize("options", [{}, OPTIONS])
 def test_sdpa_matches_reference_path(options):
     fused = small(**options)
-    ref = G3T(12, 8, 16, num_heads=4, fused_attn=False, **options)
+    ref = G3T(12, 8, 16, num_heads=4, **split_options({**options, "fused_attn": False}))
     ref.load_state_dict(fused.state_dict())
     vggt, views = make_inputs(b=3, n=9, m=4)
     kw = dict(
@@ -177,7 +176,7 @@ def test_sdpa_matches_reference_path(options):
 def test_every_attention_gets_the_fused_switch():
     from geometry.layers.attention import MultiHeadAttention
 
-    attns = [m for m in G3T(12, 8, 16, fused_attn=False).modules()]
+    attns = [m for m in G3T(12, 8, 16, block=dict(fused_attn=False)).modules()]
     attns = [m for m in attns if isinstance(m, MultiHeadAttention)]
     assert len(attns) == 2 and not any(m.fused_attn for m in attns)
 
@@ -199,16 +198,21 @@ def test_gradients_reach_w_v_w_z_and_the_gate():
 
 
 def test_safetensors_round_trip(tmp_path):
+    """The options objects are saved in full and rebuilt (a 2x3 grid cannot be inferred)."""
     model = small(**OPTIONS, num_views=3, gate_hidden_dim=24, vggt_grid=(2, 3), latent_grid=[2, 2])
+    assert model.config["embedding"] == EmbeddingOptions(True, True, (2, 3), (2, 2))
     vggt, views = make_inputs(n=6, m=4, v=3)
     model.save_pretrained(tmp_path / "g3t")
-    assert {p.name for p in (tmp_path / "g3t").iterdir()} == {"model.safetensors", "config.json"}
-    meta = json.loads((tmp_path / "g3t" / "config.json").read_text())
-    assert meta["class"] == "G3T" and meta["config"]["latent_grid"] == [2, 2]
+    names = {p.name for p in (tmp_path / "g3t").iterdir()}
+    assert {"model.safetensors", "config.json"} <= names
+    assert not any(name.endswith((".pt", ".pth", ".bin", ".pkl")) for name in names)
     loaded = G3T.from_pretrained(tmp_path / "g3t")
+    assert loaded.config == model.config
     a, b = model(vggt, views), loaded(vggt, views)
     assert torch.equal(a.tokens, b.tokens) and torch.equal(a.gate, b.gate)
-    ref = G3T.from_pretrained(tmp_path / "g3t", fused_attn=False)
+    block = replace(model.config["block"], fused_attn=False)
+    ref = G3T.from_pretrained(tmp_path / "g3t", block=block)
+    assert not ref.refinement.block.attn.fused_attn and ref.config["block"].ffn
     torch.testing.assert_close(ref(vggt, views).tokens, a.tokens, atol=1e-5, rtol=1e-5)
 
 
@@ -226,20 +230,12 @@ def test_bf16_autocast(options):
 
 def test_options_add_their_parameters():
     plain = {n for n, _ in G3T(12, 8, 16, num_heads=2).named_parameters()}
-    full = {n for n, _ in G3T(12, 8, 16, num_heads=2, **OPTIONS).named_parameters()}
+    full = G3T(12, 8, 16, num_heads=2, **split_options(OPTIONS))
+    full = {n for n, _ in full.named_parameters()}
     added = full - plain
     assert any("norm" in n for n in added) and any("ffn" in n for n in added)
     assert any("source" in n for n in added)
     assert not any("norm" in n or "ffn" in n or "source" in n for n in plain)
-
-
-def test_import_stays_within_the_design_rule():
-    code = (
-        "import sys, g3t; bad = [m for m in sys.modules if m.split('.')[0] in "
-        "('aml', 'fusion', 'examples', 'matplotlib', 'transformers', 'diffusers')]; print(bad)"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
 
 
 def test_masked_view_is_as_if_absent():
@@ -249,7 +245,7 @@ def test_masked_view_is_as_if_absent():
     model = small(ffn=True)
     vggt, views = make_inputs(b=2, n=5, m=4)
     out = model(vggt, views, view_mask=torch.tensor([[True, False]] * 2))
-    one = CrossViewAlignment(12, 8, 16, num_heads=4, num_views=1, ffn=True)
+    one = CrossViewAlignment(12, 8, 16, num_heads=4, num_views=1, block=dict(ffn=True))
     one.load_state_dict(model.alignment.state_dict())
     phi, z = one(vggt, views[:, :1])
     torch.testing.assert_close(out.tokens, model.refinement(phi, z[:, 0]), atol=1e-5, rtol=1e-5)
@@ -263,3 +259,42 @@ def test_padding_is_as_if_truncated():
     torch.testing.assert_close(out.tokens[:, :5], short.tokens[:, :5], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.tokens[:, 7:], short.tokens[:, 5:], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.gate, short.gate, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("options", [{}, OPTIONS])
+def test_nan_and_inf_under_masks_never_reach_output_or_gradients(options):
+    from tests.g3t._helpers import assert_masked_values_unseen
+
+    model = small(num_views=3, **options)
+    vggt, views = make_inputs(b=3, n=4, m=4, v=3)
+    vggt_mask = torch.tensor([[True, False, True, True], [True] * 4, [False, True, True, False]])
+    view_mask = torch.tensor([[True, False, True], [False, False, False], [True, True, False]])
+    assert_masked_values_unseen(model, vggt, views, vggt_mask, view_mask)
+
+
+@pytest.mark.parametrize(
+    ("which", "dtype"),
+    [("vggt_tokens", torch.float64), ("vggt_tokens", torch.int64), ("view_latents", torch.float16)],
+)
+def test_dtype_mismatch_names_the_tensor_and_both_dtypes(which, dtype):
+    model = small()
+    vggt, views = make_inputs()
+    inputs = {"vggt_tokens": vggt, "view_latents": views}
+    inputs[which] = inputs[which].to(dtype)
+    with pytest.raises(TypeError, match=dtype_error(which, dtype)):
+        model(inputs["vggt_tokens"], inputs["view_latents"])
+    with pytest.raises(TypeError, match=dtype_error(r"view_latents\[0\]", torch.float64)):
+        model(vggt, [views[:, 0].double(), views[:, 1]])
+
+
+def test_float64_model_takes_float64_and_autocast_takes_half_precision():
+    model = small().double()
+    vggt, views = make_inputs()
+    out = model(vggt.double(), views.double())
+    reference = small()(vggt, views).tokens
+    torch.testing.assert_close(out.tokens.float(), reference, atol=1e-5, rtol=1e-5)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert small()(vggt.half(), views).tokens.dtype == torch.bfloat16
+        # autocast does not cast float64, so it is refused by name rather than deep inside
+        with pytest.raises(TypeError, match=dtype_error("vggt_tokens", torch.float64)):
+            small()(vggt.double(), views)

@@ -16,7 +16,7 @@ def test_matches_the_equation():
 
 def test_masks_remove_keys_and_zero_outputs():
     torch.manual_seed(0)
-    stage = ConsistencyRefinement(16, num_heads=2, pre_norm=True, ffn=True)
+    stage = ConsistencyRefinement(16, num_heads=2, block=dict(pre_norm=True, ffn=True))
     phi, z = torch.randn(2, 5, 16), torch.randn(2, 3, 16)
     vm = torch.tensor([[True, True, False, True, False], [True] * 5])
     lm = torch.tensor([[True, True, True], [False, False, False]])
