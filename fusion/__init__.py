@@ -5,7 +5,7 @@ caller's (see :func:`fusion.select_hidden_states`).
 """
 
 from fusion.baselines import ConcatFusion, QFormerFusion, concat_masks
-from fusion.cross_attention import CrossAttentionFusion, zero_invalid_rows
+from fusion.cross_attention import CrossAttentionFusion
 from fusion.layers import ActionQueries, HiddenStateSelector, select_hidden_states
 
 __all__ = [
@@ -16,5 +16,4 @@ __all__ = [
     "QFormerFusion",
     "concat_masks",
     "select_hidden_states",
-    "zero_invalid_rows",
 ]

@@ -13,6 +13,9 @@ sequence for the action expert to attend to. Their lengths differ from ``L``:
 - :class:`QFormerFusion` has ``Q`` learnable queries that self-attend and cross-attend to the
   concatenation of both (projected, stream-tagged) streams, ``[B, Q, out]``; every output token
   is valid.
+
+Masked tokens are replaced by zeros at the boundary (:func:`geometry.layers.zero_masked`), so
+padding may hold anything, even NaN, without reaching the output or a gradient.
 """
 
 from __future__ import annotations
@@ -20,12 +23,32 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fusion.cross_attention import zero_invalid_rows
 from geometry.io.checkpoint import PretrainedMixin
-from geometry.layers import FeedForward, MultiHeadAttention
-from geometry.layers.shapes import check_mask, check_shape
+from geometry.layers import FeedForward, MultiHeadAttention, zero_masked
+from geometry.layers.shapes import check_floating, check_mask, check_shape
 
 __all__ = ["ConcatFusion", "QFormerFusion", "concat_masks"]
+
+
+def _check_inputs(
+    semantic: Tensor,
+    spatial: Tensor,
+    semantic_mask: Tensor | None,
+    spatial_mask: Tensor | None,
+    *,
+    semantic_proj: nn.Linear,
+    spatial_proj: nn.Linear,
+) -> tuple[Tensor, Tensor, dict[str, int]]:
+    """Check shapes, dtypes and masks against the two input projections; zero masked tokens."""
+    dims = check_shape("semantic", semantic, ("B", "L", semantic_proj.in_features))
+    check_shape("spatial", spatial, ("B", "S", spatial_proj.in_features), dims)
+    check_floating("semantic", semantic, like=semantic_proj.weight)
+    check_floating("spatial", spatial, like=spatial_proj.weight)
+    if semantic_mask is not None:
+        check_mask("semantic_mask", semantic_mask, ("B", "L"), dims)
+    if spatial_mask is not None:
+        check_mask("spatial_mask", spatial_mask, ("B", "S"), dims)
+    return zero_masked(semantic, semantic_mask), zero_masked(spatial, spatial_mask), dims
 
 
 def concat_masks(
@@ -104,15 +127,17 @@ class ConcatFusion(PretrainedMixin, nn.Module):
         Returns:
             ``[B, L + S, out]``.
         """
-        dims = check_shape("semantic", semantic, ("B", "L", self.semantic_dim))
-        check_shape("spatial", spatial, ("B", "S", self.spatial_dim), dims)
-        if semantic_mask is not None:
-            check_mask("semantic_mask", semantic_mask, ("B", "L"), dims)
-        if spatial_mask is not None:
-            check_mask("spatial_mask", spatial_mask, ("B", "S"), dims)
+        semantic, spatial, dims = _check_inputs(
+            semantic,
+            spatial,
+            semantic_mask,
+            spatial_mask,
+            semantic_proj=self.proj_semantic,
+            spatial_proj=self.proj_spatial,
+        )
         tokens = torch.cat([self.proj_semantic(semantic), self.proj_spatial(spatial)], dim=1)
         mask = concat_masks(semantic_mask, spatial_mask, dims["L"], dims["S"])
-        return zero_invalid_rows(tokens, mask)
+        return zero_masked(tokens, mask)  # padded rows: zeros, not the projection bias
 
 
 class QFormerBlock(nn.Module):
@@ -147,14 +172,10 @@ class QFormerBlock(nn.Module):
     def forward(self, queries: Tensor, context: Tensor, *, context_mask: Tensor | None) -> Tensor:
         """``queries [B, Q, C]`` attend to ``context [B, m, C]`` (``context_mask [B, m]``)."""
         queries = queries + self.self_attn(self.norm1(queries))
-        cross = self.cross_attn(
+        # no valid context token: the attention layer returns zeros, so the queries pass through
+        queries = queries + self.cross_attn(
             self.norm2(queries), self.norm_context(context), key_mask=context_mask
         )
-        if context_mask is not None:
-            cross = zero_invalid_rows(
-                cross, context_mask.any(dim=-1, keepdim=True).expand(-1, queries.shape[1])
-            )
-        queries = queries + cross
         return queries + self.mlp(self.norm3(queries))
 
 
@@ -234,12 +255,14 @@ class QFormerFusion(PretrainedMixin, nn.Module):
         Returns:
             ``[B, Q, out]``.
         """
-        dims = check_shape("semantic", semantic, ("B", "L", self.semantic_dim))
-        check_shape("spatial", spatial, ("B", "S", self.spatial_dim), dims)
-        if semantic_mask is not None:
-            check_mask("semantic_mask", semantic_mask, ("B", "L"), dims)
-        if spatial_mask is not None:
-            check_mask("spatial_mask", spatial_mask, ("B", "S"), dims)
+        semantic, spatial, dims = _check_inputs(
+            semantic,
+            spatial,
+            semantic_mask,
+            spatial_mask,
+            semantic_proj=self.proj_semantic,
+            spatial_proj=self.proj_spatial,
+        )
         context = torch.cat(
             [
                 self.proj_semantic(semantic) + self.stream_embed[0],

@@ -10,33 +10,27 @@ The paper's fusion is plain multi-head cross-attention with no residual and no n
 and is the default (``variant="paper"``). ``variant="residual"`` is a pre-norm residual block,
 ``phi = phi_sem + W_O attn(LN(phi_sem), LN(phi_geo))``, an option that deviates from the paper.
 
-Masks are bool with True = valid. Padded semantic queries (``semantic_mask`` False) give zero
-rows. A sample whose spatial keys are all masked has no geometry to read: its attention term is
-zero (not NaN and not the output bias), so the paper form gives zero rows and the residual form
-passes ``phi_sem`` through.
+Masks are bool with True = valid; masked tokens are replaced by zeros at the boundary
+(:func:`geometry.layers.zero_masked`), so padding may hold anything, even NaN. Padded semantic
+queries (``semantic_mask`` False) give zero rows. A sample whose spatial keys are all masked has
+no geometry to read: its attention term is zero (not NaN and not the output bias), so the paper
+form gives zero rows and the residual form passes ``phi_sem`` through.
 """
 
 from __future__ import annotations
 
 from typing import Literal
 
-import torch
 from torch import Tensor, nn
 
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.layers.attention import MultiHeadAttention
-from geometry.layers.shapes import check_mask, check_shape
+from geometry.layers.masking import zero_masked
+from geometry.layers.shapes import check_floating, check_mask, check_shape
 
-__all__ = ["CrossAttentionFusion", "zero_invalid_rows"]
+__all__ = ["CrossAttentionFusion"]
 
 Variant = Literal["paper", "residual"]
-
-
-def zero_invalid_rows(x: Tensor, valid: Tensor | None) -> Tensor:
-    """Zero the rows of ``x [B, n, c]`` where ``valid [B, n]`` (bool) is False."""
-    if valid is None:
-        return x
-    return torch.where(valid[..., None], x, torch.zeros((), dtype=x.dtype, device=x.device))
 
 
 class CrossAttentionFusion(PretrainedMixin, nn.Module):
@@ -52,7 +46,6 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
             ``out_dim == semantic_dim``.
         variant: ``"paper"`` (default) is ``W_O softmax(QK^T/sqrt(d)) V`` alone;
             ``"residual"`` is ``phi_sem + W_O attn(LN(phi_sem), LN(phi_geo))``.
-        qkv_bias: bias in the Q, K and V projections.
         fused_attn: SDPA (True) or the plain-math reference path.
         norm_layer: norm class for the residual variant, called as ``norm_layer(channels)``.
     """
@@ -66,7 +59,6 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
         num_heads: int = 8,
         out_dim: int | None = None,
         variant: Variant = "paper",
-        qkv_bias: bool = True,
         fused_attn: bool = True,
         norm_layer: type[nn.Module] = nn.LayerNorm,
     ) -> None:
@@ -90,7 +82,6 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
             num_heads=num_heads,
             inner_dim=dim,
             out_dim=out_dim,
-            qkv_bias=qkv_bias,
             fused_attn=fused_attn,
         )
 
@@ -120,19 +111,24 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
 
         Returns:
             ``[B, L, out]`` fused tokens.
+
+        Raises:
+            ValueError: on a wrongly shaped input or a non-bool mask, naming the tensor.
+            TypeError: on an input whose dtype is not the module's (outside autocast).
         """
         dims = check_shape("semantic", semantic, ("B", "L", self.semantic_dim))
         check_shape("spatial", spatial, ("B", "S", self.spatial_dim), dims)
+        check_floating("semantic", semantic, like=self.attn.to_q.weight)
+        check_floating("spatial", spatial, like=self.attn.to_k.weight)
         if semantic_mask is not None:
             check_mask("semantic_mask", semantic_mask, ("B", "L"), dims)
-        has_keys = None
         if spatial_mask is not None:
             check_mask("spatial_mask", spatial_mask, ("B", "S"), dims)
-            has_keys = spatial_mask.any(dim=-1, keepdim=True).expand(-1, semantic.shape[1])
+        semantic = zero_masked(semantic, semantic_mask)
+        spatial = zero_masked(spatial, spatial_mask)
+        # the attention layer gives zeros (not the output bias) where no key is valid
         delta = self.attn(
             self.norm_semantic(semantic), self.norm_spatial(spatial), key_mask=spatial_mask
         )
-        # Attention over no valid key is zero; keep the output bias from leaking into it.
-        delta = zero_invalid_rows(delta, has_keys)
         out = semantic + delta if self.residual else delta
-        return zero_invalid_rows(out, semantic_mask)
+        return zero_masked(out, semantic_mask)

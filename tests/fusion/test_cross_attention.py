@@ -10,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from fusion import CrossAttentionFusion
+from tests.fusion._helpers import assert_masked_values_unseen, dtype_error
 
 
 def hand_fusion(module: CrossAttentionFusion, semantic, spatial, spatial_mask=None):
@@ -116,21 +117,25 @@ def test_padded_semantic_queries_give_zero_rows(variant):
     torch.testing.assert_close(out[semantic_mask], full[semantic_mask])
 
 
-def test_paper_default_and_residual_variant():
-    torch.manual_seed(0)
-    paper = CrossAttentionFusion(8, 4, num_heads=2)
-    assert isinstance(paper.norm_semantic, torch.nn.Identity)
-    semantic, spatial = torch.randn(1, 3, 8), torch.randn(1, 5, 4)
-    torch.testing.assert_close(paper(semantic, spatial), paper.attn(semantic, spatial))
-    residual = CrossAttentionFusion(8, 4, num_heads=2, variant="residual")
-    expected = semantic + residual.attn(
-        residual.norm_semantic(semantic), residual.norm_spatial(spatial)
+@given(fusion_case())
+def test_residual_variant_adds_hand_computed_attention_on_normed_inputs(case):
+    """phi = phi_sem + W_O attn(LN(phi_sem), LN(phi_geo)); a zero W_O passes phi_sem through."""
+    paper, semantic, spatial, mask = case
+    residual = CrossAttentionFusion(
+        paper.semantic_dim,
+        paper.spatial_dim,
+        dim=paper.attn.to_q.out_features,
+        num_heads=paper.attn.num_heads,
+        variant="residual",
     )
-    torch.testing.assert_close(residual(semantic, spatial), expected)
+    ln_sem = torch.nn.functional.layer_norm(semantic, (paper.semantic_dim,))
+    ln_spa = torch.nn.functional.layer_norm(spatial, (paper.spatial_dim,))
     with torch.no_grad():
+        want = semantic + hand_fusion(residual, ln_sem, ln_spa, mask)
+        torch.testing.assert_close(residual(semantic, spatial, spatial_mask=mask), want)
         residual.attn.to_out.weight.zero_()
         residual.attn.to_out.bias.zero_()
-    torch.testing.assert_close(residual(semantic, spatial), semantic)
+        torch.testing.assert_close(residual(semantic, spatial, spatial_mask=mask), semantic)
 
 
 def test_shapes_defaults_and_errors():
@@ -162,3 +167,29 @@ def test_save_and_load_round_trip(tmp_path):
     loaded = CrossAttentionFusion.from_pretrained(tmp_path)
     semantic, spatial = torch.randn(2, 3, 8), torch.randn(2, 4, 6)
     torch.testing.assert_close(loaded(semantic, spatial), module(semantic, spatial))
+
+
+@pytest.mark.parametrize("variant", ["paper", "residual"])
+@pytest.mark.parametrize("fused", [True, False])
+def test_nan_and_inf_under_masks_never_reach_output_or_gradients(variant, fused):
+    torch.manual_seed(0)
+    module = CrossAttentionFusion(6, 4, num_heads=2, variant=variant, fused_attn=fused)
+    semantic, spatial = torch.randn(3, 4, 6), torch.randn(3, 5, 4)
+    semantic_mask = torch.tensor([[True, True, False, True], [True] * 4, [False, True, True, True]])
+    spatial_mask = torch.tensor([[True, False, True, False, True], [False] * 5, [True] * 5])
+    assert_masked_values_unseen(module, semantic, spatial, semantic_mask, spatial_mask)
+    assert_masked_values_unseen(module, semantic, spatial, None, spatial_mask)
+
+
+@pytest.mark.parametrize(
+    ("which", "dtype"), [("semantic", torch.float64), ("spatial", torch.int64)]
+)
+def test_dtype_mismatch_names_the_tensor_and_both_dtypes(which, dtype):
+    module = CrossAttentionFusion(6, 4, num_heads=2)
+    inputs = {"semantic": torch.randn(2, 3, 6), "spatial": torch.randn(2, 5, 4)}
+    inputs[which] = inputs[which].to(dtype)
+    with pytest.raises(TypeError, match=dtype_error(which, dtype)):
+        module(inputs["semantic"], inputs["spatial"])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        half = module(torch.randn(2, 3, 6).half(), torch.randn(2, 5, 4))
+    assert half.dtype == torch.bfloat16

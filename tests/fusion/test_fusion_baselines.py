@@ -8,8 +8,10 @@ import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
+from safetensors.torch import load_file
 
 from fusion import ConcatFusion, QFormerFusion, concat_masks
+from tests.fusion._helpers import assert_masked_values_unseen, dtype_error
 
 
 def test_concat_is_the_two_projections_side_by_side():
@@ -90,9 +92,42 @@ def test_qformer_batch_independence_gradients_and_round_trip(tmp_path):
     out.sum().backward()
     assert module.queries.grad is not None and module.stream_embed.grad.abs().sum() > 0
     module.save_pretrained(tmp_path)
+    saved = load_file(tmp_path / "model.safetensors")
+    assert {"blocks.0.mlp.fc1.weight", "blocks.0.mlp.fc2.bias"} <= saved.keys()  # FeedForward
+    assert saved.keys() == module.state_dict().keys()
     loaded = QFormerFusion.from_pretrained(tmp_path)
-    torch.testing.assert_close(loaded(semantic, spatial), out.detach())
+    assert all(torch.equal(saved[k], v) for k, v in loaded.state_dict().items())
+    assert torch.equal(loaded(semantic, spatial), out.detach())
     with pytest.raises(ValueError, match="num_queries and depth"):
         QFormerFusion(8, 6, num_queries=0)
     with pytest.raises(ValueError, match="semantic_mask must be"):
         module(semantic, spatial, semantic_mask=torch.ones(3, 4, dtype=torch.bool))
+
+
+def test_concat_nan_and_inf_under_masks_never_reach_output_or_gradients():
+    torch.manual_seed(0)
+    module = ConcatFusion(6, 4, out_dim=5)
+    semantic, spatial = torch.randn(2, 3, 6), torch.randn(2, 4, 4)
+    semantic_mask = torch.tensor([[True, False, True], [True] * 3])
+    spatial_mask = torch.tensor([[True, True, False, False], [False] * 4])
+    assert_masked_values_unseen(module, semantic, spatial, semantic_mask, spatial_mask)
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_qformer_nan_and_inf_under_masks_never_reach_output_or_gradients(fused):
+    torch.manual_seed(0)
+    module = QFormerFusion(8, 6, num_queries=3, num_heads=2, depth=2, fused_attn=fused)
+    semantic, spatial = torch.randn(3, 4, 8), torch.randn(3, 5, 6)
+    semantic_mask = torch.tensor([[True, False, True, True], [True] * 4, [False] * 4])
+    spatial_mask = torch.tensor([[True, False, True, False, True], [False] * 5, [False] * 5])
+    assert_masked_values_unseen(module, semantic, spatial, semantic_mask, spatial_mask)
+
+
+@pytest.mark.parametrize("cls", [ConcatFusion, QFormerFusion])
+def test_dtype_mismatch_names_the_tensor_and_both_dtypes(cls):
+    module = cls(8, 6)
+    semantic, spatial = torch.randn(2, 3, 8), torch.randn(2, 4, 6)
+    with pytest.raises(TypeError, match=dtype_error("semantic", torch.float64)):
+        module(semantic.double(), spatial)
+    with pytest.raises(TypeError, match=dtype_error("spatial", torch.int64)):
+        module(semantic, spatial.long())
