@@ -15,7 +15,7 @@ from typing import Any
 from einops import rearrange
 from torch import Tensor
 
-from geometry.layers.shapes import check_shape
+from geometry.layers.shapes import check_floating, check_shape
 
 
 def pack_latents(z: Tensor) -> Tensor:
@@ -25,6 +25,7 @@ def pack_latents(z: Tensor) -> Tensor:
     token ``(i, j)`` holds ``z[:, :, 2i:2i+2, 2j:2j+2]`` flattened as ``(c, dy, dx)``.
     """
     check_shape("z", z, ("B", "C", "h", "w"))
+    check_floating("z", z)
     h, w = z.shape[-2:]
     if h % 2 or w % 2:
         raise ValueError(f"z must have an even latent height and width to pack 2x2; got {h}x{w}")
@@ -43,6 +44,7 @@ def unpack_latents(tokens: Tensor, height: int, width: int) -> Tensor:
     if height % 2 or width % 2 or height < 2 or width < 2:
         raise ValueError(f"height and width must be even latent sizes; got {height}x{width}")
     dims = check_shape("tokens", tokens, ("B", (height // 2) * (width // 2), "Cz"))
+    check_floating("tokens", tokens)
     if dims["Cz"] % 4:
         raise ValueError(f"tokens' channels must be divisible by 4; got {dims['Cz']}")
     return rearrange(
@@ -54,10 +56,10 @@ def unpack_latents(tokens: Tensor, height: int, width: int) -> Tensor:
 
 
 def _per_channel(value: float | Tensor, z: Tensor) -> float | Tensor:
-    if isinstance(value, Tensor) and value.ndim == 1:
-        check_shape("shift/scale", value, (z.shape[1],))
-        return value.to(z.device, z.dtype)[None, :, None, None]
-    return value
+    if not isinstance(value, Tensor) or value.ndim == 0:
+        return value
+    check_shape("shift/scale", value, (z.shape[1],))  # per channel; nothing else broadcasts
+    return value.to(z.device, z.dtype)[None, :, None, None]
 
 
 def normalize_latents(z: Tensor, *, shift: float | Tensor = 0.0, scale: float | Tensor = 1.0):
@@ -67,12 +69,14 @@ def normalize_latents(z: Tensor, *, shift: float | Tensor = 0.0, scale: float | 
     ``scaling_factor``) or per-channel ``[C]`` tensors.
     """
     check_shape("z", z, ("B", "C", "h", "w"))
+    check_floating("z", z)
     return (z - _per_channel(shift, z)) * _per_channel(scale, z)
 
 
 def denormalize_latents(z: Tensor, *, shift: float | Tensor = 0.0, scale: float | Tensor = 1.0):
     """Inverse of :func:`normalize_latents`: ``z / scale + shift`` (what a decoder takes)."""
     check_shape("z", z, ("B", "C", "h", "w"))
+    check_floating("z", z)
     return z / _per_channel(scale, z) + _per_channel(shift, z)
 
 

@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.layers.shapes import check_shape
+from geometry.layers.shapes import check_floating, check_shape
 
 __all__ = [
     "VGGT_DIM",
@@ -125,6 +125,7 @@ def prepare_images(
     """
     if mode not in ("resize", "crop", "pad"):
         raise ValueError(f"mode must be 'resize', 'crop' or 'pad'; got {mode!r}")
+    check_floating("images", images)
     if images.ndim == 5:
         check_shape("images", images, ("B", "S", 3, "H", "W"))
         batch = images.shape[0]
@@ -186,6 +187,7 @@ def vggt_patch_tokens(
         raise ValueError(f"layer must be in [{-depth}, {depth - 1}]; got {layer}")
     tokens = aggregated_tokens_list[layer]
     dims = check_shape(f"aggregated_tokens_list[{layer}]", tokens, ("B", "S", "P", "C"))
+    check_floating(f"aggregated_tokens_list[{layer}]", tokens)
     if not 0 <= patch_start_idx < dims["P"]:
         raise ValueError(
             f"patch_start_idx must be in [0, {dims['P'] - 1}] for {dims['P']} tokens per frame; "
@@ -239,6 +241,7 @@ def resample_token_grid(
         ``[B, h' * w', C]`` in the dtype of ``tokens`` (computed in float32).
     """
     check_shape("tokens", tokens, ("B", "N", "C"))
+    check_floating("tokens", tokens)  # integers would be truncated after resampling
     h, w = _grid(tokens, grid_size)
     th, tw = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
     if th < 1 or tw < 1:
@@ -383,6 +386,7 @@ class VGGTEncoder(nn.Module):
         if images.ndim == 4:
             images = images[:, None]
         check_shape("images", images, ("B", "S", 3, "H", "W"))
+        check_floating("images", images)
         if self.image_mode is None:
             token_grid_size(images.shape[-2], images.shape[-1])
             return images

@@ -96,3 +96,20 @@ def test_vae_shift_scale(tiny_vae):
     assert vae_shift_scale(nn.Linear(1, 1)) == (0.0, 1.0)
     with pytest.raises(ValueError, match="shift/scale must be"):
         normalize_latents(torch.zeros(1, 3, 2, 2), shift=torch.zeros(4))
+
+
+def test_integer_latents_and_odd_shift_shapes_are_refused():
+    ints = torch.ones(1, 4, 4, 4, dtype=torch.long)
+    for fn in (pack_latents, normalize_latents, denormalize_latents):
+        with pytest.raises(
+            TypeError, match=r"z must be a floating-point tensor; got dtype torch\.int64"
+        ):
+            fn(ints)
+    with pytest.raises(
+        TypeError, match=r"tokens must be a floating-point tensor; got dtype torch\.int32"
+    ):
+        unpack_latents(torch.ones(1, 4, 16, dtype=torch.int32), 4, 4)
+    with pytest.raises(ValueError, match="shift/scale must be"):  # [C, 1] would broadcast
+        normalize_latents(torch.zeros(1, 3, 2, 2), scale=torch.ones(3, 1))
+    z = torch.randn(1, 3, 2, 2)
+    torch.testing.assert_close(normalize_latents(z, shift=torch.tensor(0.5)), z - 0.5)

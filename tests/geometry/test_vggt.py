@@ -281,6 +281,7 @@ def test_resample_vggt_grids_and_errors():
     tokens = torch.randn(2, 37 * 37, 8, dtype=torch.bfloat16)
     out = resample_token_grid(tokens, 16)
     assert out.shape == (2, 256, 8) and out.dtype == torch.bfloat16
+    torch.testing.assert_close(out, resample_token_grid(tokens.float(), 16).bfloat16())
     with pytest.raises(ValueError, match="not a square grid"):
         resample_token_grid(torch.randn(1, 6, 2), 4)
     with pytest.raises(ValueError, match="does not match"):
@@ -307,10 +308,21 @@ def test_encoder_on_a_stand_in_callable_matches_manual_slicing():
 
 def test_encoder_prepares_frames_and_resamples():
     torch.manual_seed(0)
-    encoder = VGGTEncoder(StandInAggregator(), image_size=518, output_grid=16)
-    assert encoder(torch.rand(1, 3, 300, 400)).shape == (1, 256, 8)
-    all_frames = VGGTEncoder(StandInAggregator(), frame=None, output_grid=(2, 3))
-    assert all_frames(torch.rand(2, 3, 3, 56, 56)).shape == (2, 3 * 6, 8)
+    aggregator = StandInAggregator()
+    encoder = VGGTEncoder(aggregator, image_size=518, output_grid=16)
+    images = torch.rand(1, 3, 300, 400)
+    out = encoder(images)
+    tokens_list, start = aggregator(prepare_images(images, size=518)[:, None])
+    want = resample_token_grid(tokens_list[-1][:, 0, start:], 16, grid_size=(37, 37))
+    assert out.shape == (1, 256, 8)
+    torch.testing.assert_close(out, want)
+    all_frames = VGGTEncoder(aggregator, frame=None, output_grid=(2, 3))
+    frames = torch.rand(2, 3, 3, 56, 56)
+    out = all_frames(frames)
+    assert out.shape == (2, 3 * 6, 8)
+    for s in range(3):  # frame-major, each frame resampled on its own
+        one = VGGTEncoder(aggregator, frame=s, output_grid=(2, 3))(frames)
+        torch.testing.assert_close(out[:, 6 * s : 6 * (s + 1)], one)
     strict = VGGTEncoder(StandInAggregator(), image_mode=None)
     with pytest.raises(ValueError, match="not a multiple of the patch size"):
         strict(torch.rand(1, 3, 50, 56))
@@ -326,7 +338,10 @@ def test_encoder_freezes_its_backbone():
     assert all(not p.requires_grad for p in encoder.backbone.parameters())
     trainable = VGGTEncoder(StandInAggregator(), freeze=False)
     trainable(images).sum().backward()
-    assert trainable.backbone.patch_embed.weight.grad is not None
+    weight = trainable.backbone.patch_embed.weight
+    tokens_list, start = trainable.backbone(images[:, None].detach())
+    (want,) = torch.autograd.grad(tokens_list[-1][:, 0, start:].sum(), weight)
+    torch.testing.assert_close(weight.grad, want)
 
 
 def test_encoder_rejects_a_wrong_backbone_output():
@@ -375,3 +390,21 @@ def test_checkpoint_loader_refuses_pickled_objects(fake_vggt_package, tmp_path):
         VGGTEncoder(checkpoint=path)
     with pytest.raises(FileNotFoundError):
         VGGTEncoder(checkpoint=tmp_path / "missing.pt")
+
+
+def test_integer_inputs_are_refused_by_name():
+    with pytest.raises(
+        TypeError, match=r"images must be a floating-point tensor; got dtype torch\.uint8"
+    ):
+        prepare_images(torch.zeros(1, 3, 28, 28, dtype=torch.uint8))
+    with pytest.raises(TypeError, match=r"images must be a floating-point tensor"):
+        VGGTEncoder(StandInAggregator(), image_mode=None)(
+            torch.zeros(1, 3, 28, 28, dtype=torch.uint8)
+        )
+    with pytest.raises(
+        TypeError, match=r"tokens must be a floating-point tensor; got dtype torch\.int64"
+    ):
+        resample_token_grid(torch.ones(1, 16, 2, dtype=torch.long), 2)  # would be truncated
+    tokens_list = [torch.ones(1, 1, 9, 2, dtype=torch.long)]
+    with pytest.raises(TypeError, match=r"aggregated_tokens_list\[-1\] must be a floating-point"):
+        vggt_patch_tokens(tokens_list, 5)
