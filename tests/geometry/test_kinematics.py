@@ -117,7 +117,9 @@ def test_chunks_and_other_inputs(panda):
     t = panda.fk(q)
     assert t.shape == (2, 5, 4, 4)
     torch.testing.assert_close(t[1, 3], panda.fk(q[1, 3]))
-    assert panda.jacobian(q).shape == (2, 5, 6, 7)
+    jac = panda.jacobian(q)
+    assert jac.shape == (2, 5, 6, 7)
+    torch.testing.assert_close(jac[1, 3], panda.jacobian(q[1, 3]))  # a chunk = its elements
     f32 = RobotKinematics.panda()
     assert f32.fk(q.float()).dtype == torch.float32
     torch.testing.assert_close(f32.fk(q.float()).double(), t, atol=1e-5, rtol=0)

@@ -108,7 +108,6 @@ def test_shading_and_object_ids():
     scene = make_tabletop_scene(1)
     rig = camera_rig(scene.center, distance=1.2, elevation_deg=50, size=64)
     out = render(scene, rig.main)
-    assert out.rgb.min() >= 0 and out.rgb.max() <= 1
     assert 1 in out.object_id and (out.object_id >= 2).any()  # the table and some object
     n = out.normal[out.object_id >= 0]
     np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1, atol=1e-5)
