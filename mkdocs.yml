@@ -43,6 +43,7 @@ nav:
       - Fusion: fusion.md
       - Geometry adapters: geometry.md
       - Depth probe, scenes, kinematics: depth.md
+      - Checkpoints: checkpoints.md
       - "Tutorial: the Meta-World policy": policy.md
   - API:
       - aml: api/aml.md
