@@ -12,11 +12,12 @@ from geometry.io.atomic import (
     sha256_file,
     write_json,
 )
-from geometry.io.cache import LatentCache, StaleCacheError
+from geometry.io.cache import CacheLockedError, LatentCache, StaleCacheError
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.digest import fingerprint_digest, module_digest
 
 __all__ = [
+    "CacheLockedError",
     "LatentCache",
     "PretrainedMixin",
     "StaleCacheError",
