@@ -1,6 +1,8 @@
 """Meta-World data layer: seeded envs and cameras, expert collection, chunked data sets.
 
-Importing this package imports ``mujoco`` with ``MUJOCO_GL=egl`` unless it is already set.
+Importing this package imports neither ``mujoco`` nor ``metaworld`` and sets no environment
+variable; making the first env does (``MUJOCO_GL`` defaults to ``egl``, see
+:mod:`examples.metaworld.env`).
 The collection entry point is ``examples.metaworld.collect.collect`` (and ``python -m
 examples.metaworld.collect``); it is not re-exported here, so the function never shadows its
 module and running the module does not import it twice.

@@ -16,23 +16,26 @@ Glossary: ``T`` steps in an episode, ``H = W`` the image side (``MetaWorldCamera
   entries are privileged.
 
 Rendering uses one ``mujoco.Renderer`` per env, created on the first ``render_views`` call, with
-multisampling, shadows and reflections off (7-12 ms a frame on these CPUs instead of 100+ ms).
-``MUJOCO_GL`` defaults to ``egl`` (set before ``mujoco`` is imported) so rendering needs no
-display.
+multisampling, shadows and reflections off.
+
+GL backend: MuJoCo reads ``MUJOCO_GL`` once, when it is first imported. Importing this module
+neither imports ``mujoco`` nor touches the environment; making the first env does (through
+:func:`import_mujoco`), and sets ``MUJOCO_GL=egl`` (headless rendering) there only when the
+variable is unset and ``mujoco`` is not loaded yet. Set it yourself to choose another backend.
 """
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import dataclasses
+import os
+import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import mujoco
 import numpy as np
+
+if TYPE_CHECKING:
+    import mujoco
 
 __all__ = [
     "DEFAULT_TASKS",
@@ -45,6 +48,7 @@ __all__ = [
     "MetaWorldEnv",
     "check_task",
     "expert_for",
+    "import_mujoco",
     "make_env",
     "proprio",
 ]
@@ -223,7 +227,18 @@ class MetaWorldCameras:
         return cls(**{**d, "lookat": tuple(d["lookat"])})
 
 
+def import_mujoco() -> Any:
+    """``import mujoco``, with ``MUJOCO_GL`` defaulted to ``egl`` first when it is unset and
+    ``mujoco`` is not loaded yet (see the module docstring)."""
+    if "mujoco" not in sys.modules:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+
+    return mujoco
+
+
 def _free_camera(rig: MetaWorldCameras, azimuth: float) -> mujoco.MjvCamera:
+    mujoco = import_mujoco()
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_FREE
     cam.azimuth = azimuth
@@ -248,6 +263,7 @@ class MetaWorldEnv:
     def __init__(
         self, task: str, *, seed: int = 0, rig: MetaWorldCameras = MetaWorldCameras()
     ) -> None:
+        import_mujoco()  # before metaworld imports it, so the GL default applies
         import gymnasium as gym
         import metaworld  # noqa: F401  (registers the Meta-World/* envs)
 
@@ -299,6 +315,7 @@ class MetaWorldEnv:
 
     def _get_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
+            mujoco = import_mujoco()
             size = self.rig.image_size
             vis = self.model.vis
             # No multisampling; it must be set before the renderer makes its GL buffers.

@@ -7,6 +7,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import json
 import re
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -296,3 +299,45 @@ def test_unknown_task_and_bad_horizon_raise(collection):
         ChunkDataset(root, horizon=0)
     with pytest.raises(ValueError, match="views"):
         ChunkDataset(root, views=("top",))
+
+
+def _run_python(code: str, **env: str) -> str:
+    # a clean GL setting: this process imported mujoco with MUJOCO_GL=egl (which also sets
+    # PYOPENGL_PLATFORM)
+    base = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        env={**base, **env},
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip()
+
+
+def test_importing_the_env_module_changes_no_environment_variable():
+    code = (
+        "import os, sys\n"
+        "before = dict(os.environ)\n"
+        "import examples.metaworld.env, examples.metaworld\n"
+        "assert dict(os.environ) == before, set(os.environ.items()) ^ set(before.items())\n"
+        "assert 'mujoco' not in sys.modules  # so a caller can still pick the GL backend\n"
+        "print('ok')\n"
+    )
+    assert _run_python(code) == "ok"
+
+
+@pytest.mark.parametrize(("preset", "expected"), [(None, "egl"), ("osmesa", "osmesa")])
+def test_making_an_env_defaults_the_gl_backend_only_when_unset(preset, expected):
+    code = (
+        "import os\n"
+        "from examples.metaworld import make_env\n"
+        "make_env('drawer-close').close()\n"
+        "import mujoco.gl_context as g\n"
+        "print(os.environ.get('MUJOCO_GL'), g._MUJOCO_GL)\n"
+    )
+    env = {} if preset is None else {"MUJOCO_GL": preset}
+    assert _run_python(code, **env) == f"{expected} {expected}"
