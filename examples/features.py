@@ -2,13 +2,15 @@
 
 :func:`build_training_set` reads a collected data set once (``ChunkDataset``), resizes the
 images to the policy's size, encodes the frozen geometry tokens and view latents with the
-policy's frozen encoders into :class:`geometry.io.LatentCache` folders (keyed by
-``"<episode>:<frame>"`` and fingerprinted by the encoder weights, so a stale cache is detected),
-and returns a :class:`TrainingSet` whose batches are plain tensor indexing.
+policy's own feature path (:meth:`examples.policy.MultiViewVLAPolicy.encode_feature`) into
+:class:`geometry.io.LatentCache` folders (keyed by ``"<episode>:<frame>"`` and fingerprinted by
+the encoder weights, so a stale cache is detected), and returns a :class:`TrainingSet` whose
+batches are plain tensor indexing.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,7 @@ from torch import Tensor
 
 from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer
 from examples.metaworld.env import INSTRUCTIONS, TASKS_MT10
+from examples.policy import FEATURE_NAMES, MultiViewVLAPolicy
 from geometry.io.cache import LatentCache
 from geometry.io.digest import module_digest
 
@@ -119,15 +122,15 @@ def instruction_table(
 
 @torch.no_grad()
 def build_training_set(
-    dataset: ChunkDataset,
-    policy,
+    dataset: ChunkDataset | Sequence[dict],
+    policy: MultiViewVLAPolicy,
     tokenizer: InstructionTokenizer,
     *,
     cache_dir: str | Path,
     batch_size: int = 128,
     log=print,
 ) -> TrainingSet:
-    """Materialise ``dataset`` for ``policy`` (a :class:`examples.policy.MultiViewVLAPolicy`)."""
+    """Materialise ``dataset`` (a :class:`ChunkDataset` or a list of its items) for ``policy``."""
     cfg = policy.cfg
     size = cfg.image_size
     items = [dataset[i] for i in range(len(dataset))]
@@ -137,29 +140,17 @@ def build_training_set(
     ids = [f"{it['episode']}:{it['frame']}" for it in items]
     index = {k: i for i, k in enumerate(ids)}
 
-    def side_latents(batch_ids: list[str]) -> Tensor:
-        sel = [items[index[k]] for k in batch_ids]
-        if policy.synthesizer is not None:  # learned views, from the main image only
-            main = resize_images(torch.stack([it["images"]["main"] for it in sel]), size)
-            return policy.synthesizer(main)
-        views = [
-            resize_images(torch.stack([it["images"][v] for it in sel]), size)
-            for v in ("left", "right")
-        ]
-        return torch.stack([policy.view_encoder.encode_tokens(x) for x in views], dim=1)
+    feats: dict[str, Tensor | None] = dict.fromkeys(FEATURE_NAMES)
+    for name in policy.feature_names:
+        encoder, inputs = policy.feature_source(name)
 
-    def main_tokens(batch_ids: list[str]) -> Tensor:
-        sel = [items[index[k]] for k in batch_ids]
-        main = resize_images(torch.stack([it["images"]["main"] for it in sel]), size)
-        return policy.geometry_encoder.tokens(main)
+        def compute(batch_ids: list[str], name: str = name, inputs: tuple = inputs) -> Tensor:
+            sel = [items[index[k]] for k in batch_ids]
+            images = {
+                v: resize_images(torch.stack([it["images"][v] for it in sel]), size) for v in inputs
+            }
+            return policy.encode_feature(name, images)  # the policy's own feature path
 
-    feats: dict[str, Tensor | None] = {"vggt_tokens": None, "view_latents": None}
-    for name, encoder, compute in (
-        ("vggt_tokens", policy.geometry_encoder, main_tokens),
-        ("view_latents", policy.synthesizer or policy.view_encoder, side_latents),
-    ):
-        if encoder is None:
-            continue
         source = {"encoder": type(encoder).__name__, "digest": module_digest(encoder), "size": size}
         cache = LatentCache(Path(cache_dir) / name, source=source, dtype=torch.float16, reset=True)
         n = cache.fill(ids, compute, batch_size=batch_size)

@@ -1,6 +1,6 @@
 """The multi-view VLA policy, composed from the library's four packages.
 
-Glossary: B batch, I images for the semantic encoder (main, optional wrist), T instruction
+Glossary: B batch, I = 2 images for the semantic encoder (main, wrist), T instruction
 tokens, L = T + I*P semantic tokens, P patches per image, N geometry tokens, V views, M latent
 tokens per view, H horizon, D action dim.
 
@@ -25,7 +25,9 @@ A batch is a dict: ``images`` (view name -> uint8 ``[B, 3, S, S]``), ``instructi
 ``instruction_mask`` ``[B, T]``, ``proprio`` ``[B, Cq]`` (normalised), and for training
 ``actions`` ``[B, H, D]`` (normalised) with ``action_is_pad`` ``[B, H]``. Precomputed frozen
 features may be passed as ``vggt_tokens`` ``[B, N, Cv]`` and ``view_latents`` ``[B, V, M, Cz]``
-(the cache path); otherwise the policy computes them from ``images``.
+(the cache path, shape-checked); a missing one is computed from ``images`` by
+:meth:`MultiViewVLAPolicy.encode_feature`, the one feature path (the cache builder in
+:mod:`examples.features` calls it too).
 """
 
 from __future__ import annotations
@@ -35,32 +37,62 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import torch
-from timm.layers import PatchEmbed
-from timm.models.vision_transformer import Block
 from torch import Tensor, nn
 
 from aml import AMLHead
-from examples.encoders import DepthViT, ImageAutoencoder, to_float_image
+from aml.flow import time_sampler_from_config
+from examples.encoders import DepthViT, ImageAutoencoder
+from examples.semantic import SEMANTIC_ENCODERS, SemanticEncoder, build_semantic_encoder
+from examples.synthesizer import LatentViewSynthesizer, encode_side_views
 from fusion import CrossAttentionFusion
 from g3t import G3T
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.layers.shapes import check_shape
 
-__all__ = ["GEOMETRY_MODES", "MultiViewVLAPolicy", "PolicyConfig", "SemanticEncoder"]
+__all__ = [
+    "FEATURE_NAMES",
+    "GEOMETRY_MODES",
+    "IMAGE_VIEWS",
+    "SIDE_VIEWS",
+    "MultiViewVLAPolicy",
+    "PolicyConfig",
+    "SemanticEncoder",
+]
 
 GEOMETRY_MODES = ("g3t", "tokens", "views", "none")
+IMAGE_VIEWS = ("main", "wrist")  # what the semantic encoder sees
+SIDE_VIEWS = ("left", "right")  # the rendered side views (view_source="rendered")
+FEATURE_NAMES = ("vggt_tokens", "view_latents")  # the frozen features, cacheable per frame
+_FEATURES = {
+    "g3t": FEATURE_NAMES,
+    "tokens": ("vggt_tokens",),
+    "views": ("view_latents",),
+    "none": (),
+}
+
+# Options that were removed from PolicyConfig, with the one value the policy now builds. A
+# config saved before then still loads when it holds that value.
+_REMOVED = {"use_wrist": True, "fusion_variant": "paper", "num_views": 2, "num_inference_steps": 4}
 
 
 @dataclass
 class PolicyConfig:
-    """Validated configuration of :class:`MultiViewVLAPolicy` (JSON round-trippable)."""
+    """Validated configuration of :class:`MultiViewVLAPolicy` (JSON round-trippable).
+
+    ``proprio_dim`` counts every stacked step: the robot state of one step times
+    ``1 + proprio_history`` (``proprio_history``: the previous step's state is appended).
+    ``time_sampler`` is the head's training-time distribution as an ``aml.flow`` sampler config
+    (``{"name": "BetaTime", "alpha": 1.5, ...}``); None takes the head's default for
+    ``prediction``, and the resolved one is what the policy's ``config`` records. ``seed``
+    seeds the parameter initialisation (the global RNG is left as it was).
+    """
 
     action_dim: int = 4
     proprio_dim: int = 4
+    proprio_history: bool = False
     horizon: int = 16
     n_action_steps: int = 8
     image_size: int = 96
-    use_wrist: bool = True
     vocab_size: int = 64
     max_text_len: int = 16
     # semantic encoder: "small" (a ViT over the images plus instruction tokens, trained here) or
@@ -74,11 +106,9 @@ class PolicyConfig:
     patch_size: int = 16
     # geometry branch
     geometry: str = "g3t"
-    num_views: int = 2
     g3t_dim: int = 128
     g3t_heads: int = 4
     fusion_heads: int = 4
-    fusion_variant: str = "paper"
     geometry_encoder: dict = field(default_factory=dict)  # DepthViT config
     view_encoder: dict = field(default_factory=dict)  # ImageAutoencoder config
     # where the side-view latents come from: "rendered" (the simulator's side cameras encoded by
@@ -88,10 +118,11 @@ class PolicyConfig:
     synthesizer: dict = field(default_factory=dict)  # LatentViewSynthesizer config
     # action head
     prediction: str = "action"
+    time_sampler: dict | None = None
     head_hidden_dim: int = 128
     head_depth: int = 4
     head_heads: int = 4
-    num_inference_steps: int = 4
+    seed: int = 0
     # data: normalisation statistics and tokenizer, so a checkpoint is self-contained
     stats: dict = field(default_factory=dict)
     tokenizer: dict = field(default_factory=dict)
@@ -99,9 +130,10 @@ class PolicyConfig:
     tasks: tuple = ()
 
     def __post_init__(self) -> None:
-        if self.semantic_encoder not in ("small", "qwen_vl"):
+        if self.semantic_encoder not in SEMANTIC_ENCODERS:
             raise ValueError(
-                f"semantic_encoder must be 'small' or 'qwen_vl'; got {self.semantic_encoder!r}"
+                f"semantic_encoder must be one of {SEMANTIC_ENCODERS}; "
+                f"got {self.semantic_encoder!r}"
             )
         if self.semantic_encoder == "qwen_vl" and not self.semantic_path:
             raise ValueError("semantic_encoder='qwen_vl' needs semantic_path (a local folder)")
@@ -130,72 +162,67 @@ class PolicyConfig:
             raise ValueError(
                 f"image_size must be a multiple of 16 (latent packing); got {self.image_size}"
             )
+        for name in ("geometry_encoder", "synthesizer"):
+            size = getattr(self, name).get("image_size", self.image_size)
+            if size != self.image_size:
+                raise ValueError(
+                    f"{name}['image_size'] ({size}) must equal image_size ({self.image_size}); "
+                    "leave it out"
+                )
+        self._check_proprio()
+        if self.time_sampler is not None:
+            if not isinstance(self.time_sampler, dict):
+                raise TypeError(
+                    "time_sampler must be None or a sampler config dict such as "
+                    f"{{'name': 'BetaTime', 'alpha': 1.5}}; got {type(self.time_sampler).__name__}"
+                )
+            time_sampler_from_config(self.time_sampler)  # raises on an unknown sampler
         self.tasks = tuple(self.tasks)
+
+    def _check_proprio(self) -> None:
+        if not isinstance(self.proprio_history, bool):
+            raise TypeError(
+                f"proprio_history must be a bool; got {type(self.proprio_history).__name__}"
+            )
+        steps = 1 + self.proprio_history
+        if self.proprio_dim % steps:
+            raise ValueError(
+                f"proprio_dim ({self.proprio_dim}) must be a multiple of the {steps} stacked "
+                f"steps (proprio_history={self.proprio_history})"
+            )
+        if "proprio" in self.stats:  # the statistics give the width of one step
+            width = len(self.stats["proprio"]["q01"])
+            if self.proprio_dim != width * steps:
+                raise ValueError(
+                    f"proprio_dim ({self.proprio_dim}) must be {width} * (1 + "
+                    f"{int(self.proprio_history)}) = {width * steps}: the statistics' proprio "
+                    f"width per step times the stacked steps (proprio_history="
+                    f"{self.proprio_history})"
+                )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
+        """A config from its fields; a config saved before the removed options went (it holds
+        them) is upgraded when it uses their one remaining value."""
+        d = dict(d)
+        removed = {k: d.pop(k) for k in _REMOVED if k in d}
+        for name, value in removed.items():
+            if value != _REMOVED[name]:
+                raise ValueError(
+                    f"{name}={value!r} is no longer supported: the policy is built with "
+                    f"{name}={_REMOVED[name]!r} only"
+                )
+        if removed:
+            # those configs predate proprio_history: the policy inferred it from proprio_dim
+            d.setdefault("proprio_history", d.get("proprio_dim", 4) == 8)
+        unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
             raise ValueError(f"unknown PolicyConfig fields: {sorted(unknown)}")
         return cls(**d)
 
     @property
     def image_views(self) -> tuple[str, ...]:
-        return ("main", "wrist") if self.use_wrist else ("main",)
-
-
-class SemanticEncoder(nn.Module):
-    """A small VLM stand-in: ViT patches of each image plus instruction tokens, jointly
-    encoded by transformer blocks; returns the last layer's tokens.
-
-    ``images [B, I, 3, S, S]`` uint8, ``ids [B, T]``, ``mask [B, T]`` ->
-    ``(tokens [B, T + I*P, C], mask [B, T + I*P])``.
-    """
-
-    def __init__(
-        self,
-        *,
-        image_size: int,
-        patch_size: int,
-        dim: int,
-        depth: int,
-        num_heads: int,
-        num_images: int,
-        vocab_size: int,
-        max_text_len: int,
-    ) -> None:
-        super().__init__()
-        self.num_images, self.max_text_len, self.dim = num_images, max_text_len, dim
-        self.image_size = image_size
-        self.patch_embed = PatchEmbed(image_size, patch_size, 3, dim)
-        p = self.patch_embed.num_patches
-        self.image_pos = nn.Parameter(torch.randn(1, 1, p, dim) * 0.02)
-        self.camera_embed = nn.Parameter(torch.randn(1, num_images, 1, dim) * 0.02)
-        self.text_embed = nn.Embedding(vocab_size, dim)
-        self.text_pos = nn.Parameter(torch.randn(1, max_text_len, dim) * 0.02)
-        self.blocks = nn.ModuleList(Block(dim, num_heads, qkv_bias=True) for _ in range(depth))
-        self.norm = nn.LayerNorm(dim)
-
-    def forward(self, images: Tensor, ids: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        s = self.image_size
-        dims = check_shape("images", images, ("B", self.num_images, 3, s, s))
-        check_shape("instruction_ids", ids, ("B", "T"), dims)
-        check_shape("instruction_mask", mask, ("B", "T"), dims)
-        if dims["T"] > self.max_text_len:
-            raise ValueError(
-                f"instruction_ids has {dims['T']} tokens > max_text_len {self.max_text_len}"
-            )
-        b = dims["B"]
-        x = self.patch_embed(to_float_image(images.flatten(0, 1)))
-        x = x.unflatten(0, (b, self.num_images)) + self.image_pos + self.camera_embed
-        text = self.text_embed(ids) + self.text_pos[:, : ids.shape[1]]
-        tokens = torch.cat([text, x.flatten(1, 2)], dim=1)
-        valid = torch.cat([mask, mask.new_ones(b, x.shape[1] * x.shape[2])], dim=1)
-        attn_mask = valid[:, None, None, :]
-        for blk in self.blocks:
-            tokens = blk(tokens, attn_mask=attn_mask)
-        return self.norm(tokens), valid
+        return IMAGE_VIEWS
 
 
 class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
@@ -208,55 +235,72 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     def __init__(self, **config: Any) -> None:
         super().__init__()
         cfg = PolicyConfig.from_dict(config)
-        if cfg.semantic_encoder == "qwen_vl":
-            from examples.semantic_hf import build_semantic_encoder
+        # parameters from cfg.seed alone, without touching the caller's RNG state
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(cfg.seed)
+            self._build(cfg)
+        self.cfg = cfg
+        self.config = asdict(cfg)  # the resolved config (semantic_dim, time_sampler)
+        self._queue: deque[Tensor] = deque()
 
+    def _build(self, cfg: PolicyConfig) -> None:
+        if cfg.semantic_encoder == "qwen_vl":
             self.semantic = build_semantic_encoder(
-                "qwen_vl", path=cfg.semantic_path, num_images=len(cfg.image_views)
+                "qwen_vl", path=cfg.semantic_path, num_images=len(IMAGE_VIEWS)
             )
             cfg.semantic_dim = self.semantic.out_dim
         else:
-            self.semantic = SemanticEncoder(
+            self.semantic = build_semantic_encoder(
+                "small",
                 image_size=cfg.image_size,
                 patch_size=cfg.patch_size,
                 dim=cfg.semantic_dim,
                 depth=cfg.semantic_depth,
                 num_heads=cfg.semantic_heads,
-                num_images=len(cfg.image_views),
+                num_images=len(IMAGE_VIEWS),
                 vocab_size=cfg.vocab_size,
                 max_text_len=cfg.max_text_len,
             )
-        self.cfg = cfg
-        self.config = asdict(cfg)
-        needs_tokens = cfg.geometry in ("g3t", "tokens")
-        needs_views = cfg.geometry in ("g3t", "views")
-        geo_cfg = {"image_size": cfg.image_size, **cfg.geometry_encoder}
+        names = _FEATURES[cfg.geometry]
+        needs_tokens, needs_views = "vggt_tokens" in names, "view_latents" in names
+        geo_cfg = {**cfg.geometry_encoder, "image_size": cfg.image_size}
         self.geometry_encoder = DepthViT(**geo_cfg) if needs_tokens else None
         self.view_encoder = ImageAutoencoder(**cfg.view_encoder) if needs_views else None
-        self.synthesizer = None
-        if needs_views and cfg.view_source == "learned":
-            from examples.synthesizer import LatentViewSynthesizer
-
-            syn = {"image_size": cfg.image_size, "num_views": cfg.num_views, **cfg.synthesizer}
-            self.synthesizer = LatentViewSynthesizer(**syn)
         vggt_dim = self.geometry_encoder.dim if self.geometry_encoder else 0
         latent_dim = 4 * self.view_encoder.latent_channels if self.view_encoder else 0
+        self.synthesizer = None
+        if needs_views and cfg.view_source == "learned":
+            self.synthesizer = LatentViewSynthesizer(
+                **{
+                    "latent_dim": latent_dim,
+                    **cfg.synthesizer,
+                    "image_size": cfg.image_size,
+                    "num_views": len(SIDE_VIEWS),
+                }
+            )
         for enc in self.frozen_modules():
             enc.requires_grad_(False)
+        grid = self.geometry_encoder.grid if self.geometry_encoder else 0
+        # what a cached feature must look like: [B, N, Cv] and [B, V, M, Cz]
+        self._feature_shapes = {
+            "vggt_tokens": ("B", grid * grid, vggt_dim),
+            "view_latents": ("B", len(SIDE_VIEWS), (cfg.image_size // 16) ** 2, latent_dim),
+        }
         self.g3t = (
-            G3T(vggt_dim, latent_dim, cfg.g3t_dim, num_heads=cfg.g3t_heads, num_views=cfg.num_views)
+            G3T(
+                vggt_dim,
+                latent_dim,
+                cfg.g3t_dim,
+                num_heads=cfg.g3t_heads,
+                num_views=len(SIDE_VIEWS),
+            )
             if cfg.geometry == "g3t"
             else None
         )
         self.token_proj = nn.Linear(vggt_dim, cfg.g3t_dim) if cfg.geometry == "tokens" else None
         self.view_proj = nn.Linear(latent_dim, cfg.g3t_dim) if cfg.geometry == "views" else None
         self.fusion = (
-            CrossAttentionFusion(
-                cfg.semantic_dim,
-                cfg.g3t_dim,
-                num_heads=cfg.fusion_heads,
-                variant=cfg.fusion_variant,
-            )
+            CrossAttentionFusion(cfg.semantic_dim, cfg.g3t_dim, num_heads=cfg.fusion_heads)
             if cfg.geometry != "none"
             else None
         )
@@ -269,9 +313,9 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             depth=cfg.head_depth,
             num_heads=cfg.head_heads,
             prediction=cfg.prediction,
-            num_inference_steps=cfg.num_inference_steps,
+            time_sampler=cfg.time_sampler,
         )
-        self._queue: deque[Tensor] = deque()
+        cfg.time_sampler = self.head.time_sampler.to_config()  # None resolved to the default
 
     # ------------------------------------------------------------------ parameters
 
@@ -299,36 +343,53 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
 
     # ------------------------------------------------------------------ features
 
-    @torch.no_grad()
-    def geometry_features(self, images: dict[str, Tensor]) -> dict[str, Tensor]:
-        """Frozen features: ``vggt_tokens`` from the main view, ``view_latents`` from the
-        side views ``left``/``right`` (``view_source="rendered"``) or synthesised from the main
-        view (``"learned"``); what a cache stores."""
-        out: dict[str, Tensor] = {}
-        if self.geometry_encoder is not None:
-            out["vggt_tokens"] = self.geometry_encoder.tokens(images["main"])
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        """The frozen features this policy consumes (a subset of :data:`FEATURE_NAMES`)."""
+        return _FEATURES[self.cfg.geometry]
+
+    def feature_source(self, name: str) -> tuple[nn.Module, tuple[str, ...]]:
+        """The frozen module that computes feature ``name`` and the image views it reads:
+        ``vggt_tokens`` from the main view (DepthViT); ``view_latents`` from the side views
+        (ImageAutoencoder, ``view_source="rendered"``) or the main view (LatentViewSynthesizer,
+        ``"learned"``). A cache fingerprints the module."""
+        if name not in self.feature_names:
+            raise ValueError(
+                f"feature must be one of {self.feature_names} (geometry={self.cfg.geometry!r}); "
+                f"got {name!r}"
+            )
+        if name == "vggt_tokens":
+            return self.geometry_encoder, ("main",)
         if self.synthesizer is not None:
-            out["view_latents"] = self.synthesizer(images["main"])
-        elif self.view_encoder is not None:
-            names = (
-                ("left", "right")
-                if self.cfg.num_views == 2
-                else tuple(f"view{i}" for i in range(self.cfg.num_views))
-            )
-            missing = [n for n in names if n not in images]
-            if missing:
-                raise ValueError(f"images needs the side views {names}; missing {missing}")
-            out["view_latents"] = torch.stack(
-                [self.view_encoder.encode_tokens(images[n]) for n in names], dim=1
-            )
-        return out
+            return self.synthesizer, ("main",)
+        return self.view_encoder, SIDE_VIEWS
+
+    @torch.no_grad()
+    def encode_feature(self, name: str, images: dict[str, Tensor]) -> Tensor:
+        """Feature ``name`` of ``images`` (view -> uint8 ``[B, 3, S, S]``): ``vggt_tokens``
+        ``[B, N, Cv]`` or ``view_latents`` ``[B, V, M, Cz]``. The one path for the policy, its
+        feature cache and the pipeline."""
+        module, views = self.feature_source(name)
+        missing = [v for v in views if v not in images]
+        if missing:
+            raise ValueError(f"{name} needs the image views {views}; missing {missing}")
+        if module is self.view_encoder:
+            return encode_side_views(module, [images[v] for v in views])
+        if module is self.synthesizer:
+            return module(images["main"])
+        return module.tokens(images["main"])
+
+    def geometry_features(self, images: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Every frozen feature the policy consumes, ``{name: encode_feature(name, images)}``;
+        what a cache stores."""
+        return {name: self.encode_feature(name, images) for name in self.feature_names}
 
     def _context(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         images = batch["images"]
-        for name in self.cfg.image_views:
+        for name in IMAGE_VIEWS:
             if name not in images:
                 raise ValueError(f"batch['images'] needs view {name!r}; has {sorted(images)}")
-        stacked = torch.stack([images[n] for n in self.cfg.image_views], dim=1)
+        stacked = torch.stack([images[n] for n in IMAGE_VIEWS], dim=1)
         if self.cfg.semantic_encoder == "qwen_vl":
             if "instruction" not in batch:
                 raise ValueError("a qwen_vl policy needs batch['instruction'] (a list of str)")
@@ -340,9 +401,14 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             )
         if self.cfg.geometry == "none":
             return phi_sem, sem_mask
-        feats = {k: batch[k] for k in ("vggt_tokens", "view_latents") if k in batch}
-        if len(feats) < {"g3t": 2, "tokens": 1, "views": 1}[self.cfg.geometry]:
-            feats = self.geometry_features(images)
+        dims = {"B": phi_sem.shape[0]}
+        feats = {}
+        for name in self.feature_names:  # cached features where given, else computed
+            if name in batch:
+                check_shape(name, batch[name], self._feature_shapes[name], dims)
+                feats[name] = batch[name]
+            else:
+                feats[name] = self.encode_feature(name, images)
         if self.cfg.geometry == "g3t":
             phi_geo = self.g3t(feats["vggt_tokens"], feats["view_latents"]).tokens
         elif self.cfg.geometry == "tokens":

@@ -4,8 +4,9 @@ Glossary: B batch, I images per sample (main, optional wrist), S image side, L p
 (chat markup + instruction + the images' merged patch tokens; the longest prompt of the batch),
 C the VLM's hidden size, N decoder layers (``hidden_states`` holds ``N + 1`` entries).
 
-:class:`QwenVLSemanticEncoder` has the contract of :class:`examples.policy.SemanticEncoder`
-with the instruction given as text::
+:class:`QwenVLSemanticEncoder` has the contract of :class:`examples.semantic.SemanticEncoder`
+with the instruction given as text (``examples.semantic.build_semantic_encoder("qwen_vl", ...)``
+builds it for the policy; this module imports nothing from the policy's modules)::
 
     images [B, I, 3, S, S] uint8, texts (B strings)
         --chat template (I images, then the instruction) + processor-->
@@ -29,19 +30,14 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from fusion import HiddenStateSelector, select_hidden_states, zero_invalid_rows
+from fusion import HiddenStateSelector, select_hidden_states
 from fusion.layers import Mode
 from geometry.adapters.views import HF_INSTALL
+from geometry.layers.masking import zero_masked
 from geometry.layers.shapes import check_shape
 
-__all__ = [
-    "QWEN_VL_CHAT_TEMPLATE",
-    "SEMANTIC_ENCODERS",
-    "QwenVLSemanticEncoder",
-    "build_semantic_encoder",
-]
+__all__ = ["QWEN_VL_CHAT_TEMPLATE", "QwenVLSemanticEncoder"]
 
-SEMANTIC_ENCODERS = ("small", "qwen_vl")
 SUPPORTED_MODEL_TYPES = ("qwen2_vl", "qwen2_5_vl", "qwen3_vl", "qwen3_vl_moe")
 
 # The Qwen-VL chat markup for a conversation of plain turns, used only when neither the caller
@@ -281,7 +277,7 @@ class QwenVLSemanticEncoder(nn.Module):
         inputs = self.prepare_inputs(images, texts)
         out = self.vlm(**inputs, output_hidden_states=True, use_cache=False, return_dict=True)
         mask = inputs["attention_mask"].bool()
-        return zero_invalid_rows(self.select(out.hidden_states), mask), mask
+        return zero_masked(self.select(out.hidden_states), mask), mask
 
     def extra_repr(self) -> str:
         return (
@@ -307,34 +303,3 @@ def _check_processor_matches(processor: Any, config: Any) -> None:
                 f"processor.image_processor.{proc_name} is {got} but the model's "
                 f"vision_config.{model_name} is {want}: use the checkpoint's own processor"
             )
-
-
-def build_semantic_encoder(kind: str, **kwargs: Any) -> nn.Module:
-    """Build a semantic encoder by name (the policy config's switch).
-
-    Args:
-        kind: ``"small"``: :class:`examples.policy.SemanticEncoder` (token ids in;
-            ``kwargs`` are its constructor's); ``"qwen_vl"``: :class:`QwenVLSemanticEncoder`
-            (texts in), from ``path=`` (a local checkpoint folder, through
-            :meth:`QwenVLSemanticEncoder.from_pretrained`) or from ``model=`` and
-            ``processor=`` objects; the other ``kwargs`` go to that call.
-
-    Raises:
-        ValueError: on an unknown ``kind``, or ``"qwen_vl"`` without exactly one of ``path``
-            and ``model``.
-    """
-    if kind == "small":
-        from examples.policy import SemanticEncoder  # lazy: the policy may import this module
-
-        return SemanticEncoder(**kwargs)
-    if kind == "qwen_vl":
-        path = kwargs.pop("path", None)
-        if (path is None) == ("model" not in kwargs):
-            raise ValueError(
-                "build_semantic_encoder('qwen_vl', ...) needs path= (a local checkpoint folder) "
-                "or model= and processor=, not both"
-            )
-        if path is not None:
-            return QwenVLSemanticEncoder.from_pretrained(path, **kwargs)
-        return QwenVLSemanticEncoder(**kwargs)
-    raise ValueError(f"kind must be one of {SEMANTIC_ENCODERS}; got {kind!r}")

@@ -34,14 +34,17 @@ TINY = dict(
 
 
 def tiny_policy(**kw) -> MultiViewVLAPolicy:
-    torch.manual_seed(0)
+    """A tiny policy; its initialisation depends on ``seed`` (default 0) alone."""
     return MultiViewVLAPolicy(**asdict(PolicyConfig(**{**TINY, **kw})))
 
 
-def tiny_batch(policy: MultiViewVLAPolicy, b: int = 3, seed: int = 0) -> dict:
+def tiny_batch(
+    policy: MultiViewVLAPolicy, b: int = 3, seed: int = 0, size: int | None = None
+) -> dict:
+    """A seeded batch for ``policy``; images at ``size`` (default the policy's image size)."""
     cfg = policy.cfg
     g = torch.Generator().manual_seed(seed)
-    s = cfg.image_size
+    s = size or cfg.image_size
     img = lambda: torch.randint(0, 256, (b, 3, s, s), generator=g, dtype=torch.uint8)
     ids = torch.randint(2, cfg.vocab_size, (b, cfg.max_text_len), generator=g)
     mask = torch.ones(b, cfg.max_text_len, dtype=torch.bool)
@@ -81,7 +84,7 @@ def tiny_training_set(policy: MultiViewVLAPolicy, frames: int = 24) -> TrainingS
 
 def tiny_run(run: Path) -> Path:
     """A prepared run folder, as ``examples.pipeline.prepare`` writes it."""
-    from examples.pipeline import save_training_set
+    from examples.run_inputs import save_training_set
 
     policy = tiny_policy()
     save_training_set(run / "training_set.safetensors", tiny_training_set(policy))

@@ -1,11 +1,16 @@
 """The composed policy: forward/backward, inference, the action queue, checkpoints, errors."""
 
+import json
+from dataclasses import asdict
+
 import pytest
 import torch
 
 from examples.policy import MultiViewVLAPolicy, PolicyConfig
 
 from ._tiny import TINY, tiny_batch, tiny_policy
+
+SYN = {"width": 8, "dim": 16, "depth": 1}
 
 
 @pytest.mark.parametrize("geometry", ["g3t", "tokens", "views", "none"])
@@ -141,3 +146,173 @@ def test_learned_view_source_uses_only_the_main_view():
     torch.testing.assert_close(policy.predict_action_chunk(no_side, noise=noise), a)
     other_main = {**batch, "images": {**batch["images"], "main": 255 - batch["images"]["main"]}}
     assert not torch.allclose(policy.predict_action_chunk(other_main, noise=noise), a)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_proprio_history_is_an_explicit_validated_field():
+    assert PolicyConfig(proprio_dim=8, proprio_history=True).proprio_history
+    assert not PolicyConfig(proprio_dim=8).proprio_history  # an 8-d state without history
+    with pytest.raises(ValueError, match=r"proprio_dim \(7\).*proprio_history"):
+        PolicyConfig(proprio_dim=7, proprio_history=True)
+    # with normalisation statistics the per-step width is known: 4 entries per step
+    stats = {k: {"q01": [0.0] * 4, "q99": [1.0] * 4} for k in ("action", "proprio")}
+    PolicyConfig(proprio_dim=8, proprio_history=True, stats=stats)
+    PolicyConfig(proprio_dim=4, stats=stats)
+    with pytest.raises(ValueError, match=r"proprio_dim \(8\) must be 4 \* \(1 \+ 0\)"):
+        PolicyConfig(proprio_dim=8, stats=stats)
+    with pytest.raises(ValueError, match=r"proprio_dim \(4\) must be 4 \* \(1 \+ 1\)"):
+        PolicyConfig(proprio_dim=4, proprio_history=True, stats=stats)
+    with pytest.raises(TypeError, match="proprio_history must be a bool"):
+        PolicyConfig(proprio_dim=8, proprio_history=1)
+
+
+def _rewrite_saved_config(directory, edit):
+    path = directory / "config.json"
+    meta = json.loads(path.read_text())
+    edit(meta.get("config", meta))  # nested or flat (with "_"-prefixed metadata) layouts
+    path.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("proprio_dim", [4, 8])
+def test_configs_saved_before_the_explicit_fields_still_load(tmp_path, proprio_dim):
+    policy = tiny_policy(proprio_dim=proprio_dim, proprio_history=proprio_dim == 8).eval()
+    policy.save_pretrained(tmp_path)
+
+    def to_old_format(config):
+        for name in ("proprio_history", "time_sampler", "seed"):
+            del config[name]
+        config.update(use_wrist=True, fusion_variant="paper", num_views=2, num_inference_steps=4)
+
+    _rewrite_saved_config(tmp_path, to_old_format)
+    loaded = MultiViewVLAPolicy.from_pretrained(tmp_path).eval()
+    # the old code inferred the history from proprio_dim == 8
+    assert loaded.cfg.proprio_history == (proprio_dim == 8)
+    assert loaded.config == policy.config
+    batch = tiny_batch(policy)
+    noise = torch.randn(3, policy.cfg.horizon, policy.cfg.action_dim)
+    assert torch.equal(
+        loaded.predict_action_chunk(batch, noise=noise),
+        policy.predict_action_chunk(batch, noise=noise),
+    )
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [("use_wrist", False), ("fusion_variant", "residual"), ("num_views", 3)],
+)
+def test_old_configs_with_a_removed_option_set_raise(tmp_path, name, value):
+    tiny_policy().save_pretrained(tmp_path)
+    _rewrite_saved_config(tmp_path, lambda config: config.update({name: value}))
+    with pytest.raises(ValueError, match=rf"{name}={value!r}.*no longer supported"):
+        MultiViewVLAPolicy.from_pretrained(tmp_path)
+
+
+def test_time_sampler_is_configurable_and_round_trips(tmp_path):
+    from aml.flow import BetaTime, LogitNormalTime
+
+    default = tiny_policy()
+    assert default.head.time_sampler == LogitNormalTime()  # the head's default for "action"
+    assert default.config["time_sampler"] == LogitNormalTime().to_config()  # resolved, saved
+    assert tiny_policy(prediction="velocity").head.time_sampler == BetaTime()
+    beta = {"name": "BetaTime", "alpha": 2.0, "beta": 1.0, "s": 0.99}
+    policy = tiny_policy(time_sampler=beta)  # e.g. every prediction type on GR00T's sampler
+    assert policy.head.time_sampler == BetaTime(alpha=2.0, beta=1.0, s=0.99)
+    policy.save_pretrained(tmp_path)
+    loaded = MultiViewVLAPolicy.from_pretrained(tmp_path)
+    assert loaded.head.time_sampler == policy.head.time_sampler
+    assert loaded.config["time_sampler"] == beta
+    g = lambda: torch.Generator().manual_seed(3)
+    torch.testing.assert_close(
+        loaded.head.time_sampler(64, generator=g()),
+        BetaTime(alpha=2.0, beta=1.0, s=0.99)(64, generator=g()),
+    )
+    with pytest.raises(ValueError, match="time sampler 'Gamma'"):
+        PolicyConfig(time_sampler={"name": "Gamma"})
+
+
+def test_building_and_loading_leave_the_global_rng_alone(tmp_path):
+    cfg = asdict(PolicyConfig(**{**TINY, "view_source": "learned", "synthesizer": SYN}))
+    state = torch.get_rng_state()
+    policy = MultiViewVLAPolicy(**cfg)
+    assert torch.equal(torch.get_rng_state(), state)
+    policy.save_pretrained(tmp_path)
+    MultiViewVLAPolicy.from_pretrained(tmp_path)
+    assert torch.equal(torch.get_rng_state(), state)
+    # the initialisation comes from the config's seed alone
+    torch.manual_seed(123)
+    again = MultiViewVLAPolicy(**cfg).state_dict()
+    other = MultiViewVLAPolicy(**{**cfg, "seed": 1}).state_dict()
+    for k, v in policy.state_dict().items():
+        assert torch.equal(v, again[k]), k
+    assert any(not torch.equal(v, other[k]) for k, v in policy.state_dict().items())
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def test_cached_features_are_checked_against_the_policy():
+    policy = tiny_policy().eval()
+    batch = tiny_batch(policy)
+    feats = policy.geometry_features(batch["images"])
+    with pytest.raises(ValueError, match="view_latents"):
+        policy.predict_action_chunk(
+            {**batch, **feats, "view_latents": feats["view_latents"][:, :1]}
+        )
+    with pytest.raises(ValueError, match="vggt_tokens"):
+        policy.predict_action_chunk(
+            {**batch, **feats, "vggt_tokens": feats["vggt_tokens"][..., :8]}
+        )
+    tokens_only = tiny_policy(geometry="tokens")
+    with pytest.raises(ValueError, match="vggt_tokens"):
+        tokens_only.predict_action_chunk({**batch, "vggt_tokens": feats["vggt_tokens"][:, :3]})
+
+
+def test_only_the_missing_cached_feature_is_computed():
+    policy = tiny_policy().eval()
+    batch = tiny_batch(policy)
+    feats = policy.geometry_features(batch["images"])
+    noise = torch.randn(3, policy.cfg.horizon, policy.cfg.action_dim)
+    ref = policy.predict_action_chunk(batch, noise=noise)
+    # side views absent but their latents cached: the tokens still come from the main view
+    no_side = {k: v for k, v in batch["images"].items() if k in ("main", "wrist")}
+    got = policy.predict_action_chunk(
+        {**batch, "images": no_side, "view_latents": feats["view_latents"]}, noise=noise
+    )
+    torch.testing.assert_close(got, ref)
+
+
+@pytest.mark.parametrize("view_source", ["rendered", "learned"])
+def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
+    from examples.features import build_training_set, resize_images
+    from examples.metaworld.dataset import InstructionTokenizer
+
+    policy = tiny_policy(view_source=view_source, synthesizer=SYN).eval()
+    with torch.no_grad():  # weights that make every view and every encoder matter
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    stored = tiny_batch(policy, b=5, seed=2, size=48)  # stored at 48 px, the policy's is 32
+    items = [
+        {
+            "images": {k: v[i] for k, v in stored["images"].items()},
+            "proprio": stored["proprio"][i],
+            "actions": stored["actions"][i],
+            "action_is_pad": stored["action_is_pad"][i],
+            "task_index": 4,
+            "episode": i // 2,
+            "frame": i % 2,
+        }
+        for i in range(5)
+    ]
+    ts = build_training_set(
+        items, policy, InstructionTokenizer(), cache_dir=tmp_path, batch_size=2, log=lambda m: m
+    )
+    images = {k: resize_images(v, policy.cfg.image_size) for k, v in stored["images"].items()}
+    want = policy.geometry_features(images)
+    assert set(want) == {"vggt_tokens", "view_latents"}
+    for name, value in want.items():
+        got = getattr(ts, name)
+        assert got.dtype == torch.float16
+        torch.testing.assert_close(got.float(), value, atol=2e-3, rtol=2e-3)
+    assert torch.equal(ts.images["main"], images["main"])

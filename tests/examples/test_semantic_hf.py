@@ -17,11 +17,8 @@ import torch
 pytest.importorskip("transformers")
 
 from aml import AMLHead
-from examples.semantic_hf import (
-    QWEN_VL_CHAT_TEMPLATE,
-    QwenVLSemanticEncoder,
-    build_semantic_encoder,
-)
+from examples.semantic import build_semantic_encoder
+from examples.semantic_hf import QWEN_VL_CHAT_TEMPLATE, QwenVLSemanticEncoder
 from fusion import CrossAttentionFusion
 from tests.hf_tiny import QWEN_VL_KINDS, tiny_qwen_vl
 
@@ -237,7 +234,7 @@ def test_construction_errors():
 # ----------------------------------------------------------------------------- loading
 
 
-def test_from_pretrained_and_builder(tmp_path):
+def test_from_pretrained_and_the_qwen_vl_builder(tmp_path):
     model, processor = tiny_qwen_vl("qwen2_5_vl")
     model.save_pretrained(tmp_path)
     processor.save_pretrained(tmp_path)
@@ -256,23 +253,8 @@ def test_from_pretrained_and_builder(tmp_path):
     assert torch.equal(got_mask, want_mask) and left_mask.sum() == want_mask.sum()
     assert type(loaded.vlm).__name__ == "Qwen2_5_VLModel"
 
-    assert isinstance(
-        build_semantic_encoder("qwen_vl", model=model, processor=processor), torch.nn.Module
-    )
-    small = build_semantic_encoder(
-        "small",
-        image_size=32,
-        patch_size=16,
-        dim=16,
-        depth=1,
-        num_heads=2,
-        num_images=2,
-        vocab_size=10,
-        max_text_len=4,
-    )
-    assert type(small).__name__ == "SemanticEncoder"
-    with pytest.raises(ValueError, match="kind must be one of"):
-        build_semantic_encoder("clip")
+    from_objects = build_semantic_encoder("qwen_vl", model=model, processor=processor)
+    assert isinstance(from_objects, QwenVLSemanticEncoder) and from_objects.vlm is model.model
     with pytest.raises(ValueError, match="needs path="):
         build_semantic_encoder("qwen_vl")
     with pytest.raises(ValueError, match="not both"):
