@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import errno
+import functools
 import hashlib
 import json
 import os
@@ -40,10 +41,18 @@ def temporary_name(path: str | os.PathLike, *, kind: str = "tmp") -> Path:
 
 
 def fsync_dir(path: str | os.PathLike) -> None:
-    """fsync a folder, so that the renames and creations inside it survive a power loss."""
+    """fsync a folder, so that the renames and creations inside it survive a power loss.
+
+    A no-op where folders cannot be opened or synced (Windows, some network file systems).
+    """
+    if not hasattr(os, "O_DIRECTORY"):
+        return
     fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
     try:
         os.fsync(fd)
+    except OSError as err:
+        if err.errno not in (errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+            raise
     finally:
         os.close(fd)
 
@@ -131,21 +140,21 @@ _RENAME_EXCHANGE = 2
 _AT_FDCWD = -100
 
 
+@functools.cache
+def _renameat2() -> Callable[..., int] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    fn = getattr(ctypes.CDLL(None, use_errno=True), "renameat2", None)  # glibc >= 2.28
+    if fn is not None:
+        fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return fn
+
+
 def _exchange(a: str | os.PathLike, b: str | os.PathLike) -> None:
     """Atomically swap two paths (Linux ``renameat2(RENAME_EXCHANGE)``); OSError if unsupported."""
-    if not sys.platform.startswith("linux"):
-        raise OSError(errno.ENOSYS, "renameat2 is Linux only")
-    libc = ctypes.CDLL(None, use_errno=True)
-    renameat2 = getattr(libc, "renameat2", None)
+    renameat2 = _renameat2()
     if renameat2 is None:
-        raise OSError(errno.ENOSYS, "this C library has no renameat2")
-    renameat2.argtypes = [
-        ctypes.c_int,
-        ctypes.c_char_p,
-        ctypes.c_int,
-        ctypes.c_char_p,
-        ctypes.c_uint,
-    ]
+        raise OSError(errno.ENOSYS, "renameat2 is not available here")
     rc = renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE)
     if rc != 0:
         code = ctypes.get_errno()

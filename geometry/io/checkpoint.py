@@ -79,6 +79,8 @@ def _carry_over(old: Path, new: Path) -> None:
     for entry in old.iterdir():
         if entry.name in (CONFIG_NAME, WEIGHTS_NAME, CARD_NAME) or _TEMP.match(entry.name):
             continue
+        if entry.name.startswith(".") and entry.name.endswith(".tmp"):
+            continue  # an older writer's partial file
         if entry.is_dir() and not entry.is_symlink():
             shutil.copytree(entry, new / entry.name, symlinks=True, copy_function=_link_or_copy)
         else:

@@ -158,8 +158,13 @@ def test_resave_keeps_foreign_files_and_replaces_the_pair(tmp_path):
     folder = tmp_path / "ckpt"
     Marked(marker=1.0).save_pretrained(folder)
     (folder / "processor.json").write_text("{}")
+    (folder / "extra").mkdir()
+    (folder / "extra" / "vocab.txt").write_text("a b")
+    (folder / ".model.safetensors.k2j4.tmp").write_bytes(b"partial")  # an older writer's
     Marked(marker=2.0).save_pretrained(folder)
     assert (folder / "processor.json").read_text() == "{}"
+    assert (folder / "extra" / "vocab.txt").read_text() == "a b"
+    assert not (folder / ".model.safetensors.k2j4.tmp").exists()
     assert torch.all(Marked.from_pretrained(folder).w == 2.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
 
@@ -502,7 +507,9 @@ def test_a_killed_save_leaves_an_intact_checkpoint_and_stale_temporaries_go(
 def test_only_stale_temporaries_are_removed(tmp_path):
     folder = tmp_path / "ckpt"
     now = int(time.time())
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], stdout=-1)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], stdout=subprocess.PIPE
+    )
     dead_pid = int(dead.stdout)
     live = tmp_path / f".ckpt.{os.getpid()}.{now}.0123abcd.tmp"
     old = tmp_path / f".ckpt.{os.getpid()}.{now - 7200}.0123abce.tmp"
@@ -524,7 +531,9 @@ def test_only_stale_temporaries_are_removed(tmp_path):
 def test_a_lost_target_is_recovered_from_the_aside_copy(tmp_path):
     folder = tmp_path / "ckpt"
     Marked(marker=1.0).save_pretrained(folder)
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], stdout=-1)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], stdout=subprocess.PIPE
+    )
     aside = tmp_path / f".ckpt.{int(dead.stdout)}.{int(time.time())}.0123abcd.old"
     folder.rename(aside)  # what a writer killed between the two fallback renames leaves
     assert torch.all(Marked.from_pretrained(folder).w == 1.0)
