@@ -161,7 +161,6 @@ class LatentCache:
                     raise
                 self.clear()
                 self.shape = None if shape is None else tuple(int(s) for s in shape)
-                self._acquire()
                 self._open()
         except BaseException:
             self._release()
@@ -446,16 +445,18 @@ class LatentCache:
         return len(todo)
 
     def clear(self) -> None:
-        """Delete this cache's shards and manifest (only files it owns) and release the lock."""
+        """Delete this cache's shards and manifest (only files it owns), under the lock."""
         if self.readonly:
             raise ValueError(f"latent cache {self.directory} is open read-only")
+        held = self._lock_fd is not None
         self._acquire()
         self._handles.clear()
         for path in self._shard_paths():
             path.unlink()
         (self.directory / self.MANIFEST).unlink(missing_ok=True)
         self._shards, self._index, self._order, self._verified = {}, {}, [], set()
-        self._release()
+        if not held:
+            self._release()
 
     def close(self) -> None:
         """Drop the open shard handles (reopened lazily) and release the writer lock."""

@@ -215,6 +215,10 @@ def test_one_writer_at_a_time_in_one_process(tmp_path):
     assert writer.ids == ["s1", "s2"]
     with pytest.raises(CacheLockedError):
         LatentCache(tmp_path, source="src")
+    writer.clear()  # clearing keeps the lock: no other writer slips in between
+    assert len(writer) == 0 and not shard_paths(tmp_path)
+    with pytest.raises(CacheLockedError):
+        LatentCache(tmp_path, source="src")
 
 
 CRASH_SCRIPT = textwrap.dedent(
