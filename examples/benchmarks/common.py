@@ -79,10 +79,28 @@ def parser(
 
 
 def start(args: argparse.Namespace) -> float:
-    """Apply ``--threads`` (when given) and return the run's start time (``perf_counter``)."""
+    """Check the shared flags, apply ``--threads`` and return the start time (``perf_counter``).
+
+    Raises:
+        ValueError: for ``--threads``, ``--seeds`` or a ``--batch-size`` below 1, or a
+            ``--device`` that is not ``cpu`` / ``cuda[:i]`` or names a GPU that is not there.
+    """
+    for flag in ("threads", "seeds", "batch_size"):
+        value = getattr(args, flag, None)
+        values = value if isinstance(value, list) else [value]
+        if value is not None and (not values or min(values) < 1):
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {value}")
+    device = getattr(args, "device", None)
+    if device is not None:
+        try:
+            kind = torch.device(device).type
+        except RuntimeError:
+            kind = None
+        if kind not in ("cpu", "cuda"):
+            raise ValueError(f"--device must be cpu or cuda[:i]; got {device!r}")
+        if kind == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"--device {device} needs a visible GPU; none is (use --device cpu)")
     if args.threads is not None:
-        if args.threads < 1:
-            raise ValueError(f"--threads must be >= 1; got {args.threads}")
         torch.set_num_threads(args.threads)
     return time.perf_counter()
 

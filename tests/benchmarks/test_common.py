@@ -21,9 +21,25 @@ def test_parser_shares_flag_names_and_the_output_folder():
     assert not hasattr(plain, "seeds") and not hasattr(plain, "device")
 
 
-def test_start_rejects_a_bad_thread_count():
-    args = common.parser("demo", "doc").parse_args(["--threads", "0"])
-    with pytest.raises(ValueError, match="--threads must be >= 1; got 0"):
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--threads", "0"], "--threads must be >= 1; got 0"),
+        (["--seeds", "0"], "--seeds must be >= 1; got 0"),
+        (["--batch-size", "1", "0"], r"--batch-size must be >= 1; got \[1, 0\]"),
+        (["--device", "tpu"], "--device must be cpu or cuda"),
+    ],
+)
+def test_start_rejects_bad_shared_flags(argv, message):
+    ap = common.parser("demo", "doc", seeds=1, batch_size=[1], device=True)
+    with pytest.raises(ValueError, match=message):
+        common.start(ap.parse_args(argv))
+
+
+def test_start_rejects_cuda_without_a_gpu(monkeypatch):
+    monkeypatch.setattr(common.torch.cuda, "is_available", lambda: False)
+    args = common.parser("demo", "doc", device=True).parse_args(["--device", "cuda"])
+    with pytest.raises(ValueError, match="--device cuda needs a visible GPU"):
         common.start(args)
 
 
