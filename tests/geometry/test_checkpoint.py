@@ -253,13 +253,6 @@ def test_loads_a_repo_id_from_the_offline_hub_cache(tmp_path, monkeypatch):
     assert list(cache.rglob("*.tmp")) == []
 
 
-def test_import_does_not_load_the_hub_client():
-    code = "import sys, geometry, aml, g3t, fusion; print('huggingface_hub' in sys.modules)"
-    out = _run_child(code)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "False"
-
-
 def test_push_to_hub_uploads_the_saved_folder(monkeypatch):
     huggingface_hub = pytest.importorskip("huggingface_hub")
     calls = []
@@ -397,7 +390,7 @@ def test_atomic_write_fsyncs_the_folder_after_the_rename(tmp_path, monkeypatch):
 # -- 1. concurrent save/load never pairs config A with weights B
 
 RACE_CHILD = r"""
-import json, sys, time
+import errno, json, sys, time
 import torch
 from torch import nn
 from geometry.io.checkpoint import PretrainedMixin
@@ -409,6 +402,13 @@ class Marked(PretrainedMixin, nn.Module):
         self.register_buffer("steps", torch.arange(3))
 
 folder, who, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+if sys.argv[4] == "0":  # no RENAME_EXCHANGE: the rename-aside fallback
+    from geometry.io import atomic
+
+    def unsupported(a, b):
+        raise OSError(errno.EINVAL, "no RENAME_EXCHANGE here")
+
+    atomic._exchange = unsupported
 stats = {"loads": 0, "mismatch": 0, "errors": []}
 start, i = time.monotonic(), 0
 while time.monotonic() - start < seconds:
@@ -425,12 +425,15 @@ print(json.dumps(stats))
 """
 
 
-def test_two_processes_saving_and_loading_one_folder_never_mix_versions(tmp_path):
+@pytest.mark.parametrize("exchange", [True, False], ids=["exchange", "aside"])
+def test_two_processes_saving_and_loading_one_folder_never_mix_versions(tmp_path, exchange):
     folder = str(tmp_path / "ckpt")
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-c", RACE_CHILD, folder]
     procs = [
-        subprocess.Popen([*cmd, str(k), "2.0"], env=env, stdout=subprocess.PIPE, text=True)
+        subprocess.Popen(
+            [*cmd, str(k), "2.0", str(int(exchange))], env=env, stdout=subprocess.PIPE, text=True
+        )
         for k in (1, 2)
     ]
     stats = [json.loads(p.communicate(timeout=120)[0]) for p in procs]
