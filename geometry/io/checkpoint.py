@@ -187,7 +187,7 @@ def _parse(raw: bytes, where: str, cls: type) -> tuple[dict[str, Any], str]:
     for key, value in init.items():
         try:
             decoded[key] = decode_config({key: value})[key]
-        except (ValueError, ImportError, AttributeError) as err:
+        except ValueError as err:
             raise ValueError(f"{where}: init argument {key!r} cannot be decoded: {err}") from None
     return decoded, digest
 

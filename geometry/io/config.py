@@ -109,9 +109,14 @@ def _decode(value: Any) -> Any:
             module, _, qualname = str(value["__class__"]).partition(":")
             if not module.startswith(TRUSTED_MODULES):
                 raise ValueError(f"config names a class outside {TRUSTED_MODULES}: {module}")
-            obj: Any = importlib.import_module(module)
-            for part in qualname.split("."):
-                obj = getattr(obj, part)
+            try:
+                obj: Any = importlib.import_module(module)
+                for part in qualname.split("."):
+                    obj = getattr(obj, part)
+            except (ImportError, AttributeError) as err:
+                raise ValueError(
+                    f"config names a class that does not exist: {module}:{qualname}"
+                ) from err
             return obj
         return {k: _decode(v) for k, v in value.items()}
     return value

@@ -56,3 +56,20 @@ def test_unsaveable_values_name_the_argument():
 def test_decode_refuses_untrusted_modules():
     with pytest.raises(ValueError, match="os"):
         decode_config({"x": {"__class__": "os:system"}})
+
+
+@pytest.mark.parametrize("path", ["torch.nn:NoSuchNorm", "geometry.no_such_module:Thing"])
+def test_decode_of_a_missing_class_is_a_value_error_naming_it(path):
+    with pytest.raises(ValueError, match=path.split(":")[-1]):
+        decode_config({"norm_layer": {"__class__": path}})
+
+
+def test_a_missing_class_in_a_checkpoint_names_the_file_and_the_argument(tmp_path):
+    m = CrossAttentionFusion(8, 8, num_heads=2, variant="residual", norm_layer=nn.RMSNorm)
+    m.save_pretrained(tmp_path)
+    path = tmp_path / "config.json"
+    config = json.loads(path.read_text())
+    config["norm_layer"] = {"__class__": "torch.nn:NoSuchNorm"}
+    path.write_text(json.dumps(config))
+    with pytest.raises(ValueError, match=r"config\.json.*'norm_layer'.*NoSuchNorm"):
+        CrossAttentionFusion.from_pretrained(tmp_path)
