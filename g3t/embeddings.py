@@ -4,7 +4,8 @@ Glossary: b batch, n VGGT tokens, v views, m latent tokens per view, c model cha
 cv VGGT channels, cz latent channels, h / w token-grid height / width (``n = h * w``).
 
 The paper's equations project VGGT tokens with a dedicated ``W_v`` and every view with one shared
-``W_z`` and add nothing else. Two options deviate from it, both off by default:
+``W_z`` and add nothing else. Two options deviate from it, both off by default (fields of
+:class:`~g3t.options.EmbeddingOptions`):
 
 - learned *source embeddings*: one vector for the VGGT tokens and one per view, so that attention
   can tell the sources apart (the paper relies on the projections alone);
