@@ -38,6 +38,9 @@ __all__ = [
 ]
 
 
+MAX_DEPTH = 4.0  # metres: the DPT head's sigmoid bound (the tabletop scenes lie within 2 m)
+
+
 def to_float_image(images: Tensor) -> Tensor:
     """uint8 ``[..., 3, H, W]`` in 0..255 (or float in [0, 1]) -> float32 in [-1, 1]."""
     x = images.float()
@@ -55,7 +58,6 @@ class DepthViT(PretrainedMixin, nn.Module):
         dim: token channels ``Cv``.
         depth: transformer blocks.
         num_heads: attention heads.
-        max_depth: the DPT head's sigmoid bound in metres.
     """
 
     def __init__(
@@ -66,7 +68,6 @@ class DepthViT(PretrainedMixin, nn.Module):
         dim: int = 128,
         depth: int = 4,
         num_heads: int = 4,
-        max_depth: float = 4.0,
     ) -> None:
         super().__init__()
         self.image_size, self.dim = image_size, dim
@@ -88,7 +89,7 @@ class DepthViT(PretrainedMixin, nn.Module):
             out_channels=(16, 32, 64, 64),
             patch_size=patch_size,
             activation="sigmoid",
-            max_depth=max_depth,
+            max_depth=MAX_DEPTH,
         )
 
     def tokens(self, images: Tensor) -> Tensor:
@@ -233,13 +234,13 @@ def train_depth_encoder(
     """Train on ``images [N, 3, H, W]`` uint8 and metric ``depth [N, 1, H, W]``; freeze after.
 
     The loss is the mean absolute log-depth error over pixels with finite depth within the
-    head's range (background pixels at the far plane are clamped to ``max_depth``).
+    head's range (background pixels at the far plane are clamped to :data:`MAX_DEPTH`).
     """
     check_shape("images", images, ("N", 3, model.image_size, model.image_size))
     check_shape("depth", depth, (images.shape[0], 1, model.image_size, model.image_size))
     model.requires_grad_(True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.01)
-    max_d = model.config["max_depth"]
+    max_d = MAX_DEPTH
 
     def batch_loss(idx: Tensor) -> Tensor:
         gt = depth[idx].float().clamp(0.05, max_d * 0.999)

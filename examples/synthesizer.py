@@ -29,9 +29,7 @@ attention moves content across positions (a camera rotation shifts the scene in 
 ``latent_mean`` is the training set's per-view, per-token mean latent (a buffer, saved with
 the weights), set by :func:`train_synthesizer`; with the zero-initialised output layer an
 untrained model predicts exactly the mean-latent baseline, and training learns the residual.
-The defaults (0.37 M parameters) are sized for a 2-minute budget on one CPU thread at S=96:
-there a wider model (width 32, C=128, 4 blocks; 0.97 M) ran half the steps and reached twice
-the held-out latent MSE on Meta-World (0.070 vs 0.040) in the same 120 s.
+The defaults are sized for a two-minute training budget on one CPU thread at S=96.
 
 Integration (the policy's third view-latent source, beside rendered side views and
 ``DiffusersEditViews``)::
@@ -39,10 +37,12 @@ Integration (the policy's third view-latent source, beside rendered side views a
     synthesizer = LatentViewSynthesizer(image_size=96, num_views=2)
     side = encode_side_views(policy.view_encoder, [left_96, right_96])  # [N, 2, M, 64] targets
     train_synthesizer(synthesizer, main_96, side, seconds=120)  # then frozen
-    view_latents = synthesizer(images["main"])  # [B, V, M, Cz], in place of geometry_features'
-                                                # encode_tokens(images["left"/"right"])
+    view_latents = synthesizer(images["main"])  # [B, V, M, Cz], in place of the rendered
+                                                # side views' encode_side_views latents
 
-and, as for the other frozen features, the latents are pre-computed per frame into a
+In the policy (``PolicyConfig(view_source="learned")``) this is what
+``MultiViewVLAPolicy.encode_feature("view_latents", images)`` runs, and, as for the other frozen
+features, the latents are pre-computed per frame into a
 :class:`geometry.io.LatentCache` keyed by ``"<episode>:<frame>"`` and fingerprinted with
 ``module_digest(synthesizer)``. The synthesiser never needs the side views at policy time.
 """
@@ -86,7 +86,6 @@ class LatentViewSynthesizer(PretrainedMixin, nn.Module):
         dim: transformer width ``C``.
         depth: transformer blocks over the ``V*M`` view tokens.
         num_heads: attention heads.
-        mlp_ratio: transformer MLP expansion.
     """
 
     def __init__(
@@ -99,7 +98,6 @@ class LatentViewSynthesizer(PretrainedMixin, nn.Module):
         dim: int = 96,
         depth: int = 3,
         num_heads: int = 4,
-        mlp_ratio: float = 2.0,
     ) -> None:
         super().__init__()
         if image_size < TOKEN_STRIDE or image_size % TOKEN_STRIDE:
@@ -126,7 +124,7 @@ class LatentViewSynthesizer(PretrainedMixin, nn.Module):
         self.pos_embed = nn.Parameter(torch.randn(1, 1, self.num_tokens, dim) * 0.02)
         self.view_embed = nn.Parameter(torch.randn(1, num_views, 1, dim) * 0.02)
         self.blocks = nn.Sequential(
-            *(Block(dim, num_heads, mlp_ratio=mlp_ratio, qkv_bias=True) for _ in range(depth))
+            *(Block(dim, num_heads, mlp_ratio=2.0, qkv_bias=True) for _ in range(depth))
         )
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, latent_dim)

@@ -14,9 +14,9 @@ side, ``D = 4`` action / proprio width (8 with proprio history), ``B`` batch, ``
 
 Storage choice: the small per-step arrays (state, action, frame_index) of every episode are read
 into RAM at construction, normalised once; the images stay on disk and are read per item from
-memory-mapped safetensors (``safe_open(...).get_slice(name)[j]``, about 12 us a view at 128 px),
-so a data set far larger than RAM samples at random without a warm-up and DataLoader workers
-share the OS page cache. Handles are opened lazily per process and are not pickled.
+memory-mapped safetensors (``safe_open(...).get_slice(name)[j]``), so a data set far larger
+than RAM samples at random without a warm-up and DataLoader workers share the OS page cache.
+Handles are opened lazily per process and are not pickled.
 """
 
 from __future__ import annotations

@@ -181,9 +181,8 @@ class MetaWorldCameras:
     +y (from behind the robot's base), elevation < 0 looks down. The default,
     azimuth 145 and elevation -40 at 1.2 m, stands on the robot's side of the table and to its
     right (+x, -y): the handles of the drawer, door and window face the robot, the peg hole
-    faces +x, and from here the arm seldom hides them. Every end-effector and object position
-    of 60 expert episodes over all MT10 tasks projects at least 16% of the image side inside the
-    main view's border (12% for the side views).
+    faces +x, and from here the arm seldom hides them; the end-effector and the objects of the
+    expert episodes stay well inside every view's border.
 
     Args:
         image_size: H = W of every image, in pixels.

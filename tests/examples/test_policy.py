@@ -124,7 +124,6 @@ def test_mismatched_dims_raise_naming_the_tensor():
     with pytest.raises(ValueError, match="images"):
         small = {k: v[..., :16, :16] for k, v in batch["images"].items()}
         policy({**batch, "images": small})
-    assert TINY["horizon"] == policy.cfg.horizon
 
 
 def test_learned_view_source_uses_only_the_main_view():

@@ -20,8 +20,11 @@ def qwen_dir(tmp_path_factory):
 
 
 def test_policy_with_qwen_vl_trains_and_round_trips(qwen_dir, tmp_path):
-    policy = tiny_policy(semantic_encoder="qwen_vl", semantic_path=str(qwen_dir))
-    assert policy.cfg.semantic_dim == policy.semantic.out_dim
+    # semantic_dim is replaced by the VLM's hidden size (32 in the tiny model)
+    policy = tiny_policy(semantic_encoder="qwen_vl", semantic_path=str(qwen_dir), semantic_dim=7)
+    assert policy.semantic.out_dim == 32
+    assert policy.cfg.semantic_dim == 32 and policy.config["semantic_dim"] == 32
+    assert policy.head.context_dim == 32
     batch = tiny_batch(policy, b=2)
     batch["instruction"] = ["open the drawer", "close the drawer please"]
     with torch.no_grad():  # move the zero-initialised head off its exact-zero start
@@ -36,6 +39,7 @@ def test_policy_with_qwen_vl_trains_and_round_trips(qwen_dir, tmp_path):
     a = policy.predict_action_chunk(batch, noise=noise)
     policy.save_pretrained(tmp_path / "policy")
     loaded = MultiViewVLAPolicy.from_pretrained(tmp_path / "policy").eval()
+    assert loaded.config == policy.config
     torch.testing.assert_close(loaded.predict_action_chunk(batch, noise=noise), a)
     with pytest.raises(ValueError, match="instruction"):
         policy({k: v for k, v in batch.items() if k != "instruction"})

@@ -265,3 +265,28 @@ def test_from_pretrained_without_transformers(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "transformers", None)  # import transformers -> ImportError
     with pytest.raises(ImportError, match=r"hf extra: pip install 'aml-g3t\[hf\]'"):
         QwenVLSemanticEncoder.from_pretrained(tmp_path)
+
+
+def test_from_pretrained_passes_the_processor_and_attention_options(tmp_path):
+    model, processor = tiny_qwen_vl("qwen2_5_vl")
+    model.save_pretrained(tmp_path)
+    processor.save_pretrained(tmp_path)
+    images, texts = make_images(i=1, s=56), TEXTS
+    image_id = processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
+
+    def image_tokens(enc):
+        return int((enc.prepare_inputs(images, texts)["input_ids"] == image_id).sum())
+
+    default = QwenVLSemanticEncoder.from_pretrained(tmp_path, dtype=torch.float32)
+    pixels = 28 * 28  # one merged 2x2 block of 14-px patches per image
+    fewer = QwenVLSemanticEncoder.from_pretrained(
+        tmp_path, processor_kwargs={"size": {"shortest_edge": pixels, "longest_edge": pixels}}
+    )
+    eager = QwenVLSemanticEncoder.from_pretrained(
+        tmp_path, dtype=torch.float32, attn_implementation="eager", device="cpu"
+    )
+    assert image_tokens(default) == 2 * 4 and image_tokens(fewer) == 2 * 1
+    assert eager.vlm.config._attn_implementation == "eager"
+    assert default.vlm.config._attn_implementation != "eager"
+    with torch.no_grad():  # the same model either way
+        torch.testing.assert_close(eager(images, texts)[0], default(images, texts)[0])
