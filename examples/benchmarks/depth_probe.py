@@ -155,7 +155,6 @@ def train_encoder(data: dict[str, Tensor], args: argparse.Namespace) -> DepthViT
         dim=args.dim,
         depth=args.enc_depth,
         num_heads=args.heads,
-        max_depth=MAX_DEPTH,
     ).to(args.device)
     x_all = rearrange(data["rgb"], "n v c h w -> (n v) c h w")
     d_all = rearrange(data["depth"], "n v h w -> (n v) 1 h w")

@@ -1,6 +1,7 @@
 import pytest
 
 from examples.benchmarks import depth_probe
+from examples.encoders import DepthViT, ImageAutoencoder
 from tests.benchmarks._schema import check_document
 
 METRICS = ("abs_rel", "rmse", "delta1", "silog")
@@ -28,7 +29,12 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
     table = (tmp_path / "table.md").read_text()
     assert "| abs_rel" in table and "G3T" in table
     # the encoders are the policy's stand-ins, stored as checkpoints
-    assert (tmp_path / "encoders" / "depth_vit" / "model.safetensors").exists()
+    enc = DepthViT.from_pretrained(tmp_path / "encoders" / "depth_vit")
+    assert [enc.grid, enc.grid] == results["encoder_grid"] and enc.dim == doc["config"]["dim"]
+    assert (
+        ImageAutoencoder.from_pretrained(tmp_path / "encoders" / "autoencoder").latent_channels
+        == 16
+    )
 
     # a killed run: one probe run missing; the encoders load, only that probe trains again
     (tmp_path / "units" / "g3t_seed1.json").unlink()
