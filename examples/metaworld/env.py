@@ -255,6 +255,10 @@ class MetaWorldEnv:
         seed: seeds ``gym.make`` (its 50 stored tasks and spaces). Layouts do not depend on it;
             they come from ``reset(layout_seed)`` alone.
         rig: the cameras for ``render_views``.
+
+    The first env made in a process imports ``mujoco`` (:func:`import_mujoco`): with
+    ``MUJOCO_GL`` unset it renders headless through EGL; set ``MUJOCO_GL`` before that to
+    choose another backend.
     """
 
     max_steps: int = MAX_STEPS
