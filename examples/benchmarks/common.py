@@ -21,7 +21,7 @@ from typing import Any
 
 import torch
 
-from geometry.io.atomic import read_json, write_json
+from geometry.io.atomic import atomic_write, read_json, write_json
 
 __all__ = [
     "default_device",
@@ -220,18 +220,21 @@ def finish(
     argv = list(sys.argv[1:] if argv is None else argv)
     device = getattr(args, "device", "cpu")
     size = matmul_size or (256 if args.quick else 1024)
+    seconds = time.perf_counter() - started  # the run itself, not the environment's matmuls
     doc = {
         "command": ["python", "-m", f"examples.benchmarks.{name}", *argv],
         "config": _jsonable(vars(args)),
         "environment": environment(device=device, matmul_size=size),
         "results": _jsonable(results),
-        "seconds": time.perf_counter() - started,
+        "seconds": seconds,
     }
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(table)
     write_json(out / "results.json", doc)
-    (out / "table.md").write_text(table if table.endswith("\n") else table + "\n")
+    text = table if table.endswith("\n") else table + "\n"
+    atomic_write(out / "table.md", lambda tmp: Path(tmp).write_text(text))
+    written = ["results.json", "table.md"]
     if plot is not None:
         try:
             import matplotlib
@@ -240,5 +243,6 @@ def finish(
         else:
             matplotlib.use("Agg")
             plot(doc, out / "plot.png")
-    print(f"wrote {out}/: results.json, table.md" + (", plot.png" if plot else ""))
+            written.append("plot.png")
+    print(f"wrote {out}/: {', '.join(written)}")
     return read_json(out / "results.json")
