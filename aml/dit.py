@@ -1,21 +1,15 @@
 """The DiT action expert ``V_theta(phi, A_t, q)``.
 
-Glossary: B batch, H horizon (action tokens), D action dim, S state tokens, L context tokens,
-C hidden channels, Cc context channels, Cq state channels.
+Glossary: B batch, H horizon (action tokens), D action dim, L context tokens, C hidden channels,
+Cc context channels, Cq state channels.
 
-Token sequence: ``S`` state tokens then ``H`` action tokens, each with a learned position. The
-continuous time ``t`` goes through a sinusoidal embedding and an MLP to ``c [B, C]``, which
-conditions every sublayer through adaptive LayerNorm:
-
-* ``adaln="zero"`` (DiT's AdaLN-Zero, default): ``x + g * f((1 + s) * LN(x) + b)`` with shift
-  ``b``, scale ``s`` and gate ``g`` regressed from ``c`` by a zero-initialised linear map, so
-  every block starts as the identity.
-* ``adaln="scale_shift"`` (GR00T's AdaLayerNorm): ``x + f((1 + s) * LN(x) + b)``, no gate.
-
-Cross-attention from the tokens to the context ``phi [B, L, Cc]`` (with a key padding mask)
-sits in every block (``cross_attention="every"``: self-attention, cross-attention, MLP), or
-blocks alternate cross- and self-attention as in GR00T (``"interleave"``: even blocks
-cross-attend, odd blocks self-attend, each followed by an MLP).
+Token sequence: one state token (when ``state_dim > 0``) then ``H`` action tokens, each with a
+learned position. The continuous time ``t`` goes through a sinusoidal embedding and an MLP to
+``c [B, C]``, which conditions every sublayer through DiT's AdaLN-Zero,
+``x + g * f((1 + s) * LN(x) + b)``, with shift ``b``, scale ``s`` and gate ``g`` regressed from
+``c`` by a zero-initialised linear map, so every block starts as the identity. Each block runs
+self-attention, cross-attention to the (LayerNorm-ed) context ``phi [B, L, Cc]`` with its key
+padding mask, and an MLP.
 
 The context's keys and values do not depend on ``t``: :meth:`DiT.encode_context` computes them
 once, and :meth:`DiT.forward` reuses them for every sampler step.
@@ -31,10 +25,12 @@ import torch
 from einops import rearrange
 from torch import Tensor, nn
 
-from geometry.layers import FeedForward, MultiHeadAttention
+from geometry.layers import FeedForward, MultiHeadAttention, zero_masked
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ContextCache", "DiT", "DiTBlock", "TimestepEmbedding", "timestep_sinusoid"]
+
+MLP_RATIO = 4.0
 
 
 def timestep_sinusoid(t: Tensor, dim: int, *, max_period: float = 10_000.0) -> Tensor:
@@ -68,60 +64,32 @@ class TimestepEmbedding(nn.Module):
 
 @dataclass
 class ContextCache:
-    """Per-block context keys/values (``None`` for self-attention-only blocks) and the mask."""
+    """Per-block context keys/values ``[B, heads, L, C / heads]`` and the ``[B, L]`` mask."""
 
-    kv: list[tuple[Tensor, Tensor] | None]
+    kv: list[tuple[Tensor, Tensor]]
     mask: Tensor | None
     batch_size: int
 
 
 class DiTBlock(nn.Module):
-    """One block: optional self-attention, optional cross-attention, then an MLP.
+    """Self-attention, cross-attention to the context, then an MLP; each AdaLN-Zero modulated.
 
-    Each sublayer is pre-norm (LayerNorm without affine) modulated by ``c``.
+    Each sublayer is pre-norm (LayerNorm without affine) modulated by ``c``. The attention
+    layers' ``fused_attn`` attribute selects SDPA or the plain-math reference path.
     """
 
-    def __init__(
-        self,
-        dim: int,
-        *,
-        num_heads: int,
-        context_dim: int,
-        self_attention: bool = True,
-        cross_attention: bool = True,
-        mlp_ratio: float = 4.0,
-        adaln: str = "zero",
-        dropout: float = 0.0,
-        fused_attn: bool = True,
-    ) -> None:
+    def __init__(self, dim: int, *, num_heads: int, context_dim: int) -> None:
         super().__init__()
-        if adaln not in ("zero", "scale_shift"):
-            raise ValueError(f"adaln must be 'zero' or 'scale_shift'; got {adaln!r}")
-        if not (self_attention or cross_attention):
-            raise ValueError("a block needs self_attention or cross_attention")
-        self.adaln = adaln
-        self.self_attn = (
-            MultiHeadAttention(dim, num_heads=num_heads, fused_attn=fused_attn)
-            if self_attention
-            else None
-        )
-        self.cross_attn = (
-            MultiHeadAttention(dim, kv_dim=context_dim, num_heads=num_heads, fused_attn=fused_attn)
-            if cross_attention
-            else None
-        )
+        self.self_attn = MultiHeadAttention(dim, num_heads=num_heads)
+        self.cross_attn = MultiHeadAttention(dim, kv_dim=context_dim, num_heads=num_heads)
         self.mlp = FeedForward(
-            dim,
-            int(dim * mlp_ratio),
-            act_layer=partial(nn.GELU, approximate="tanh"),
-            dropout=dropout,
+            dim, int(dim * MLP_RATIO), act_layer=partial(nn.GELU, approximate="tanh")
         )
-        self.num_sublayers = int(self_attention) + int(cross_attention) + 1
         self.norms = nn.ModuleList(
-            nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6) for _ in range(self.num_sublayers)
+            nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6) for _ in range(3)
         )
-        per = 3 if adaln == "zero" else 2
-        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, self.num_sublayers * per * dim))
+        # shift, scale and gate for each of the three sublayers
+        self.modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 3 * 3 * dim))
         nn.init.zeros_(self.modulation[1].weight)
         nn.init.zeros_(self.modulation[1].bias)
 
@@ -130,24 +98,18 @@ class DiTBlock(nn.Module):
         x: Tensor,
         c: Tensor,
         *,
-        kv: tuple[Tensor, Tensor] | None = None,
+        kv: tuple[Tensor, Tensor],
         context_mask: Tensor | None = None,
     ) -> Tensor:
         """``x [B, T, C]``, ``c [B, C]``, context keys/values from :meth:`DiT.encode_context`."""
-        per = 3 if self.adaln == "zero" else 2
-        mods = rearrange(self.modulation(c), "b (k p d) -> k p b 1 d", k=self.num_sublayers, p=per)
-        sublayers = []
-        if self.self_attn is not None:
-            sublayers.append(lambda h: self.self_attn(h))
-        if self.cross_attn is not None:
-            if kv is None:
-                raise ValueError("this block cross-attends: kv (context keys/values) is required")
-            sublayers.append(lambda h: self.cross_attn(h, kv=kv, key_mask=context_mask))
-        sublayers.append(self.mlp)
-        for i, f in enumerate(sublayers):
-            shift, scale = mods[i][0], mods[i][1]
-            h = f(self.norms[i](x) * (1 + scale) + shift)
-            x = x + (mods[i][2] * h if per == 3 else h)
+        mods = rearrange(self.modulation(c), "b (k p d) -> k p b 1 d", k=3, p=3)
+        sublayers = (
+            self.self_attn,
+            lambda h: self.cross_attn(h, kv=kv, key_mask=context_mask),
+            self.mlp,
+        )
+        for (shift, scale, gate), norm, f in zip(mods, self.norms, sublayers):
+            x = x + gate * f(norm(x) * (1 + scale) + shift)
         return x
 
 
@@ -158,17 +120,10 @@ class DiT(nn.Module):
         action_dim: ``D``.
         horizon: ``H``, the chunk length.
         context_dim: ``Cc`` of the conditioning tokens ``phi``.
-        state_dim: ``Cq``; 0 means no state tokens.
-        num_state_tokens: ``S`` state tokens (a ``[B, Cq]`` state is one token).
+        state_dim: ``Cq``; 0 means no state token.
         hidden_dim: ``C``.
         depth: number of blocks.
-        num_heads: attention heads.
-        mlp_ratio: MLP hidden width over ``C``.
-        adaln: ``"zero"`` (AdaLN-Zero) or ``"scale_shift"`` (GR00T).
-        cross_attention: ``"every"`` block or ``"interleave"`` (GR00T).
-        context_norm: LayerNorm on the context before cross-attention (GR00T's ``vlln``).
-        dropout: MLP dropout.
-        fused_attn: SDPA (True) or the plain-math reference attention.
+        num_heads: attention heads; must divide ``hidden_dim``.
     """
 
     def __init__(
@@ -178,58 +133,29 @@ class DiT(nn.Module):
         context_dim: int,
         *,
         state_dim: int = 0,
-        num_state_tokens: int = 1,
         hidden_dim: int = 256,
         depth: int = 4,
         num_heads: int = 4,
-        mlp_ratio: float = 4.0,
-        adaln: str = "zero",
-        cross_attention: str = "every",
-        context_norm: bool = True,
-        dropout: float = 0.0,
-        fused_attn: bool = True,
     ) -> None:
         super().__init__()
-        for name, v in (("action_dim", action_dim), ("horizon", horizon), ("depth", depth)):
+        sizes = {"action_dim": action_dim, "horizon": horizon, "context_dim": context_dim}
+        sizes |= {"hidden_dim": hidden_dim, "depth": depth}
+        for name, v in sizes.items():
             if v < 1:
                 raise ValueError(f"{name} must be >= 1; got {v}")
-        if context_dim < 1:
-            raise ValueError(f"context_dim must be >= 1; got {context_dim}")
-        if cross_attention not in ("every", "interleave"):
-            raise ValueError(
-                f"cross_attention must be 'every' or 'interleave'; got {cross_attention!r}"
-            )
-        if cross_attention == "interleave" and depth < 2:
-            raise ValueError("cross_attention='interleave' needs depth >= 2")
+        if state_dim < 0:
+            raise ValueError(f"state_dim must be >= 0 (0: no state); got {state_dim}")
         self.action_dim, self.horizon, self.context_dim = action_dim, horizon, context_dim
-        self.state_dim = state_dim
-        self.num_state_tokens = num_state_tokens if state_dim > 0 else 0
-        self.hidden_dim = hidden_dim
+        self.state_dim, self.hidden_dim = state_dim, hidden_dim
+        self.num_state_tokens = int(state_dim > 0)
         self.action_in = nn.Linear(action_dim, hidden_dim)
         self.state_in = nn.Linear(state_dim, hidden_dim) if state_dim > 0 else None
         self.pos_embed = nn.Parameter(torch.zeros(self.num_state_tokens + horizon, hidden_dim))
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         self.time_embed = TimestepEmbedding(hidden_dim)
-        self.context_norm = nn.LayerNorm(context_dim) if context_norm else nn.Identity()
-
-        def kinds(i: int) -> tuple[bool, bool]:
-            if cross_attention == "every":
-                return True, True
-            return (i % 2 == 1), (i % 2 == 0)
-
+        self.context_norm = nn.LayerNorm(context_dim)
         self.blocks = nn.ModuleList(
-            DiTBlock(
-                hidden_dim,
-                num_heads=num_heads,
-                context_dim=context_dim,
-                self_attention=kinds(i)[0],
-                cross_attention=kinds(i)[1],
-                mlp_ratio=mlp_ratio,
-                adaln=adaln,
-                dropout=dropout,
-                fused_attn=fused_attn,
-            )
-            for i in range(depth)
+            DiTBlock(hidden_dim, num_heads=num_heads, context_dim=context_dim) for _ in range(depth)
         )
         self.final_norm = nn.LayerNorm(hidden_dim, elementwise_affine=False, eps=1e-6)
         self.final_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
@@ -253,7 +179,11 @@ class DiT(nn.Module):
     # ------------------------------------------------------------------ context
 
     def encode_context(self, context: Tensor, context_mask: Tensor | None = None) -> ContextCache:
-        """Keys/values of ``context [B, L, Cc]`` for every cross-attending block.
+        """Keys/values of ``context [B, L, Cc]`` for every block.
+
+        Masked tokens are replaced by zeros first, so that inf/NaN there reach neither the
+        output nor any gradient (the LayerNorm and the projections would otherwise carry
+        them into the weights' gradients).
 
         Args:
             context: ``[B, L, Cc]`` conditioning tokens.
@@ -262,8 +192,8 @@ class DiT(nn.Module):
         dims = check_shape("context", context, ("B", "L", self.context_dim))
         if context_mask is not None:
             check_mask("context_mask", context_mask, ("B", "L"), dims)
-        ctx = self.context_norm(context)
-        kv = [None if b.cross_attn is None else b.cross_attn.project_kv(ctx) for b in self.blocks]
+        ctx = self.context_norm(zero_masked(context, context_mask))
+        kv = [b.cross_attn.project_kv(ctx) for b in self.blocks]
         return ContextCache(kv=kv, mask=context_mask, batch_size=dims["B"])
 
     # ------------------------------------------------------------------ forward
@@ -285,7 +215,7 @@ class DiT(nn.Module):
             t: ``[B]`` times in ``[0, 1)``.
             context: ``[B, L, Cc]``; or give ``cache`` from :meth:`encode_context`.
             context_mask: ``[B, L]`` bool, True = valid (ignored when ``cache`` is given).
-            state: ``[B, Cq]`` or ``[B, S, Cq]``; required iff ``state_dim > 0``.
+            state: ``[B, Cq]``; required iff ``state_dim > 0``.
             cache: precomputed context keys/values.
 
         Returns:
@@ -305,11 +235,8 @@ class DiT(nn.Module):
         if self.state_in is not None:
             if state is None:
                 raise ValueError(f"state [B, {self.state_dim}] is required (state_dim > 0)")
-            if state.ndim == 2:
-                check_shape("state", state, ("B", self.state_dim), dims)
-                state = state[:, None]
-            check_shape("state", state, ("B", self.num_state_tokens, self.state_dim), dims)
-            tokens = torch.cat([self.state_in(state), tokens], dim=1)
+            check_shape("state", state, ("B", self.state_dim), dims)
+            tokens = torch.cat([self.state_in(state)[:, None], tokens], dim=1)
         elif state is not None:
             raise ValueError("state was given but this model has state_dim=0")
         x = tokens + self.pos_embed

@@ -6,8 +6,13 @@ Glossary: B batch, H horizon, D action dim, L context tokens, Cc context channel
 and is trained with the velocity-consistent loss ``w(t) ||A_hat - A||^2``. ``"velocity"`` is
 the GR00T N1.5 baseline (target ``A - eps``, Beta(1.5, 1) times) and ``"noise"`` the eps
 baseline; all three use the same :class:`~aml.dit.DiT`, so comparisons isolate the target.
-Sampling is Euler (or Heun) from ``t = 0`` to ``1`` in ``num_inference_steps`` steps, with the
-context keys/values computed once per call.
+Sampling is Euler from ``t = 0`` to ``1`` in ``num_inference_steps`` steps, with the context
+keys/values computed once per call.
+
+The head checks its inputs at the boundary: shapes, devices (every tensor on the context's)
+and dtypes (context and state in the parameters' dtype unless ``torch.autocast`` is on; noise
+and times floating point). Randomness comes from ``generator``, drawn on its own device and
+moved, so a CPU generator gives the same noise and times whatever the context's device.
 """
 
 from __future__ import annotations
@@ -24,14 +29,16 @@ from aml.flow import (
     BetaTime,
     LogitNormalTime,
     TimeSampler,
+    _check_t_eps,
     expand_mask,
     flow_matching_loss,
     interpolate,
     time_sampler_from_config,
     to_action,
 )
-from aml.sampling import euler_sample, heun_sample
+from aml.sampling import check_num_steps, euler_sample
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers import zero_masked
 from geometry.layers.shapes import check_shape
 
 __all__ = ["PRESETS", "AMLHead", "AMLOutput", "default_time_sampler"]
@@ -42,8 +49,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"hidden_dim": 576, "depth": 16, "num_heads": 9},
     "small": {"hidden_dim": 128, "depth": 4, "num_heads": 4},
 }
-
-_SAMPLERS = {"euler": euler_sample, "heun": heun_sample}
 
 
 def default_time_sampler(prediction: str) -> TimeSampler:
@@ -87,27 +92,16 @@ class AMLHead(PretrainedMixin, nn.Module):
         action_dim: ``D``.
         horizon: ``H``, actions per chunk.
         context_dim: ``Cc`` of the conditioning tokens.
-        state_dim: ``Cq`` of the robot state (0: none).
-        num_state_tokens: state tokens when state is ``[B, S, Cq]``.
+        state_dim: ``Cq`` of the robot state, one token (0: none).
         hidden_dim: DiT width.
         depth: DiT blocks.
         num_heads: attention heads.
-        mlp_ratio: MLP width over ``hidden_dim``.
         prediction: ``"action"`` (AML), ``"velocity"`` (GR00T) or ``"noise"``.
-        time_sampler: training time distribution; ``None`` picks
-            :func:`default_time_sampler` for ``prediction``.
-        num_inference_steps: default number of sampler steps (paper: 4).
-        t_eps: clamp of ``1 - t`` (and ``t``) in the loss (JiT: 0.05).
-        sample_t_eps: the same clamp in sampling; ``None`` (default) lands exactly on the last
-            prediction.
-        sampler: ``"euler"`` (paper) or ``"heun"``.
-        loss_space: ``"velocity"`` (default; AML's loss for a-prediction) or ``"target"``
-            (plain MSE in the prediction's own space).
-        adaln: ``"zero"`` (AdaLN-Zero) or ``"scale_shift"`` (GR00T).
-        cross_attention: ``"every"`` block or ``"interleave"`` (GR00T).
-        context_norm: LayerNorm on the context (GR00T's ``vlln``).
-        dropout: MLP dropout.
-        fused_attn: SDPA (True) or the plain-math reference attention.
+        time_sampler: training time distribution (a :class:`~aml.flow.TimeSampler` or its
+            config); ``None`` picks :func:`default_time_sampler` for ``prediction``.
+        num_inference_steps: default number of Euler steps (paper: 4), any integral type.
+        t_eps: clamp of ``1 - t`` (and ``t``) in the loss, in ``(0, 1)`` (JiT: 0.05).
+            Sampling does not clamp, so the last step lands exactly on the prediction.
 
     Example:
         >>> head = AMLHead(action_dim=7, horizon=8, context_dim=32, state_dim=8, **PRESETS["small"])
@@ -123,42 +117,31 @@ class AMLHead(PretrainedMixin, nn.Module):
         context_dim: int,
         *,
         state_dim: int = 0,
-        num_state_tokens: int = 1,
         hidden_dim: int = 256,
         depth: int = 4,
         num_heads: int = 4,
-        mlp_ratio: float = 4.0,
         prediction: str = "action",
         time_sampler: TimeSampler | dict | None = None,
         num_inference_steps: int = 4,
         t_eps: float = 0.05,
-        sample_t_eps: float | None = None,
-        sampler: str = "euler",
-        loss_space: str = "velocity",
-        adaln: str = "zero",
-        cross_attention: str = "every",
-        context_norm: bool = True,
-        dropout: float = 0.0,
-        fused_attn: bool = True,
     ) -> None:
         super().__init__()
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}; got {prediction!r}")
-        if sampler not in _SAMPLERS:
-            raise ValueError(f"sampler must be one of {sorted(_SAMPLERS)}; got {sampler!r}")
-        if loss_space not in ("velocity", "target"):
-            raise ValueError(f"loss_space must be 'velocity' or 'target'; got {loss_space!r}")
-        if not isinstance(num_inference_steps, int) or num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be an int >= 1; got {num_inference_steps}")
-        if not t_eps > 0:
-            raise ValueError(f"t_eps must be positive; got {t_eps}")
+        steps = check_num_steps(num_inference_steps, "num_inference_steps")
+        _check_t_eps(t_eps, allow_off=False)
         if isinstance(time_sampler, dict):
             time_sampler = time_sampler_from_config(time_sampler)
+        if time_sampler is not None and not isinstance(time_sampler, TimeSampler):
+            raise TypeError(
+                "time_sampler must be a TimeSampler, its config dict or None; got "
+                f"{type(time_sampler).__name__}"
+            )
         self.time_sampler = time_sampler or default_time_sampler(prediction)
-        self.config["time_sampler"] = self.time_sampler  # the resolved default is saved
-        self.prediction, self.num_inference_steps = prediction, num_inference_steps
-        self.t_eps, self.sample_t_eps = t_eps, sample_t_eps
-        self.sampler, self.loss_space = sampler, loss_space
+        # the resolved values are saved, so that a checkpoint rebuilds exactly
+        self.config["time_sampler"] = self.time_sampler
+        self.config["num_inference_steps"] = steps
+        self.prediction, self.num_inference_steps, self.t_eps = prediction, steps, t_eps
         self.action_dim, self.horizon, self.context_dim = action_dim, horizon, context_dim
         self.state_dim = state_dim
         self.model = DiT(
@@ -166,16 +149,9 @@ class AMLHead(PretrainedMixin, nn.Module):
             horizon,
             context_dim,
             state_dim=state_dim,
-            num_state_tokens=num_state_tokens,
             hidden_dim=hidden_dim,
             depth=depth,
             num_heads=num_heads,
-            mlp_ratio=mlp_ratio,
-            adaln=adaln,
-            cross_attention=cross_attention,
-            context_norm=context_norm,
-            dropout=dropout,
-            fused_attn=fused_attn,
         )
 
     @classmethod
@@ -190,13 +166,63 @@ class AMLHead(PretrainedMixin, nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    # ------------------------------------------------------------------ training
+    @property
+    def dtype(self) -> torch.dtype:
+        """The parameters' dtype."""
+        return self.model.action_in.weight.dtype
 
-    def _check_inputs(self, context: Tensor, context_mask: Tensor | None) -> dict[str, int]:
+    # ------------------------------------------------------------------ boundary checks
+
+    def _check_inputs(
+        self,
+        context: Tensor,
+        context_mask: Tensor | None,
+        state: Tensor | None,
+        **others: Tensor | None,
+    ) -> tuple[dict[str, int], Tensor, Tensor | None]:
+        """Shapes of ``context``/``context_mask``; devices and dtypes of every tensor.
+
+        Returns the bound sizes and ``context``/``state`` in the parameters' dtype (a cast
+        happens only under autocast, where mixed dtypes are legal).
+        """
         dims = check_shape("context", context, ("B", "L", self.context_dim))
         if context_mask is not None:
             check_shape("context_mask", context_mask, ("B", "L"), dims)
-        return dims
+        tensors = {"context": context, "context_mask": context_mask, "state": state, **others}
+        for name, x in tensors.items():
+            if x is None:
+                continue
+            if not isinstance(x, Tensor):
+                raise TypeError(f"{name} must be a torch.Tensor; got {type(x).__name__}")
+            if x.device != context.device:
+                raise ValueError(
+                    f"{name} is on {x.device} but context is on {context.device}; "
+                    "pass every input on one device"
+                )
+            if name.endswith("_mask"):
+                continue  # bool, checked with its shape
+            if not x.is_floating_point():
+                raise TypeError(
+                    f"{name} must be a floating-point tensor; got {x.dtype} "
+                    f"(this head's parameters are {self.dtype})"
+                )
+        autocast = context.device.type != "meta" and torch.is_autocast_enabled(context.device.type)
+        if autocast:
+            return dims, context.to(self.dtype), None if state is None else state.to(self.dtype)
+        for name, x in (("context", context), ("state", state)):
+            if x is not None and x.dtype != self.dtype:
+                raise TypeError(
+                    f"{name} is {x.dtype} but this head's parameters are {self.dtype}; cast it "
+                    f"(.to({self.dtype})) or run under torch.autocast"
+                )
+        return dims, context, state
+
+    def _draw_noise(self, shape: tuple[int, ...], generator, device: torch.device) -> Tensor:
+        """``N(0, I)`` float32 noise, drawn on the generator's device and moved to ``device``."""
+        where = device if generator is None else generator.device
+        return torch.randn(shape, generator=generator, device=where).to(device)
+
+    # ------------------------------------------------------------------ training
 
     def forward(
         self,
@@ -214,25 +240,32 @@ class AMLHead(PretrainedMixin, nn.Module):
 
         Args:
             context: ``[B, L, Cc]`` conditioning tokens ``phi``.
-            actions: ``[B, H, D]`` clean action chunks ``A``.
-            state: ``[B, Cq]`` (or ``[B, S, Cq]``) robot state ``q``.
+            actions: ``[B, H, D]`` clean action chunks ``A``, floating point.
+            state: ``[B, Cq]`` robot state ``q``.
             context_mask: ``[B, L]`` bool, True = valid token.
             action_mask: bool, True = valid: ``[B, H, D]``, ``[B, D]`` (padded action dims) or
-                ``[B, H]`` (padded steps, ``~action_is_pad``).
+                ``[B, H]`` (padded steps, ``~action_is_pad``). Padded entries are replaced by
+                zeros first, so inf/NaN there reach neither the loss nor any gradient.
             noise: ``[B, H, D]``; drawn from ``N(0, I)`` when omitted.
-            t: ``[B]`` times; drawn from ``time_sampler`` when omitted.
+            t: ``[B]`` times in ``[0, 1]``; drawn from ``time_sampler`` when omitted.
             generator: randomness for ``noise`` and ``t``.
 
         Returns:
             :class:`AMLOutput` with the scalar ``loss``.
+
+        Raises:
+            ValueError: a wrong shape, a tensor on another device than ``context``, ``t``
+                outside ``[0, 1]``.
+            TypeError: a non-floating tensor; ``context`` or ``state`` in another dtype than
+                the parameters outside autocast.
         """
-        dims = self._check_inputs(context, context_mask)
+        dims, context, state = self._check_inputs(
+            context, context_mask, state, actions=actions, noise=noise, t=t
+        )
         check_shape("actions", actions, ("B", self.horizon, self.action_dim), dims)
         b = dims["B"]
         if noise is None:
-            noise = torch.randn(
-                actions.shape, generator=generator, device=actions.device, dtype=torch.float32
-            )
+            noise = self._draw_noise(tuple(actions.shape), generator, actions.device)
         else:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
         if t is None:
@@ -240,19 +273,15 @@ class AMLHead(PretrainedMixin, nn.Module):
         else:
             check_shape("t", t, ("B",), dims)
         mask = expand_mask(action_mask, actions, "action_mask")
+        if mask is not None and mask.device != actions.device:
+            raise ValueError(f"action_mask is on {mask.device} but actions on {actions.device}")
+        actions = zero_masked(actions, mask)
         x_t = interpolate(actions, noise, t)
         pred = self.model(
-            x_t.to(context.dtype), t, context=context, context_mask=context_mask, state=state
+            x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state
         )
         loss = flow_matching_loss(
-            pred,
-            actions,
-            noise,
-            t,
-            prediction=self.prediction,
-            mask=mask,
-            t_eps=self.t_eps,
-            space=self.loss_space,
+            pred, actions, noise, t, prediction=self.prediction, mask=mask, t_eps=self.t_eps
         )
         pred_action = to_action(pred, x_t, t, self.prediction, self.t_eps)
         with torch.no_grad():
@@ -279,32 +308,32 @@ class AMLHead(PretrainedMixin, nn.Module):
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """Sample action chunks.
+        """Sample action chunks with Euler steps from ``t = 0`` to ``1``.
 
         Args:
             context: ``[B, L, Cc]``.
-            state: ``[B, Cq]`` (or ``[B, S, Cq]``).
+            state: ``[B, Cq]``.
             context_mask: ``[B, L]`` bool.
-            num_steps: sampler steps (default ``num_inference_steps``).
-            noise: ``[B, H, D]`` starting noise (drawn when omitted).
+            num_steps: sampler steps, any integral type (default ``num_inference_steps``).
+            noise: ``[B, H, D]`` floating-point starting noise (drawn when omitted).
             generator: randomness for ``noise``.
 
         Returns:
             ``[B, H, D]`` float32 action chunks.
+
+        Raises:
+            ValueError, TypeError: as :meth:`forward`; ``num_steps < 1`` or not integral.
         """
-        dims = self._check_inputs(context, context_mask)
+        dims, context, state = self._check_inputs(context, context_mask, state, noise=noise)
+        steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
         shape = (dims["B"], self.horizon, self.action_dim)
         if noise is None:
-            noise = torch.randn(shape, generator=generator, device=context.device)
+            noise = self._draw_noise(shape, generator, context.device)
         else:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
         cache = self.model.encode_context(context, context_mask)
 
         def denoise(x_t: Tensor, t: Tensor) -> Tensor:
-            return self.model(x_t.to(context.dtype), t, cache=cache, state=state)
+            return self.model(x_t.to(self.dtype), t, cache=cache, state=state)
 
-        steps = self.num_inference_steps if num_steps is None else num_steps
-        sample = _SAMPLERS[self.sampler](
-            denoise, noise.float(), steps, prediction=self.prediction, t_eps=self.sample_t_eps
-        )
-        return sample
+        return euler_sample(denoise, noise.float(), steps, prediction=self.prediction)

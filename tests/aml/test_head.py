@@ -1,10 +1,12 @@
 """AMLHead and the DiT: training, sampling, caching, checkpoints, errors."""
 
+import numpy as np
 import pytest
 import torch
 
-from aml import PRESETS, AMLHead
+from aml import AMLHead
 from aml.dit import DiT
+from geometry.layers import MultiHeadAttention
 
 B, L, C, H, D, Q = 3, 5, 16, 6, 4, 5
 
@@ -82,9 +84,8 @@ def _trained_head(**kw):
     return head.eval()
 
 
-@pytest.mark.parametrize("cross_attention", ["every", "interleave"])
-def test_cached_context_kv_equals_uncached(cross_attention):
-    head = _trained_head(cross_attention=cross_attention)
+def test_cached_context_kv_equals_uncached():
+    head = _trained_head()
     ctx, _, state, mask = _batch()
     noise = torch.randn(B, H, D)
     cached = head.predict_action(ctx, state=state, context_mask=mask, noise=noise)
@@ -113,16 +114,15 @@ def test_masked_context_tokens_do_not_matter():
 
 def test_fused_attention_equals_reference():
     head = _trained_head()
-    ref = AMLHead(**{**head.config, "fused_attn": False})
-    ref.load_state_dict(head.state_dict())
     ctx, _, state, mask = _batch()
     noise = torch.randn(B, H, D)
-    torch.testing.assert_close(
-        head.predict_action(ctx, state=state, context_mask=mask, noise=noise),
-        ref.eval().predict_action(ctx, state=state, context_mask=mask, noise=noise),
-        atol=1e-5,
-        rtol=1e-5,
-    )
+    fused = head.predict_action(ctx, state=state, context_mask=mask, noise=noise)
+    attns = [m for m in head.modules() if isinstance(m, MultiHeadAttention)]
+    assert len(attns) == 2 * len(head.model.blocks)  # self- and cross-attention per block
+    for m in attns:
+        m.fused_attn = False  # the plain-math reference path
+    reference = head.predict_action(ctx, state=state, context_mask=mask, noise=noise)
+    torch.testing.assert_close(fused, reference, atol=1e-5, rtol=1e-5)
 
 
 def test_batch_elements_are_independent():
@@ -140,9 +140,8 @@ def test_batch_elements_are_independent():
         torch.testing.assert_close(one, full[i : i + 1], atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("kw", [{}, {"adaln": "scale_shift", "cross_attention": "interleave"}])
-def test_save_load_round_trip(tmp_path, kw):
-    head = _trained_head(prediction="velocity", **kw)
+def test_save_load_round_trip(tmp_path):
+    head = _trained_head(prediction="velocity", num_inference_steps=np.int64(3))
     head.save_pretrained(tmp_path / "ckpt")
     loaded = AMLHead.from_pretrained(tmp_path / "ckpt").eval()
     assert loaded.config == head.config
@@ -214,10 +213,16 @@ def test_wrong_shapes_raise_naming_the_argument():
 def test_bad_config_raises():
     with pytest.raises(ValueError, match="prediction"):
         AMLHead(D, H, C, prediction="x0")
-    with pytest.raises(ValueError, match="adaln"):
-        AMLHead(D, H, C, adaln="film")
-    with pytest.raises(ValueError, match="cross_attention"):
-        AMLHead(D, H, C, cross_attention="sometimes")
+    for t_eps in (1.5, 1.0, 0.0, -0.1, float("nan")):
+        with pytest.raises(ValueError, match="t_eps"):
+            AMLHead(D, H, C, t_eps=t_eps)
+    with pytest.raises(ValueError, match="state_dim"):
+        AMLHead(D, H, C, state_dim=-1)
+    for steps in (0, -3):
+        with pytest.raises(ValueError, match="num_inference_steps"):
+            AMLHead(D, H, C, num_inference_steps=steps)
+    with pytest.raises(TypeError, match="num_inference_steps"):
+        AMLHead(D, H, C, num_inference_steps=2.5)
     with pytest.raises(ValueError, match="num_heads"):
         AMLHead(D, H, C, hidden_dim=30, num_heads=4)
     with pytest.raises(ValueError, match="preset"):
@@ -233,7 +238,6 @@ def test_paper_preset_parameter_count():
     n = head.num_parameters()
     assert len(head.model.blocks) == 16
     assert 0.15e9 < n < 0.17e9, n
-    assert set(PRESETS) == {"paper", "small"}
 
 
 def test_dit_blocks_start_as_identity_and_time_conditions_output():
@@ -258,3 +262,178 @@ def test_bf16_autocast_training_step_is_finite_and_loss_float32():
         out = head(ctx, actions, state=state, context_mask=mask)
     assert out.loss.dtype == torch.float32 and torch.isfinite(out.loss)
     out.loss.backward()
+
+
+def test_integral_step_counts_of_any_type_are_accepted():
+    head = _head(num_inference_steps=np.int64(3)).eval()
+    assert head.num_inference_steps == 3 and type(head.num_inference_steps) is int
+    ctx, _, state, _ = _batch()
+    calls = []
+    forward = head.model.forward
+    head.model.forward = lambda *a, **kw: calls.append(1) or forward(*a, **kw)
+    head.predict_action(ctx, state=state)
+    head.predict_action(ctx, state=state, num_steps=np.int32(2))
+    assert len(calls) == 3 + 2
+
+
+# ----------------------------------------------------------------------------- poisoned inputs
+
+
+def _masked_actions(kind):
+    g = torch.Generator().manual_seed(1)
+    full = {"steps": (B, H), "dims": (B, D), "entries": (B, H, D)}[kind]
+    m = torch.rand(full, generator=g) > 0.4
+    m.view(-1)[0] = True
+    return m
+
+
+def _loss_and_grads(head, *args, **kw):
+    head.zero_grad()
+    out = head(*args, **kw)
+    out.loss.backward()
+    return out.loss.detach(), [p.grad.clone() for p in head.parameters() if p.grad is not None]
+
+
+@pytest.mark.parametrize("kind", ["steps", "dims", "entries"])
+@pytest.mark.parametrize("prediction", ["action", "velocity", "noise"])
+def test_nan_in_masked_actions_reaches_neither_loss_nor_gradient(kind, prediction):
+    head = _trained_head(prediction=prediction).train()
+    ctx, actions, state, cmask = _batch()
+    mask = _masked_actions(kind)
+    full = mask if kind == "entries" else (mask[:, :, None] if kind == "steps" else mask[:, None])
+    full = full.expand(B, H, D)
+    kw = dict(state=state, context_mask=cmask, action_mask=mask, noise=torch.randn(B, H, D))
+    kw["t"] = torch.tensor([0.1, 0.5, 0.9])
+    poisoned, other = actions.clone(), actions.clone()
+    poisoned[~full] = float("nan")
+    other[~full] = 7.0
+    loss, grads = _loss_and_grads(head, ctx, poisoned, **kw)
+    ref_loss, ref_grads = _loss_and_grads(head, ctx, other, **kw)
+    assert torch.isfinite(loss) and all(torch.isfinite(g).all() for g in grads)
+    assert torch.equal(loss, ref_loss)
+    for g, r in zip(grads, ref_grads):
+        assert torch.equal(g, r)
+
+
+def test_nan_in_masked_context_tokens_reaches_nothing():
+    head = _trained_head().train()
+    ctx, actions, state, mask = _batch()
+    kw = dict(state=state, context_mask=mask, noise=torch.randn(B, H, D), t=torch.rand(B))
+    poisoned, other = ctx.clone(), ctx.clone()
+    poisoned[~mask] = float("nan")
+    other[~mask] = -3.0
+    poisoned.requires_grad_(True)
+    loss, grads = _loss_and_grads(head, poisoned, actions, **kw)
+    ref_loss, ref_grads = _loss_and_grads(head, other, actions, **kw)
+    assert torch.isfinite(loss) and torch.equal(loss, ref_loss)
+    for g, r in zip(grads, ref_grads):
+        assert torch.isfinite(g).all()
+        torch.testing.assert_close(g, r, rtol=1e-6, atol=1e-7)
+    # an upstream module that produced the tokens gets finite gradients, zero under the mask
+    assert torch.isfinite(poisoned.grad).all() and torch.all(poisoned.grad[~mask] == 0)
+    noise = torch.randn(B, H, D)
+    head.eval()
+    out = head.predict_action(poisoned.detach(), state=state, context_mask=mask, noise=noise)
+    ref = head.predict_action(other, state=state, context_mask=mask, noise=noise)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out, ref, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize(("bad", "shown"), [(1.5, "1.5"), (-0.2, "-0.2"), (float("nan"), "nan")])
+def test_t_outside_the_unit_interval_is_refused(bad, shown):
+    head = _head()
+    ctx, actions, state, _ = _batch()
+    with pytest.raises(ValueError, match=rf"t must lie in \[0, 1\].*{shown}"):
+        head(ctx, actions, state=state, t=torch.tensor([0.3, bad, 0.5]))
+
+
+# ----------------------------------------------------------------------------- dtypes
+
+
+def test_dtype_errors_name_the_tensor_and_both_dtypes():
+    head = _head()
+    ctx, actions, state, _ = _batch()
+    long = torch.int64
+    cases = [
+        ("context", "int64", lambda: head(ctx.to(long), actions, state=state)),
+        ("context", "float64", lambda: head(ctx.double(), actions, state=state)),
+        ("state", "int64", lambda: head(ctx, actions, state=state.to(long))),
+        ("state", "float64", lambda: head(ctx, actions, state=state.double())),
+        ("actions", "int64", lambda: head(ctx, actions.to(long), state=state)),
+        ("noise", "int64", lambda: head(ctx, actions, state=state, noise=actions.to(long))),
+        ("t", "int64", lambda: head(ctx, actions, state=state, t=torch.zeros(B, dtype=long))),
+        ("context", "float64", lambda: head.predict_action(ctx.double(), state=state)),
+        ("state", "int64", lambda: head.predict_action(ctx, state=state.to(long))),
+        ("noise", "int64", lambda: head.predict_action(ctx, state=state, noise=actions.to(long))),
+    ]
+    for name, dtype, call in cases:
+        with pytest.raises(TypeError, match=rf"{name} .*torch\.{dtype}.*torch\.float32"):
+            call()
+    bf16 = _head().to(torch.bfloat16)
+    with pytest.raises(TypeError, match=r"context .*torch\.float32.*torch\.bfloat16"):
+        bf16(ctx, actions, state=state.bfloat16())
+    with pytest.raises(TypeError, match=r"state .*torch\.float32.*torch\.bfloat16"):
+        bf16.predict_action(ctx.bfloat16(), state=state)
+
+
+@pytest.mark.parametrize(
+    ("head_dtype", "input_dtype"), [("float32", "bfloat16"), ("bfloat16", "float32")]
+)
+def test_autocast_accepts_mixed_dtypes(head_dtype, input_dtype):
+    head = _trained_head().to(getattr(torch, head_dtype))
+    ctx, actions, state, mask = _batch()
+    ctx, state = ctx.to(getattr(torch, input_dtype)), state.to(getattr(torch, input_dtype))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = head(ctx, actions, state=state, context_mask=mask)
+        sample = head.predict_action(ctx, state=state, context_mask=mask)
+    assert out.loss.dtype == torch.float32 and torch.isfinite(out.loss)
+    assert sample.dtype == torch.float32 and torch.isfinite(sample).all()
+
+
+# ----------------------------------------------------------------------------- devices
+
+
+def _strict_generator_devices(monkeypatch):
+    """Make CPU random draws refuse a generator of another device, as CUDA's do."""
+    for name in ("randn", "rand"):
+        original = getattr(torch, name)
+
+        def strict(*size, generator=None, device=None, _original=original, **kw):
+            want = torch.device(device if device is not None else "cpu")
+            if generator is not None and want.type != generator.device.type:
+                raise RuntimeError(f"a {generator.device} generator cannot draw on {want}")
+            return _original(*size, generator=generator, device=device, **kw)
+
+        monkeypatch.setattr(torch, name, strict)
+
+
+def test_a_cpu_generator_draws_for_tensors_on_another_device(monkeypatch):
+    _strict_generator_devices(monkeypatch)
+    with torch.device("meta"):
+        head = _head()
+        ctx, actions, state = torch.randn(B, L, C), torch.randn(B, H, D), torch.randn(B, Q)
+    out = head(ctx, actions, state=state, generator=torch.Generator().manual_seed(0))
+    assert out.loss.device.type == "meta" and out.noise.device.type == "meta"
+    assert out.t.device.type == "meta"
+    sample = head.predict_action(ctx, state=state, generator=torch.Generator().manual_seed(0))
+    assert sample.device.type == "meta" and sample.shape == (B, H, D)
+
+
+def test_the_draws_of_a_cpu_generator_do_not_depend_on_the_device():
+    head = _head()
+    ctx, actions, state, _ = _batch()
+    out = head(ctx, actions, state=state, generator=torch.Generator().manual_seed(4))
+    g = torch.Generator().manual_seed(4)
+    torch.testing.assert_close(out.noise, torch.randn(B, H, D, generator=g), rtol=0, atol=0)
+    torch.testing.assert_close(out.t, head.time_sampler(B, generator=g), rtol=0, atol=0)
+
+
+def test_inputs_on_another_device_than_the_context_are_named():
+    with torch.device("meta"):
+        head = _head()
+        ctx = torch.randn(B, L, C)
+    actions, state = torch.randn(B, H, D), torch.randn(B, Q)
+    with pytest.raises(ValueError, match=r"actions .*cpu.*meta"):
+        head(ctx, actions, state=state.to("meta"))
+    with pytest.raises(ValueError, match=r"state .*cpu.*meta"):
+        head.predict_action(ctx, state=state)
