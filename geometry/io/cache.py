@@ -203,8 +203,8 @@ class LatentCache:
                 pid = int(match.group(2))
                 if pid != os.getpid() and _alive(pid):
                     continue  # pid reused, or a writer that does not lock: leave it
-            elif not tmp.name.startswith(f".{self.MANIFEST}."):
-                continue  # not ours
+            elif not tmp.name.startswith((f".{self.MANIFEST}.", ".shard-")):
+                continue  # not ours (a ".shard-" temporary without a pid is format 1's)
             tmp.unlink(missing_ok=True)
 
     # -- opening

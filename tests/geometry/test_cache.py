@@ -164,6 +164,16 @@ def test_a_flipped_byte_fails_the_shard_checksum(tmp_path):
     assert len(rebuilt) == 0 and not shard_paths(tmp_path)
 
 
+def test_a_cache_of_another_format_is_stale(tmp_path):
+    with LatentCache(tmp_path, source="src", shape=(2, 3)) as cache:
+        cache.write(["s1"], fake_latents(["s1"]))
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    (tmp_path / "manifest.json").write_text(json.dumps({**manifest, "format_version": 1}))
+    with pytest.raises(StaleCacheError, match="format version 1"):
+        LatentCache(tmp_path, source="src")
+    assert len(LatentCache(tmp_path, source="src", reset=True)) == 0
+
+
 def test_an_intact_cache_survives_reset(tmp_path):
     with LatentCache(tmp_path, source="src", shape=(2, 3)) as cache:
         cache.write(["s1", "s2"], fake_latents(["s1", "s2"]))
@@ -257,8 +267,9 @@ def test_cache_survives_a_crash_mid_write(tmp_path):
     assert leftovers[0].name.endswith(".tmp") and ".safetensors." in leftovers[0].name
     reader = LatentCache(folder, source="src", readonly=True)
     assert reader.ids == [f"s{i}" for i in range(4)] and list(folder.glob(".*.tmp"))
+    (folder / ".notes.tmp").write_text("not the cache's")
     cache = LatentCache(folder, source="src")  # the writer removes the dead writer's temp
-    assert not list(folder.glob(".*.tmp"))
+    assert [p.name for p in folder.glob(".*.tmp")] == [".notes.tmp"]  # and only that
     ids = [f"s{i}" for i in range(10)]
     assert cache.ids == ids[:4]
     assert cache.missing(ids) == ids[4:]
