@@ -1,1 +1,1 @@
-"""Benchmarks and studies: each prints a table and writes JSON and a plot."""
+"""Benchmarks and studies: each prints a table and writes JSON and a plot (see :mod:`.common`)."""

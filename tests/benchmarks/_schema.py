@@ -15,6 +15,7 @@ def check_document(doc: dict, out: Path, name: str, argv: list[str]) -> dict:
     assert set(saved) == {"command", "config", "environment", "results", "seconds"}
     assert saved["command"] == ["python", "-m", f"examples.benchmarks.{name}", *argv]
     assert saved["config"]["out"] == str(out) and saved["config"]["quick"] is True
+    assert {"out", "quick", "threads"} <= set(saved["config"])  # the shared flags
     env = saved["environment"]
     assert env["torch"] == torch.__version__ and env["threads"] >= 1
     assert env["matmul_gflops"]["float32"] > 0 and env["matmul_gflops"]["bfloat16"] > 0
