@@ -26,7 +26,8 @@ the true clean action:
     v_hat = (A_hat - x_t) / (1 - t),   v = (A - x_t) / (1 - t),
     L = ||v_hat - v||^2 = w(t) ||A_hat - A||^2,   w(t) = 1 / max(1 - t, t_eps)^2.
 
-All arithmetic here runs in float32 (or float64 when given), also under bf16 autocast.
+All arithmetic here runs in float32 (or float64 when given), also under bf16 autocast. Every
+function refuses a ``t`` outside ``[0, 1]`` (or NaN), naming its range.
 """
 
 from __future__ import annotations
