@@ -27,8 +27,9 @@ from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import INSTRUCTIONS, MetaWorldCameras, make_env, proprio
 from examples.policy import MultiViewVLAPolicy
 from geometry.io.atomic import write_json
+from geometry.io.digest import module_digest
 
-__all__ = ["evaluate", "main", "rollout"]
+__all__ = ["build_parser", "evaluate", "main", "rollout"]
 
 EVAL_SEED_OFFSET = 100_000
 
@@ -78,7 +79,7 @@ def rollout(
     phrase = INSTRUCTIONS[task][phrasing % len(INSTRUCTIONS[task])]
     ids, mask = tokenizer.encode([phrase], policy.cfg.max_text_len)
     policy.reset()
-    history = policy.cfg.proprio_dim == 8
+    history = policy.cfg.proprio_history
     obs = env.reset(layout_seed)
     prev = obs
     frames, success, calls, steps = [], False, 0, 0
@@ -162,6 +163,7 @@ def evaluate(
         "episodes_per_task": episodes,
         "seed_offset": seed_offset,
         "max_steps": max_steps,
+        "policy_digest": module_digest(policy),  # which weights were evaluated
     }
     table = format_table(report)
     log(table)
@@ -199,16 +201,28 @@ def _write_gif(path: Path, frames: list[np.ndarray], success: bool) -> None:
     imageio.mimsave(path, frames, duration=0.08, loop=0)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    ap = argparse.ArgumentParser(description="Closed-loop evaluation on unseen layouts.")
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m examples.evaluate",
+        description="Closed-loop evaluation on unseen layouts.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument("--policy", type=Path, required=True, help="folder from save_pretrained")
-    ap.add_argument("--tasks", nargs="+", default=None, help="default: the policy's tasks")
-    ap.add_argument("--episodes", type=int, default=10)
-    ap.add_argument("--max-steps", type=int, default=500)
-    ap.add_argument("--seed-offset", type=int, default=EVAL_SEED_OFFSET)
-    ap.add_argument("--out", type=Path, default=None)
-    ap.add_argument("--no-gif", action="store_true")
-    args = ap.parse_args(argv)
+    ap.add_argument("--tasks", nargs="+", default=None, help="tasks (None: the policy's tasks)")
+    ap.add_argument("--episodes", type=int, default=10, help="unseen layouts per task")
+    ap.add_argument("--max-steps", type=int, default=500, help="environment steps per episode")
+    ap.add_argument(
+        "--seed-offset", type=int, default=EVAL_SEED_OFFSET, help="layout seed of episode 0"
+    )
+    ap.add_argument(
+        "--out", type=Path, default=None, help="report folder (None: next to the policy, eval/)"
+    )
+    ap.add_argument("--no-gif", action="store_true", help="skip the rollout GIFs")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_parser().parse_args(argv)
     policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval()
     cfg = policy.cfg
     tasks = tuple(args.tasks or cfg.tasks)

@@ -7,20 +7,22 @@ under ``torchrun --nproc_per_node K`` it runs data-parallel (DDP; gloo on CPU, n
   schedule with linear warm-up, optional bf16 autocast and EMA of the weights.
 * Batches are drawn by a generator seeded with ``(seed, step, rank)``, and so are the head's
   noise and times: a run resumed from a checkpoint continues exactly as if never stopped.
-* Checkpoints: ``RUN/checkpoints/step-XXXXXXX/`` holds the policy (``model.safetensors`` +
-  ``config.json``) and the training state (optimizer, EMA, schedule) as safetensors + JSON; a
-  checkpoint folder is written under a temporary name and renamed, then ``latest.json`` is
-  replaced atomically, so a crash never leaves a half-written checkpoint as the latest.
-* Metrics go to ``RUN/metrics.csv`` and ``RUN/train_summary.json``, with ``RUN/loss.png``.
+* Checkpoints (:mod:`examples.checkpoint`): ``RUN/checkpoints/step-XXXXXXX/`` holds the
+  policy and the training state (optimizer, EMA, schedule, metric history) with a manifest of
+  checksums; ``--resume`` continues from the newest intact one.
+* Metrics are appended to ``RUN/metrics.csv`` and ``RUN/metrics.jsonl`` as they are logged,
+  ``RUN/loss.png`` is redrawn at each checkpoint; ``RUN/train_summary.json`` at the end.
+* A finished run exports its policy (EMA weights when EMA was on) to ``RUN/policy``
+  (:func:`examples.export.export_policy`).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import os
-import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -29,13 +31,23 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
+from safetensors.torch import load_model
 from torch import nn
 
+from examples.checkpoint import (
+    STATE_JSON,
+    latest_checkpoint,
+    prune_checkpoints,
+    read_checkpoint,
+    write_checkpoint,
+)
+from examples.export import export_policy
 from examples.policy import MultiViewVLAPolicy
+from examples.run_inputs import load_run_inputs
 from examples.schedule import cosine_with_warmup
-from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
+from geometry.io.atomic import atomic_write, read_json, write_json
 
-__all__ = ["TrainConfig", "Trainer", "latest_checkpoint", "main"]
+__all__ = ["TrainConfig", "Trainer", "build_parser", "latest_checkpoint", "main"]
 
 
 @dataclass
@@ -73,12 +85,17 @@ def _dist() -> tuple[int, int]:
     return 0, 1
 
 
-def latest_checkpoint(run: str | os.PathLike) -> Path | None:
-    """The folder named by ``RUN/checkpoints/latest.json``, if any."""
-    pointer = Path(run) / "checkpoints" / "latest.json"
-    if not pointer.exists():
-        return None
-    return Path(run) / "checkpoints" / read_json(pointer)["dir"]
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _columns(row: dict[str, float]) -> list[str]:
+    """The metrics columns: the step, then the logged values by name."""
+    return ["step", *sorted(k for k in row if k != "step")]
+
+
+def _quiet(msg: str) -> None:
+    pass
 
 
 class Trainer:
@@ -109,56 +126,76 @@ class Trainer:
     # ------------------------------------------------------------------ checkpoints
 
     def save(self) -> Path | None:
+        """Write the checkpoint of the current step (rank 0) and redraw the loss plot."""
         if self.rank != 0:
             return None
-        root = self.run / "checkpoints"
-        name = f"step-{self.step:07d}"
-        tmp = root / f".{name}.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        self.policy.save_pretrained(tmp / "policy")
         sd = self.opt.state_dict()
         tensors = {f"opt/{i}/{k}": v for i, st in sd["state"].items() for k, v in st.items()}
         tensors.update({f"ema/{n}": t for n, t in self.ema.items()})
-        save_tensors(tmp / "train_state.safetensors", tensors)
-        groups = [{k: v for k, v in g.items()} for g in sd["param_groups"]]
-        write_json(
-            tmp / "train_state.json",
-            {
-                "step": self.step,
-                "param_groups": groups,
-                "config": asdict(self.cfg),
-                "history": self.history,
-                "running": self.running,
-                "running_count": self.running_count,
-            },
-        )
-        final = root / name
-        shutil.rmtree(final, ignore_errors=True)
-        os.replace(tmp, final)
-        write_json(root / "latest.json", {"dir": name, "step": self.step})
-        done = sorted(p for p in root.glob("step-*") if p.is_dir())
-        for old in done[: -self.cfg.keep_checkpoints]:
-            shutil.rmtree(old, ignore_errors=True)
+        state = {
+            "step": self.step,
+            "param_groups": sd["param_groups"],
+            "config": asdict(self.cfg),
+            "history": self.history,
+            "running": self.running,
+            "running_count": self.running_count,
+        }
+        root = self.run / "checkpoints"
+        final = write_checkpoint(root, self.step, policy=self.policy, tensors=tensors, state=state)
+        prune_checkpoints(root, step=self.step, keep=self.cfg.keep_checkpoints)
+        write_loss_plot(self.run / "loss.png", self.history)
         return final
 
-    def load(self, ckpt: Path) -> None:
-        """Restore weights, optimizer, EMA, step and metric history from ``ckpt``."""
-        from safetensors.torch import load_model
+    def load(self, ckpt: str | os.PathLike) -> None:
+        """Restore weights, optimizer, EMA, step and metric history from ``ckpt``.
 
-        load_model(self.policy, str(ckpt / "policy" / "model.safetensors"), strict=True)
-        state = read_json(ckpt / "train_state.json")
-        tensors = load_tensors(ckpt / "train_state.safetensors")
+        Raises:
+            ValueError: naming the checkpoint file that is missing or fails its checksum.
+        """
+        data = read_checkpoint(ckpt)
+        load_model(self.policy, str(data.policy_dir / "model.safetensors"), strict=True)
         opt_state: dict[int, dict[str, torch.Tensor]] = {}
-        for key, v in tensors.items():
+        for key, v in data.tensors.items():
             kind, *rest = key.split("/", 2)
             if kind == "opt":
                 opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
-            elif kind == "ema":
-                self.ema["/".join(rest)] = v
+        self.ema = data.ema
+        state = data.state
         self.opt.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
         self.step = state["step"]
         self.history = state["history"]
         self.running, self.running_count = state["running"], state["running_count"]
+        self.sync_metric_files()
+
+    # ------------------------------------------------------------------ metrics
+
+    def sync_metric_files(self) -> None:
+        """Rewrite ``metrics.csv``/``metrics.jsonl`` from the history (rank 0): rows a killed
+        run logged after its last checkpoint are dropped, the resumed run appends them again."""
+        if self.rank != 0:
+            return
+        text = io.StringIO()
+        if self.history:
+            w = csv.DictWriter(text, fieldnames=_columns(self.history[0]))
+            w.writeheader()
+            w.writerows(self.history)
+        lines = "".join(json.dumps(row, sort_keys=True) + "\n" for row in self.history)
+        for name, content in (("metrics.csv", text.getvalue()), ("metrics.jsonl", lines)):
+            atomic_write(self.run / name, lambda tmp, c=content: Path(tmp).write_text(c))
+
+    def append_metrics(self, row: dict[str, float]) -> None:
+        """Append one logged row to ``metrics.csv`` and ``metrics.jsonl`` (rank 0)."""
+        if self.rank != 0:
+            return
+        path = self.run / "metrics.csv"
+        new = not path.exists() or path.stat().st_size == 0
+        with open(path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=_columns(row))
+            if new:
+                w.writeheader()
+            w.writerow(row)
+        with open(self.run / "metrics.jsonl", "a") as f:
+            f.write(json.dumps(row, sort_keys=True) + "\n")
 
     # ------------------------------------------------------------------ loop
 
@@ -192,6 +229,8 @@ class Trainer:
         """Train until ``cfg.steps`` (or ``stop_after`` more steps, to simulate a kill)."""
         cfg = self.cfg
         end = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
+        self.run.mkdir(parents=True, exist_ok=True)
+        self.sync_metric_files()
         t0 = time.perf_counter()
         bar = None
         if progress and self.rank == 0:
@@ -221,6 +260,7 @@ class Trainer:
                 row = {"step": self.step, **{k: v / n for k, v in self.running.items()}}
                 self.running, self.running_count = {}, 0
                 self.history.append(row)
+                self.append_metrics(row)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
             if self.step % cfg.checkpoint_every == 0 or self.step == end:
@@ -230,7 +270,7 @@ class Trainer:
         if bar is not None:
             bar.close()
         if self.rank == 0:
-            self.write_metrics()
+            self.write_summary()
         return {"steps": self.step, "seconds": time.perf_counter() - t0}
 
     def apply_ema(self) -> None:
@@ -241,14 +281,8 @@ class Trainer:
             for n, p in self._trainable():
                 p.copy_(self.ema[n])
 
-    def write_metrics(self) -> None:
-        self.run.mkdir(parents=True, exist_ok=True)
-        if self.history:
-            keys = list(self.history[-1])
-            with open(self.run / "metrics.csv", "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(self.history)
+    def write_summary(self) -> None:
+        """``train_summary.json``: steps, config, the last logged row, world size."""
         write_json(
             self.run / "train_summary.json",
             {
@@ -258,22 +292,27 @@ class Trainer:
                 "world_size": self.world,
             },
         )
-        try:
-            import matplotlib
 
-            matplotlib.use("Agg")
-            import matplotlib.pyplot as plt
 
-            fig, ax = plt.subplots(figsize=(5, 3))
-            ax.plot([r["step"] for r in self.history], [r["loss"] for r in self.history])
-            ax.set_yscale("log")
-            ax.set_xlabel("step")
-            ax.set_ylabel("training loss")
-            fig.tight_layout()
-            fig.savefig(self.run / "loss.png", dpi=80)
-            plt.close(fig)
-        except ImportError:
-            pass
+def write_loss_plot(path: Path, history: list[dict[str, float]]) -> None:
+    """The training loss against the step, if matplotlib is installed."""
+    if not history:
+        return
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot([r["step"] for r in history], [r["loss"] for r in history])
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    fig.tight_layout()
+    atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=80))
+    plt.close(fig)
 
 
 def calibrate_steps(trainer: Trainer, minutes: float, probe: int = 8) -> int:
@@ -302,27 +341,48 @@ def calibrate_steps(trainer: Trainer, minutes: float, probe: int = 8) -> int:
     return steps
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from examples.pipeline import load_run_inputs
-
-    ap = argparse.ArgumentParser(description="Train the multi-view VLA policy.")
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m examples.train",
+        description="Train the multi-view VLA policy (DDP under torchrun).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     ap.add_argument(
         "--run-dir", type=Path, required=True, help="run folder (from examples.pipeline prepare)"
     )
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--minutes", type=float, default=None, help="fix --steps to fit this budget")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--semantic-lr", type=float, default=3e-4)
-    ap.add_argument("--ema", type=float, default=0.0)
-    ap.add_argument("--bf16", action="store_true")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--checkpoint-every", type=int, default=500)
-    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--steps", type=int, default=1000, help="training steps of a new run")
+    ap.add_argument(
+        "--minutes", type=float, default=None, help="set --steps to fit this time budget"
+    )
+    ap.add_argument("--batch-size", type=int, default=32, help="batch size per process")
+    ap.add_argument("--lr", type=float, default=3e-4, help="learning rate of the action expert")
+    ap.add_argument(
+        "--semantic-lr", type=float, default=3e-4, help="learning rate of the semantic encoder"
+    )
+    ap.add_argument("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
+    ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    ap.add_argument("--seed", type=int, default=0, help="seed of batches, noise and times")
+    ap.add_argument("--log-every", type=int, default=25, help="steps per logged metrics row")
+    ap.add_argument("--checkpoint-every", type=int, default=500, help="steps per checkpoint")
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest intact checkpoint (with its saved settings)",
+    )
     ap.add_argument(
         "--stop-after", type=int, default=None, help="stop after this many steps (testing)"
     )
-    args = ap.parse_args(argv)
+    ap.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        help="where a finished run's policy is exported (None: RUN_DIR/policy)",
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_parser().parse_args(argv)
     if (
         "WORLD_SIZE" in os.environ
         and int(os.environ["WORLD_SIZE"]) > 1
@@ -330,32 +390,35 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ):
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     rank, world = _dist()
-    policy, data = load_run_inputs(args.run_dir, rank=rank)
-    ckpt = latest_checkpoint(args.run_dir) if args.resume else None
+    log = _log if rank == 0 else _quiet
+    policy, data = load_run_inputs(args.run_dir)
+    ckpt = latest_checkpoint(args.run_dir, log=log) if args.resume else None
     if ckpt is not None:
-        cfg = TrainConfig(**read_json(ckpt / "train_state.json")["config"])
+        cfg = TrainConfig(**read_json(ckpt / STATE_JSON)["config"])
     else:
         cfg = TrainConfig(
-            steps=args.steps or 1000,
+            steps=args.steps,
             batch_size=args.batch_size,
             lr=args.lr,
             semantic_lr=args.semantic_lr,
             ema_decay=args.ema,
             bf16=args.bf16,
             seed=args.seed,
+            log_every=args.log_every,
             checkpoint_every=args.checkpoint_every,
         )
     trainer = Trainer(policy, data, cfg, args.run_dir)
     if ckpt is not None:
         trainer.load(ckpt)
-        if rank == 0:
-            print(f"resumed from {ckpt} at step {trainer.step}/{cfg.steps}")
+        log(f"resumed from {ckpt} at step {trainer.step}/{cfg.steps}")
     elif args.minutes is not None:
         cfg.steps = calibrate_steps(trainer, args.minutes)
         cfg.warmup_steps = min(cfg.warmup_steps, cfg.steps // 10)
-        if rank == 0:
-            print(f"{args.minutes} min budget -> {cfg.steps} steps")
+        log(f"{args.minutes} min budget -> {cfg.steps} steps")
     result = trainer.fit(stop_after=args.stop_after)
+    if rank == 0 and trainer.step == cfg.steps:
+        out = export_policy(args.run_dir, args.export or args.run_dir / "policy", log=log)
+        result["export"] = str(out)
     if rank == 0:
         print(json.dumps({"run": str(args.run_dir), **result}))
     if dist.is_initialized():

@@ -1,5 +1,6 @@
 """Training: exact resume after a kill, checkpoints, schedule, and a 2-process DDP run."""
 
+import csv
 import itertools
 import json
 import os
@@ -10,7 +11,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from examples.pipeline import load_run_inputs
+from examples.checkpoint import CHECKPOINT_FILES, verify_checkpoint
+from examples.run_inputs import load_run_inputs
 from examples.schedule import cosine_with_warmup
 from examples.train import TrainConfig, Trainer, latest_checkpoint
 
@@ -94,8 +96,7 @@ def test_two_process_ddp_run(tmp_path):
         "torch.distributed.run",
         "--nproc_per_node",
         "2",
-        "--master_port",
-        "29517",
+        "--standalone",
         "-m",
         "examples.train",
         "--run-dir",
@@ -112,3 +113,98 @@ def test_two_process_ddp_run(tmp_path):
     summary = json.loads((run / "train_summary.json").read_text())
     assert summary["world_size"] == 2 and summary["steps"] == 4
     assert latest_checkpoint(run).name == "step-0000004"
+
+
+def _flip_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("name", CHECKPOINT_FILES)
+def test_a_corrupted_checkpoint_is_refused_and_skipped(tmp_path, name):
+    run = tiny_run(tmp_path)
+    a = _trainer(run, ema_decay=0.9)
+    a.fit(progress=False)  # checkpoints at steps 3 and 6
+    newest = run / "checkpoints" / "step-0000006"
+    verify_checkpoint(newest)
+    _flip_byte(newest / name)
+    with pytest.raises(ValueError, match=name.split("/")[-1]):
+        verify_checkpoint(newest)
+    with pytest.raises(ValueError, match=name.split("/")[-1]):
+        _trainer(run, ema_decay=0.9).load(newest)
+    logs: list[str] = []
+    assert latest_checkpoint(run, log=logs.append).name == "step-0000003"
+    assert len(logs) == 1 and "step-0000006" in logs[0] and name.split("/")[-1] in logs[0]
+
+    # resuming from the fallback reproduces the uninterrupted run, and replaces the bad one
+    b = _trainer(run, ema_decay=0.9)
+    b.load(latest_checkpoint(run, log=logs.append))
+    b.fit(progress=False)
+    for k, v in a.policy.state_dict().items():
+        assert torch.equal(v, b.policy.state_dict()[k]), k
+    verify_checkpoint(newest)
+
+
+def test_without_an_intact_checkpoint_there_is_none(tmp_path):
+    run = tiny_run(tmp_path)
+    _trainer(run).fit(stop_after=3, progress=False)
+    _flip_byte(run / "checkpoints" / "step-0000003" / "train_state.safetensors")
+    logs: list[str] = []
+    assert latest_checkpoint(run, log=logs.append) is None
+    assert logs and "train_state.safetensors" in logs[0]
+
+
+def test_loading_run_inputs_leaves_the_global_rng_alone(tmp_path):
+    run = tiny_run(tmp_path)
+    torch.manual_seed(1234)
+    before = torch.random.get_rng_state()
+    p1, _ = load_run_inputs(run)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    torch.manual_seed(99)  # the loaded weights do not depend on the global seed either
+    p2, _ = load_run_inputs(run)
+    for k, v in p1.state_dict().items():
+        assert torch.equal(v, p2.state_dict()[k]), k
+
+
+class _Crash(RuntimeError):
+    pass
+
+
+def _crash_after(trainer: Trainer, step: int) -> None:
+    inner = trainer.train_step
+
+    def train_step():
+        if trainer.step == step:
+            raise _Crash
+        return inner()
+
+    trainer.train_step = train_step
+
+
+def _csv_steps(run: Path) -> list[int]:
+    with open(run / "metrics.csv") as f:
+        return [int(r["step"]) for r in csv.DictReader(f)]
+
+
+def test_metrics_are_written_as_they_are_logged(tmp_path):
+    run = tiny_run(tmp_path)
+    t = _trainer(run)
+    _crash_after(t, 5)  # dies before step 6: rows 2 and 4 logged, a checkpoint at step 3
+    with pytest.raises(_Crash):
+        t.fit(progress=False)
+    assert _csv_steps(run) == [2, 4]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows == t.history
+    assert (run / "loss.png").exists()  # refreshed at the checkpoint
+
+    # the resumed run drops the rows logged after its checkpoint, then appends exactly
+    reference = _trainer(tiny_run(tmp_path / "ref"))
+    reference.fit(progress=False)
+    again = _trainer(run)
+    again.load(latest_checkpoint(run))
+    assert _csv_steps(run) == [2]
+    again.fit(progress=False)
+    assert (run / "metrics.csv").read_text() == (tmp_path / "ref" / "metrics.csv").read_text()
+    assert (run / "metrics.jsonl").read_text() == (tmp_path / "ref" / "metrics.jsonl").read_text()
+    assert again.history == reference.history

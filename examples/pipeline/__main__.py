@@ -1,0 +1,5 @@
+"""``python -m examples.pipeline``: the main job (see :mod:`examples.pipeline`)."""
+
+from examples.pipeline.cli import main
+
+main()

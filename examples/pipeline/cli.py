@@ -1,0 +1,128 @@
+"""``python -m examples.pipeline [STAGE]``: the flags, and the stages run in order up to STAGE."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from examples.metaworld.env import DEFAULT_TASKS
+from examples.pipeline.prepare import prepare
+from examples.pipeline.stages import (
+    collect_stage,
+    evaluate_stage,
+    export_stage,
+    report_stage,
+    train_stage,
+)
+
+__all__ = ["STAGES", "build_parser", "main"]
+
+STAGES = ("collect", "prepare", "train", "export", "evaluate", "all")
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m examples.pipeline",
+        description="Collect, pre-train, train, export and evaluate (the main job).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add = ap.add_argument
+    add("stage", nargs="?", default="all", choices=STAGES, help="the last stage to run")
+    add("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="Meta-World tasks")
+    add("--episodes", type=int, default=20, help="demonstrations per task")
+    add("--data", type=Path, default=Path("outputs/metaworld/data"), help="demonstrations folder")
+    add("--run", type=Path, default=Path("outputs/metaworld/run"), help="run folder")
+    add("--steps", type=int, default=2000, help="training steps")
+    add("--minutes", type=float, default=None, help="a training time budget instead of --steps")
+    add("--eval-episodes", type=int, default=10, help="evaluation layouts per task")
+    add("--frame-stride", type=int, default=2, help="keep every k-th demonstration frame")
+    add("--image-size", type=int, default=128, help="rendered image size")
+    add("--workers", type=int, default=2, help="collection processes")
+    add(
+        "--geometry",
+        default="g3t",
+        choices=("g3t", "tokens", "views", "none"),
+        help="geometry branch of the policy",
+    )
+    add(
+        "--prediction",
+        default="action",
+        choices=("action", "velocity"),
+        help="what the action head predicts",
+    )
+    add(
+        "--view-source",
+        default="rendered",
+        choices=("rendered", "learned"),
+        help="side-view latents from rendered cameras (oracle) or a learned synthesiser",
+    )
+    add("--synthesizer-seconds", type=float, default=120.0, help="view synthesiser pre-training")
+    add("--encoder-seconds", type=float, default=90.0, help="depth encoder pre-training")
+    add("--autoencoder-seconds", type=float, default=60.0, help="autoencoder pre-training")
+    add("--batch-size", type=int, default=32, help="batch size per training process")
+    add(
+        "--nproc",
+        type=int,
+        default=min(2, os.cpu_count() or 1),
+        help="training processes (DDP under torchrun, one thread each); 1 trains in-process",
+    )
+    add("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
+    add("--bf16", action="store_true", help="bfloat16 autocast in training")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    """Run the stages up to ``stage``; returns the last stage's result."""
+    args = build_parser().parse_args(argv)
+    last = STAGES.index(args.stage)
+    timings: dict[str, float] = {}
+
+    def timed(name: str, fn, *a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        timings[name] = time.perf_counter() - t0
+        return out
+
+    result: Any = timed(
+        "collect",
+        collect_stage,
+        args.data,
+        tasks=tuple(args.tasks),
+        episodes=args.episodes,
+        image_size=args.image_size,
+        frame_stride=args.frame_stride,
+        workers=args.workers,
+        log=_log,
+    )
+    if last >= STAGES.index("prepare"):
+        options = {"geometry": args.geometry, "prediction": args.prediction}
+        seconds = {
+            "encoder_seconds": args.encoder_seconds,
+            "autoencoder_seconds": args.autoencoder_seconds,
+            "synthesizer_seconds": args.synthesizer_seconds,
+        }
+        overrides = {**options, "view_source": args.view_source}
+        result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
+    if last >= STAGES.index("train"):
+        train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
+        train |= dict(ema=args.ema, bf16=args.bf16, nproc=args.nproc)
+        ckpt = result = timed("train", train_stage, args.run, **train, log=_log)
+    if last >= STAGES.index("export"):
+        policy_dir = result = timed("export", export_stage, args.run, log=_log)
+    if last >= STAGES.index("evaluate"):
+        episodes, out = args.eval_episodes, args.run / "eval"
+        evaluation = timed(
+            "evaluate", evaluate_stage, policy_dir, episodes=episodes, out=out, log=_log
+        )
+        extra = {"timings_seconds": timings, **options}
+        result = report_stage(args.run, evaluation=evaluation, checkpoint=ckpt, extra=extra)
+        _log(json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,132 @@
+"""The prepare stage: normalisation statistics, tokenizer, frozen encoders, feature cache.
+
+From the demonstrations in ``DATA`` it writes the run inputs that training reads
+(:mod:`examples.run_inputs`): ``RUN/init_policy`` with the pre-trained, frozen encoders,
+``RUN/training_set.safetensors`` with every frame's tensors and cached features, and last
+``RUN/prepared.json``, whose presence marks the stage done.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+
+from examples.encoders import train_autoencoder, train_depth_encoder
+from examples.features import build_training_set, resize_images
+from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compute_stats
+from examples.policy import MultiViewVLAPolicy, PolicyConfig
+from examples.run_inputs import save_training_set
+from geometry.io.atomic import read_json, write_json
+
+__all__ = ["prepare"]
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def prepare(
+    data: Path,
+    run: Path,
+    *,
+    overrides: dict[str, Any] | None = None,
+    horizon: int = 16,
+    encoder_seconds: float = 90.0,
+    autoencoder_seconds: float = 60.0,
+    synthesizer_seconds: float = 120.0,
+    log=_log,
+) -> Path:
+    """Stages 2-4: writes ``RUN/init_policy`` and ``RUN/training_set.safetensors``."""
+    run.mkdir(parents=True, exist_ok=True)
+    if (run / "prepared.json").exists():
+        log(f"[prepare] {run} already prepared")
+        return run
+    manifest = read_json(data / "manifest.json")
+    tasks = tuple(manifest["tasks"])
+    # behaviour cloning learns from the expert's successful demonstrations only
+    good = [i for i, e in enumerate(manifest["episodes"]) if e["success"]]
+    log(f"[prepare] {len(good)} of {len(manifest['episodes'])} demos succeeded; training on those")
+    stats = compute_stats(data, episodes=good)
+    tokenizer = InstructionTokenizer()
+    cfg = PolicyConfig(
+        horizon=horizon,
+        tasks=tasks,
+        stats=stats,
+        tokenizer=tokenizer.to_config(),
+        vocab_size=tokenizer.vocab_size,
+        rig=manifest["rig"],
+        **(overrides or {}),
+    )
+    policy = MultiViewVLAPolicy(**asdict(cfg))
+    size = cfg.image_size
+    ds = ChunkDataset(
+        data,
+        horizon=horizon,
+        include_depth=True,
+        stats=stats,
+        proprio_history=cfg.proprio_history,
+        episodes=good,
+        clip=False,  # q01/q99 clipping would cut real end-effector positions
+    )
+    # pre-training images: every frame's main view (+ depth) and side views
+    items = [ds[i] for i in range(len(ds))]
+    main = resize_images(torch.stack([it["images"]["main"] for it in items]), size)
+    t0 = time.perf_counter()
+    if policy.geometry_encoder is not None:
+        depth = torch.stack([it["depth"] for it in items]).float()
+        depth = F.interpolate(depth, size=(size, size), mode="nearest")
+        log(f"[prepare] depth encoder (VGGT stand-in): {len(main)} frames, {encoder_seconds:.0f} s")
+        info = train_depth_encoder(
+            policy.geometry_encoder, main, depth, seconds=encoder_seconds, log=log
+        )
+        log(f"[prepare]   {info}")
+    if policy.view_encoder is not None:
+        side = [
+            resize_images(torch.stack([it["images"][v] for it in items]), size)
+            for v in ("left", "right")
+        ]
+        imgs = torch.cat([main, *side])
+        log(
+            f"[prepare] autoencoder (VAE stand-in): {len(imgs)} images, {autoencoder_seconds:.0f} s"
+        )
+        info = train_autoencoder(policy.view_encoder, imgs, seconds=autoencoder_seconds, log=log)
+        log(f"[prepare]   {info}")
+    if policy.synthesizer is not None:
+        from examples.synthesizer import (
+            encode_side_views,
+            evaluate_synthesizer,
+            train_synthesizer,
+        )
+
+        targets = encode_side_views(policy.view_encoder, side)
+        log(f"[prepare] view synthesiser (main -> side latents): {synthesizer_seconds:.0f} s")
+        info = train_synthesizer(
+            policy.synthesizer, main, targets, seconds=synthesizer_seconds, log=log
+        )
+        ev = evaluate_synthesizer(
+            policy.synthesizer, main, targets, autoencoder=policy.view_encoder
+        )
+        log(
+            f"[prepare]   {info}; training-frame MSE {ev['mse']:.4f} "
+            f"(mean latent {ev['mse_mean_baseline']:.4f}, copy main {ev['mse_copy_baseline']:.4f})"
+        )
+    for enc in policy.frozen_modules():
+        enc.requires_grad_(False)
+    log("[prepare] caching frozen features")
+    ts = build_training_set(ds, policy, tokenizer, cache_dir=run / "cache", log=log)
+    save_training_set(run / "training_set.safetensors", ts)
+    policy.save_pretrained(run / "init_policy")
+    write_json(
+        run / "prepared.json",
+        {
+            "frames": len(ts),
+            "seconds": time.perf_counter() - t0,
+            "config": asdict(cfg) | {"stats": "...", "tokenizer": "..."},
+        },
+    )
+    return run

@@ -1,0 +1,146 @@
+"""The pipeline's stages after prepare: train, export, evaluate, report (and collect before it).
+
+Each is a function of explicit inputs returning what the next one needs, and each skips work
+already done: collection resumes per episode, training resumes from its newest intact
+checkpoint and is skipped once finished, an export is skipped while it matches the newest
+checkpoint, an evaluation while it was made of the same weights with the same protocol.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from examples import train as tr
+from examples.checkpoint import STATE_JSON, latest_checkpoint
+from examples.evaluate import evaluate
+from examples.export import export_policy, is_current_export
+from examples.metaworld.collect import collect
+from examples.metaworld.dataset import InstructionTokenizer, Normalizer
+from examples.metaworld.env import MetaWorldCameras
+from examples.run_inputs import load_policy
+from geometry.io.atomic import read_json, write_json
+from geometry.io.digest import module_digest
+
+__all__ = ["collect_stage", "evaluate_stage", "export_stage", "report_stage", "train_stage"]
+
+Log = Callable[[str], None]
+
+
+def collect_stage(
+    data: Path,
+    *,
+    tasks: tuple[str, ...],
+    episodes: int,
+    image_size: int,
+    frame_stride: int,
+    workers: int,
+    log: Log,
+) -> dict[str, Any]:
+    """Scripted-expert demonstrations into ``data``; returns the manifest."""
+    log(f"[collect] {len(tasks)} tasks x {episodes} demos -> {data}")
+    return collect(
+        tasks,
+        episodes,
+        data,
+        rig=MetaWorldCameras(image_size=image_size),
+        frame_stride=frame_stride,
+        workers=workers,
+    )
+
+
+def _finished(ckpt: Path | None) -> bool:
+    if ckpt is None:
+        return False
+    state = read_json(ckpt / STATE_JSON)
+    return state["step"] >= state["config"]["steps"]
+
+
+def train_stage(
+    run: Path,
+    *,
+    steps: int,
+    minutes: float | None,
+    batch_size: int,
+    ema: float,
+    bf16: bool,
+    nproc: int,
+    log: Log,
+) -> Path:
+    """Train (or resume) the policy of a prepared ``run``; returns the final checkpoint.
+
+    ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
+    process), 1 in this process.
+    """
+    ckpt = latest_checkpoint(run, log=log)
+    if _finished(ckpt):
+        log(f"[train] {ckpt} is the finished run; skipping")
+        return ckpt
+    args = ["--run-dir", str(run), "--batch-size", str(batch_size), "--ema", str(ema)]
+    args += ["--minutes", str(minutes)] if minutes is not None else ["--steps", str(steps)]
+    args += ["--resume", *(["--bf16"] if bf16 else [])]
+    if nproc > 1:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+        cmd += ["--nproc_per_node", str(nproc), "-m", "examples.train", *args]
+        log(f"[train] {nproc} DDP processes: {' '.join(cmd[2:])}")
+        subprocess.run(cmd, check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    else:
+        tr.main(args)
+    ckpt = latest_checkpoint(run, log=log)
+    if not _finished(ckpt):
+        raise RuntimeError(f"training of {run} ended without a final checkpoint")
+    return ckpt
+
+
+def export_stage(run: Path, *, log: Log) -> Path:
+    """``RUN/policy`` from the newest intact checkpoint (EMA weights when EMA was on)."""
+    out = run / "policy"
+    ckpt = latest_checkpoint(run, log=log)
+    if ckpt is not None and is_current_export(ckpt, out):
+        log(f"[export] {out} is the export of {ckpt.name}; skipping")
+        return out
+    log(f"[export] {ckpt} -> {out}")
+    return export_policy(ckpt if ckpt is not None else run, out, log=log)
+
+
+def evaluate_stage(policy_dir: Path, *, episodes: int, out: Path, log: Log) -> dict[str, Any]:
+    """Closed-loop evaluation of the exported policy on its tasks; the report (``out``)."""
+    policy = load_policy(policy_dir).eval()
+    cfg = policy.cfg
+    done = out / "eval.json"
+    if done.exists():
+        old = read_json(done)
+        same = old.get("policy_digest") == module_digest(policy)
+        protocol = (old.get("episodes_per_task"), sorted(old.get("tasks", {})))
+        if same and protocol == (episodes, sorted(cfg.tasks)):
+            log(f"[evaluate] {done} evaluated these weights already; skipping")
+            return old
+    log(f"[evaluate] {len(cfg.tasks)} tasks x {episodes} unseen layouts")
+    return evaluate(
+        policy,
+        cfg.tasks,
+        episodes=episodes,
+        rig=MetaWorldCameras.from_dict(cfg.rig),
+        normalizer=Normalizer(cfg.stats, clip=False),
+        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
+        out=out,
+        log=log,
+    )
+
+
+def report_stage(
+    run: Path, *, evaluation: dict[str, Any], checkpoint: Path, extra: dict[str, Any]
+) -> dict[str, Any]:
+    """``RUN/report.json``: success rates, training steps and ``extra`` (timings, options)."""
+    summary = {
+        "mean_success_rate": evaluation["mean_success_rate"],
+        "per_task": {t: r["success_rate"] for t, r in evaluation["tasks"].items()},
+        "train_steps": read_json(checkpoint / STATE_JSON)["step"],
+        **extra,
+    }
+    write_json(run / "report.json", summary)
+    return summary

@@ -1,0 +1,185 @@
+"""The pipeline and its CLIs: no import cycles, help texts, export with EMA, stages that skip."""
+
+import argparse
+import ast
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from examples.checkpoint import latest_checkpoint
+from examples.pipeline.stages import evaluate_stage, export_stage, train_stage
+from examples.policy import MultiViewVLAPolicy
+from examples.train import main as train_main
+from geometry.io.atomic import load_tensors, write_json
+from geometry.io.digest import module_digest
+
+from ._tiny import tiny_run
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLES = ROOT / "examples"
+
+KNOWN_EDGES: set[tuple[str, str]] = set()  # no known cycle left
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Edges importer -> imported among examples modules, from every import statement
+    (module level and inside functions alike), importing a module's packages included."""
+    files = {_module_name(p): p for p in EXAMPLES.rglob("*.py")}
+    graph: dict[str, set[str]] = {name: set() for name in files}
+    for name, path in files.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        targets: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                targets.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join([*anchor, *([base] if base else [])])
+                targets.add(base)
+                targets.update(f"{base}.{a.name}" for a in node.names)
+        own = {name.rsplit(".", k)[0] for k in range(name.count(".") + 1)}
+        for t in targets:
+            # importing a.b.c runs a/__init__ and a/b/__init__ too (but not the importer's own)
+            for k in range(t.count(".") + 1):
+                mod = t.rsplit(".", k)[0]
+                if mod in files and mod not in own:
+                    graph[name].add(mod)
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(n: str) -> list[str] | None:
+        state[n] = 1
+        stack.append(n)
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return [*stack[stack.index(m) :], m]
+            if m not in state and (cycle := visit(m)):
+                return cycle
+        stack.pop()
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state and (cycle := visit(n)):
+            return cycle
+    return None
+
+
+def test_find_cycle_sees_a_lazy_cycle():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set(), "c": {"a", "b"}}) is None
+
+
+def test_examples_import_graph_is_acyclic():
+    graph = import_graph()
+    assert {"examples.policy", "examples.features"} <= graph["examples.evaluate"]
+    for a, b in KNOWN_EDGES:
+        graph.get(a, set()).discard(b)
+    assert find_cycle(graph) is None, find_cycle(graph)
+    assert not any(m.startswith("examples.pipeline") for m in graph["examples.train"])
+
+
+CLIS = ("examples.train", "examples.evaluate", "examples.pipeline")
+
+
+@pytest.mark.parametrize("module", CLIS)
+def test_every_flag_has_help_and_shows_its_default(module):
+    parser = importlib.import_module(module).build_parser()
+    assert parser.formatter_class is argparse.ArgumentDefaultsHelpFormatter
+    actions = [a for a in parser._actions if not isinstance(a, argparse._HelpAction)]
+    assert actions
+    for a in actions:
+        assert a.help and a.help != argparse.SUPPRESS and len(a.help) > 8, a.dest
+    text = parser.format_help()
+    assert text.count("(default:") == len(actions), text
+
+
+def test_pipeline_runs_as_a_module():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-m", "examples.pipeline", "--help"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "--eval-episodes" in out.stdout and "(default: all)" in out.stdout
+
+
+def _train(run: Path, *extra: str) -> None:
+    args = ["--run-dir", str(run), "--steps", "4", "--batch-size", "4", "--checkpoint-every", "2"]
+    train_main([*args, *extra])
+
+
+def _assert_exported_ema(folder: Path, ckpt: Path) -> None:
+    state = load_tensors(ckpt / "train_state.safetensors")
+    ema = {k.removeprefix("ema/"): v for k, v in state.items() if k.startswith("ema/")}
+    raw = load_tensors(ckpt / "policy" / "model.safetensors")
+    exported = load_tensors(folder / "model.safetensors")
+    assert ema and exported.keys() == raw.keys()
+    assert any(not torch.equal(ema[k], raw[k]) for k in ema)  # EMA differs from the raw weights
+    for k, v in exported.items():
+        assert torch.equal(v, ema.get(k, raw[k])), k
+    MultiViewVLAPolicy.from_pretrained(folder)  # a valid, checksummed checkpoint
+
+
+def test_export_writes_the_ema_weights_from_both_entry_points(tmp_path):
+    run = tiny_run(tmp_path)
+    _train(run, "--ema", "0.5")
+    ckpt = latest_checkpoint(run)
+    assert ckpt.name == "step-0000004"
+    _assert_exported_ema(run / "policy", ckpt)  # examples.train exports at its end
+    shutil.rmtree(run / "policy")
+    assert export_stage(run, log=lambda m: None) == run / "policy"  # the pipeline's stage
+    _assert_exported_ema(run / "policy", ckpt)
+
+
+def test_export_without_ema_copies_the_trained_weights(tmp_path):
+    run = tiny_run(tmp_path)
+    _train(run)
+    raw = load_tensors(latest_checkpoint(run) / "policy" / "model.safetensors")
+    exported = load_tensors(run / "policy" / "model.safetensors")
+    assert exported.keys() == raw.keys()
+    assert all(torch.equal(exported[k], raw[k]) for k in raw)
+
+
+def test_finished_stages_are_skipped(tmp_path):
+    run = tiny_run(tmp_path)
+    logs: list[str] = []
+    kw = dict(steps=2, minutes=None, batch_size=4, ema=0.0, bf16=False, nproc=1)
+    ckpt = train_stage(run, **kw, log=logs.append)
+    assert ckpt.name == "step-0000002"
+    manifest = (ckpt / "manifest.json").stat().st_mtime_ns
+    assert train_stage(run, **kw, log=logs.append) == ckpt
+    assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
+    assert any("skip" in m for m in logs)
+
+    weights = (run / "policy" / "model.safetensors").stat().st_mtime_ns
+    logs.clear()
+    export_stage(run, log=logs.append)
+    assert (run / "policy" / "model.safetensors").stat().st_mtime_ns == weights
+    assert any("skip" in m for m in logs)
+
+    # an evaluation of this very policy with the same protocol is reused
+    policy = MultiViewVLAPolicy.from_pretrained(run / "policy")
+    tasks = {t: {"success_rate": 1.0} for t in policy.cfg.tasks}
+    done = {"policy_digest": module_digest(policy), "episodes_per_task": 3, "tasks": tasks}
+    write_json(run / "eval" / "eval.json", done)
+    logs.clear()
+    report = evaluate_stage(run / "policy", episodes=3, out=run / "eval", log=logs.append)
+    assert report == json.loads((run / "eval" / "eval.json").read_text())
+    assert any("skip" in m for m in logs)
