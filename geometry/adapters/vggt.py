@@ -381,12 +381,17 @@ class VGGTEncoder(nn.Module):
             self.backbone.eval()
         return self
 
+    def _weight_dtype(self) -> torch.dtype | None:
+        """The backbone's floating weight dtype (None for a callable without parameters)."""
+        params = self.backbone.parameters() if isinstance(self.backbone, nn.Module) else ()
+        return next((p.dtype for p in params if p.is_floating_point()), None)
+
     def prepare(self, images: Tensor) -> Tensor:
         """``images [B, 3, H, W]`` or ``[B, S, 3, H, W]`` -> ``[B, S, 3, H', W']`` for VGGT."""
         if images.ndim == 4:
             images = images[:, None]
         check_shape("images", images, ("B", "S", 3, "H", "W"))
-        check_floating("images", images)
+        check_floating("images", images, like=self._weight_dtype())
         if self.image_mode is None:
             token_grid_size(images.shape[-2], images.shape[-1])
             return images

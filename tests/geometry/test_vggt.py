@@ -408,3 +408,13 @@ def test_integer_inputs_are_refused_by_name():
     tokens_list = [torch.ones(1, 1, 9, 2, dtype=torch.long)]
     with pytest.raises(TypeError, match=r"aggregated_tokens_list\[-1\] must be a floating-point"):
         vggt_patch_tokens(tokens_list, 5)
+
+
+def test_encoder_refuses_images_of_another_dtype_than_its_backbone():
+    encoder = VGGTEncoder(StandInAggregator())  # float32 weights
+    images = torch.rand(1, 3, 28, 28, dtype=torch.float64)
+    with pytest.raises(TypeError, match=r"images has dtype torch\.float64 .* torch\.float32"):
+        encoder(images)
+    torch.testing.assert_close(
+        VGGTEncoder(lambda x: encoder.aggregate(x.float()))(images), encoder(images.float())
+    )
