@@ -58,6 +58,10 @@ def test_cache_round_trip_memory_mapped(tmp_path):
         worker.write(["s9"], fake_latents(["s9"]))
     with pytest.raises(KeyError):
         again["s9"]
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        LatentCache(tmp_path / "nowhere", source="src", readonly=True)
+    with pytest.raises(ValueError, match="needs a writer"):
+        LatentCache(tmp_path, source={"kind": "test"}, readonly=True, reset=True)
 
 
 def test_get_many_of_no_ids_is_empty_and_shaped(tmp_path):
