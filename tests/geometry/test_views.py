@@ -13,6 +13,7 @@ import types
 
 import pytest
 import torch
+from einops import rearrange
 from torch import nn
 
 from geometry.adapters.latents import pack_latents
@@ -42,8 +43,17 @@ def test_encoded_views_with_a_real_autoencoder(tiny_vae):
     torch.testing.assert_close(chunked, out, atol=1e-5, rtol=1e-5)
     one_view = EncodedViews(tiny_vae)(views[:, 0])
     torch.testing.assert_close(one_view, out[:, :1], atol=1e-5, rtol=1e-5)
-    assert EncodedViews(tiny_vae, pack=False)(views).shape == (2, 2, 64, 16)
-    assert EncodedViews(tiny_vae, size=128)(views).shape == (2, 2, 64, 64)
+    unpacked = EncodedViews(tiny_vae, pack=False)(views)  # one token per latent pixel
+    assert unpacked.shape == (2, 2, 64, 16)
+    grid = rearrange(unpacked, "b v (h w) c -> (b v) c h w", h=8)
+    torch.testing.assert_close(rearrange(pack_latents(grid), "(b v) m c -> b v m c", v=2), out)
+    resized = EncodedViews(tiny_vae, size=128)(views)
+    assert resized.shape == (2, 2, 64, 64)
+    big = torch.nn.functional.interpolate(
+        views.flatten(0, 1), size=(128, 128), mode="bilinear", align_corners=False, antialias=True
+    )
+    want = EncodedViews(tiny_vae)(big.unflatten(0, (2, 2)))
+    torch.testing.assert_close(resized, want, atol=1e-5, rtol=1e-5)
 
 
 def test_encoded_views_match_longcat_image_latents(tiny_longcat_edit):
@@ -73,8 +83,12 @@ def test_encoded_views_sampling_and_other_encoders(tiny_vae):
         def encode(self, x):
             return self.conv(x)
 
-    out = EncodedViews(Conv(), shift=0.5, scale=2.0)(views)
+    conv = Conv()
+    out = EncodedViews(conv, shift=0.5, scale=2.0)(views)
     assert out.shape == (1, 2, 4, 16)
+    with torch.no_grad():
+        raw = conv.encode(views[0] * 2 - 1)  # [V, 4, 2, 2]
+    torch.testing.assert_close(out[0], pack_latents((raw - 0.5) * 2.0))
     with pytest.raises(ValueError, match="encode"):
         EncodedViews(nn.Linear(2, 2))
     with pytest.raises(ValueError, match="views must be"):
