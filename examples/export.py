@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from examples.checkpoint import MANIFEST, latest_checkpoint, read_checkpoint
-from examples.run_inputs import load_policy
+from examples.policy import MultiViewVLAPolicy
 from geometry.io.atomic import read_json, sha256_file, write_json
 
 __all__ = ["export_policy", "is_current_export"]
@@ -59,7 +59,7 @@ def export_policy(
         FileNotFoundError: no intact checkpoint.
     """
     ckpt = read_checkpoint(_resolve(Path(source), log))
-    policy = load_policy(ckpt.policy_dir)
+    policy = MultiViewVLAPolicy.from_pretrained(ckpt.policy_dir)
     ema = ckpt.ema
     if ckpt.state["config"]["ema_decay"] > 0 and not ema:
         raise ValueError(f"{ckpt.path} was trained with EMA but holds no EMA weights")

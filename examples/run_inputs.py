@@ -10,8 +10,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import torch
-
 from examples.features import TrainingSet, instruction_texts
 from examples.policy import MultiViewVLAPolicy
 from geometry.io.atomic import load_tensors, save_tensors
@@ -47,20 +45,6 @@ def load_training_set(path: str | os.PathLike) -> TrainingSet:
     )
 
 
-def load_policy(directory: str | os.PathLike) -> MultiViewVLAPolicy:
-    """``MultiViewVLAPolicy.from_pretrained`` without touching the global RNG.
-
-    Building the modules draws their initial weights from the global generator, and loading
-    then overwrites every one of them; the generator's state is put back so that loading a
-    policy has no effect on anything random that follows.
-    """
-    state = torch.random.get_rng_state()
-    try:
-        return MultiViewVLAPolicy.from_pretrained(directory)
-    finally:
-        torch.random.set_rng_state(state)
-
-
 def load_run_inputs(run: str | os.PathLike) -> tuple[MultiViewVLAPolicy, TrainingSet]:
     """The initial policy (pre-trained frozen encoders) and the training tensors of ``run``,
     a folder written by the pipeline's prepare stage."""
@@ -69,4 +53,6 @@ def load_run_inputs(run: str | os.PathLike) -> tuple[MultiViewVLAPolicy, Trainin
         raise FileNotFoundError(
             f"{run} is not prepared: run `python -m examples.pipeline prepare` first"
         )
-    return load_policy(run / "init_policy"), load_training_set(run / "training_set.safetensors")
+    # the policy's construction leaves the global RNG as it was (its seed is in its config)
+    policy = MultiViewVLAPolicy.from_pretrained(run / "init_policy")
+    return policy, load_training_set(run / "training_set.safetensors")

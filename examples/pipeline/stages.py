@@ -22,7 +22,7 @@ from examples.export import export_policy, is_current_export
 from examples.metaworld.collect import collect
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import MetaWorldCameras
-from examples.run_inputs import load_policy
+from examples.policy import MultiViewVLAPolicy
 from geometry.io.atomic import read_json, write_json
 from geometry.io.digest import module_digest
 
@@ -109,7 +109,7 @@ def export_stage(run: Path, *, log: Log) -> Path:
 
 def evaluate_stage(policy_dir: Path, *, episodes: int, out: Path, log: Log) -> dict[str, Any]:
     """Closed-loop evaluation of the exported policy on its tasks; the report (``out``)."""
-    policy = load_policy(policy_dir).eval()
+    policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval()
     cfg = policy.cfg
     done = out / "eval.json"
     if done.exists():

@@ -91,8 +91,6 @@ def test_find_cycle_sees_a_lazy_cycle():
 def test_examples_import_graph_is_acyclic():
     graph = import_graph()
     assert {"examples.policy", "examples.features"} <= graph["examples.evaluate"]
-    for a, b in KNOWN_EDGES:
-        graph.get(a, set()).discard(b)
     assert find_cycle(graph) is None, find_cycle(graph)
     assert not any(m.startswith("examples.pipeline") for m in graph["examples.train"])
 
