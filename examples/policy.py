@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import torch
+from einops import rearrange
 from torch import Tensor, nn
 
 from aml import AMLHead
@@ -414,7 +415,7 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         elif self.cfg.geometry == "tokens":
             phi_geo = self.token_proj(feats["vggt_tokens"])
         else:
-            phi_geo = self.view_proj(feats["view_latents"].flatten(1, 2))
+            phi_geo = self.view_proj(rearrange(feats["view_latents"], "b v m c -> b (v m) c"))
         phi = self.fusion(phi_sem, phi_geo, semantic_mask=sem_mask)
         return phi, sem_mask
 
