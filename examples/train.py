@@ -150,7 +150,8 @@ class Trainer:
         """Restore weights, optimizer, EMA, step and metric history from ``ckpt``.
 
         Raises:
-            ValueError: naming the checkpoint file that is missing or fails its checksum.
+            ValueError: naming the checkpoint file that is missing or fails its checksum, or
+                EMA weights that do not match this run's.
         """
         data = read_checkpoint(ckpt)
         load_model(self.policy, str(data.policy_dir / "model.safetensors"), strict=True)
@@ -159,6 +160,11 @@ class Trainer:
             kind, *rest = key.split("/", 2)
             if kind == "opt":
                 opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
+        if data.ema.keys() != self.ema.keys():
+            raise ValueError(
+                f"{data.path} holds EMA weights for {len(data.ema)} parameters, this run "
+                f"(ema_decay={self.cfg.ema_decay}) has {len(self.ema)}; resume with its settings"
+            )
         self.ema = data.ema
         state = data.state
         self.opt.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on its embedded default (CPU, no downloads): collect Meta-World demonstrations
 # with the scripted experts, pre-train the frozen encoders, train the multi-view VLA policy
-# for 2,000 steps (about 20 minutes with two DDP processes), and evaluate it in closed loop on unseen layouts.
+# for 2,000 steps (two DDP processes), export it and evaluate it in closed loop on unseen
+# layouts. Every stage skips finished work, so a killed job is restarted with the same command.
 # Arguments are passed to `python -m examples.pipeline` (see --help).
 set -euo pipefail
 cd "$(dirname "$0")/.."

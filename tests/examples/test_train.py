@@ -208,3 +208,10 @@ def test_metrics_are_written_as_they_are_logged(tmp_path):
     assert (run / "metrics.csv").read_text() == (tmp_path / "ref" / "metrics.csv").read_text()
     assert (run / "metrics.jsonl").read_text() == (tmp_path / "ref" / "metrics.jsonl").read_text()
     assert again.history == reference.history
+
+
+def test_resume_refuses_a_checkpoint_of_other_ema_settings(tmp_path):
+    run = tiny_run(tmp_path)
+    _trainer(run, ema_decay=0.9).fit(stop_after=3, progress=False)
+    with pytest.raises(ValueError, match="EMA"):
+        _trainer(run).load(latest_checkpoint(run))
