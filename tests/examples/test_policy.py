@@ -110,6 +110,13 @@ def test_bad_configs_raise():
         PolicyConfig(image_size=40, patch_size=16)
     with pytest.raises(ValueError, match="unknown PolicyConfig"):
         PolicyConfig.from_dict({"horizn": 3})
+    # a sub-config may not contradict the policy's image size (nothing silently overridden)
+    for name in ("geometry_encoder", "synthesizer"):
+        with pytest.raises(ValueError, match=rf"{name}\['image_size'\] \(64\) must equal"):
+            PolicyConfig(image_size=32, **{name: {"image_size": 64}})
+    PolicyConfig(image_size=32, geometry_encoder={"image_size": 32})
+    with pytest.raises(TypeError, match="time_sampler must be None or a sampler config"):
+        PolicyConfig(time_sampler="beta")
 
 
 def test_mismatched_dims_raise_naming_the_tensor():
