@@ -73,8 +73,12 @@ def rollout(
     record: bool = False,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """One episode; returns success, steps, inference count and (if ``record``) frames."""
-    torch.manual_seed(seed)
+    """One episode; returns success, steps, inference count and (if ``record``) frames.
+
+    The policy's sampling noise comes from a generator seeded with ``seed`` (the global RNG is
+    left alone).
+    """
+    generator = torch.Generator().manual_seed(seed)
     env = make_env(task, rig=rig)
     phrase = INSTRUCTIONS[task][phrasing % len(INSTRUCTIONS[task])]
     ids, mask = tokenizer.encode([phrase], policy.cfg.max_text_len)
@@ -96,6 +100,7 @@ def rollout(
                     calls += 1
                     state = proprio(obs, prev if history else None)
                     batch = _obs_batch(policy, views, state, normalizer, ids, mask, phrase)
+                    batch["generator"] = generator
             action = policy.select_action(batch)[0]
             action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
             prev = obs

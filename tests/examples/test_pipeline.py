@@ -181,3 +181,24 @@ def test_finished_stages_are_skipped(tmp_path):
     report = evaluate_stage(run / "policy", episodes=3, out=run / "eval", log=logs.append)
     assert report == json.loads((run / "eval" / "eval.json").read_text())
     assert any("skip" in m for m in logs)
+
+
+def test_a_rollout_is_seeded_locally(tmp_path):
+    from examples.evaluate import rollout
+    from examples.metaworld.dataset import InstructionTokenizer, Normalizer
+    from examples.metaworld.env import MetaWorldCameras
+
+    from ._tiny import tiny_policy
+
+    tokenizer = InstructionTokenizer()
+    policy = tiny_policy(vocab_size=tokenizer.vocab_size).eval()
+    stats = {k: {"q01": [-1.0] * 4, "q99": [1.0] * 4} for k in ("action", "proprio")}
+    kw = dict(rig=MetaWorldCameras(image_size=32), normalizer=Normalizer(stats, clip=False))
+    kw |= dict(tokenizer=tokenizer, max_steps=3, record=True)
+    torch.manual_seed(5)
+    before = torch.random.get_rng_state()
+    a = rollout(policy, "drawer-open", 100_000, seed=1, **kw)
+    assert torch.equal(torch.random.get_rng_state(), before)
+    b = rollout(policy, "drawer-open", 100_000, seed=1, **kw)
+    assert all((x == y).all() for x, y in zip(a["frames"], b["frames"], strict=True))
+    assert a["inferences"] >= 1
