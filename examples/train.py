@@ -354,7 +354,10 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     ap.add_argument(
-        "--run-dir", type=Path, required=True, help="run folder (from examples.pipeline prepare)"
+        "--run-dir",
+        type=Path,
+        required=True,
+        help="run folder (from examples.pipeline prepare; required)",
     )
     ap.add_argument("--steps", type=int, default=1000, help="training steps of a new run")
     ap.add_argument(
