@@ -20,7 +20,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 STEPS, EVERY = 8, 2
 TRAIN_ARGS = ["--steps", str(STEPS), "--batch-size", "4", "--checkpoint-every", str(EVERY)]
-TRAIN_ARGS += ["--ema", "0.5", "--log-every", "1", "--resume"]
+TRAIN_ARGS += ["--ema", "0.5", "--log-every", "3", "--resume"]  # rows span checkpoints
 
 
 def _arm_fault() -> None:
@@ -105,14 +105,16 @@ def test_killed_and_resumed_ddp_run_matches_an_uninterrupted_one(tmp_path):
     run = tiny_run(tmp_path / "killed")
     schedule, done = [], 0
     for i in range(faults):
-        kind = "save" if i % 2 else "step"  # both kinds, at random places
+        # both kinds, at random places within the next two checkpoint intervals, so that every
+        # round makes progress and resumes in the middle of a logged row
+        kind = "save" if i % 2 else "step"
         if kind == "step":
-            fault = {"FAULT_KIND": kind, "FAULT_AT": rng.randint(done + 1, STEPS - 1)}
-            fault["FAULT_RANK"] = rng.randint(0, 1)
+            lo = min(done + EVERY + 1, STEPS - 1)
+            at, rank = rng.randint(lo, max(lo, min(done + 2 * EVERY, STEPS - 1))), rng.randint(0, 1)
         else:
             first = done // EVERY + 1
-            fault = {"FAULT_KIND": kind, "FAULT_AT": EVERY * rng.randint(first, STEPS // EVERY)}
-            fault["FAULT_RANK"] = 0
+            at, rank = EVERY * rng.randint(first, min(first + 1, STEPS // EVERY)), 0
+        fault = {"FAULT_KIND": kind, "FAULT_AT": at, "FAULT_RANK": rank}
         schedule.append(fault)
         out = _launch(run, {k: str(v) for k, v in fault.items()})
         assert out.returncode != 0, ("the fault did not fire", schedule, out.stderr[-2000:])
