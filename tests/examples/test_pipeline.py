@@ -202,3 +202,25 @@ def test_a_rollout_is_seeded_locally(tmp_path):
     b = rollout(policy, "drawer-open", 100_000, seed=1, **kw)
     assert all((x == y).all() for x, y in zip(a["frames"], b["frames"], strict=True))
     assert a["inferences"] >= 1
+
+
+def test_prepare_then_train_and_export_through_the_cli(tmp_path):
+    """The stages end to end on a tiny collection: prepare, train, export; rerun skips all."""
+    from examples.pipeline import main
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    tiny = ["--tasks", "drawer-close", "--episodes", "1", "--image-size", "32"]
+    tiny += ["--data", str(data), "--run", str(run), "--workers", "1", "--nproc", "1"]
+    tiny += ["--encoder-seconds", "0.5", "--autoencoder-seconds", "0.5", "--steps", "2"]
+    tiny += ["--batch-size", "2", "--ema", "0.5"]
+    assert main(["export", *tiny]) == run / "policy"
+    prepared = (run / "prepared.json").stat().st_mtime_ns
+    ckpt = latest_checkpoint(run)
+    assert ckpt.name == "step-0000002"
+    _assert_exported_ema(run / "policy", ckpt)
+    policy = MultiViewVLAPolicy.from_pretrained(run / "policy")
+    assert policy.cfg.tasks == ("drawer-close",)
+    manifest = (ckpt / "manifest.json").stat().st_mtime_ns
+    main(["export", *tiny])  # a restarted job redoes nothing
+    assert (run / "prepared.json").stat().st_mtime_ns == prepared
+    assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
