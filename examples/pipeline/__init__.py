@@ -22,6 +22,5 @@ Every stage skips work already done in ``--data`` / ``--run``
 
 from examples.pipeline.cli import build_parser, main
 from examples.pipeline.prepare import prepare
-from examples.run_inputs import save_training_set  # its former home; kept for callers
 
-__all__ = ["build_parser", "main", "prepare", "save_training_set"]
+__all__ = ["build_parser", "main", "prepare"]

@@ -9,6 +9,7 @@ From the demonstrations in ``DATA`` it writes the run inputs that training reads
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from examples.features import build_training_set, resize_images
 from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compute_stats
 from examples.policy import MultiViewVLAPolicy, PolicyConfig
 from examples.run_inputs import save_training_set
+from examples.synthesizer import encode_side_views, evaluate_synthesizer, train_synthesizer
 from geometry.io.atomic import read_json, write_json
 
 __all__ = ["prepare"]
@@ -39,15 +41,24 @@ def prepare(
     encoder_seconds: float = 90.0,
     autoencoder_seconds: float = 60.0,
     synthesizer_seconds: float = 120.0,
-    log=_log,
+    log: Callable[[str], None] = _log,
 ) -> Path:
-    """Stages 2-4: writes ``RUN/init_policy`` and ``RUN/training_set.safetensors``."""
+    """Write the run inputs of ``run`` from the demonstrations in ``data`` (skipped when
+    ``RUN/prepared.json`` exists); returns ``run``.
+
+    Args:
+        data: a collection folder (``manifest.json`` and episodes).
+        run: the run folder.
+        overrides: :class:`~examples.policy.PolicyConfig` fields (geometry, prediction, ...).
+        horizon: the action chunk ``H``.
+        encoder_seconds, autoencoder_seconds, synthesizer_seconds: pre-training budgets.
+        log: progress lines.
+    """
     run.mkdir(parents=True, exist_ok=True)
     if (run / "prepared.json").exists():
         log(f"[prepare] {run} already prepared")
         return run
     manifest = read_json(data / "manifest.json")
-    tasks = tuple(manifest["tasks"])
     # behaviour cloning learns from the expert's successful demonstrations only
     good = [i for i, e in enumerate(manifest["episodes"]) if e["success"]]
     log(f"[prepare] {len(good)} of {len(manifest['episodes'])} demos succeeded; training on those")
@@ -55,7 +66,7 @@ def prepare(
     tokenizer = InstructionTokenizer()
     cfg = PolicyConfig(
         horizon=horizon,
-        tasks=tasks,
+        tasks=tuple(manifest["tasks"]),
         stats=stats,
         tokenizer=tokenizer.to_config(),
         vocab_size=tokenizer.vocab_size,
@@ -63,7 +74,6 @@ def prepare(
         **(overrides or {}),
     )
     policy = MultiViewVLAPolicy(**asdict(cfg))
-    size = cfg.image_size
     ds = ChunkDataset(
         data,
         horizon=horizon,
@@ -73,10 +83,38 @@ def prepare(
         episodes=good,
         clip=False,  # q01/q99 clipping would cut real end-effector positions
     )
-    # pre-training images: every frame's main view (+ depth) and side views
-    items = [ds[i] for i in range(len(ds))]
-    main = resize_images(torch.stack([it["images"]["main"] for it in items]), size)
     t0 = time.perf_counter()
+    seconds = (encoder_seconds, autoencoder_seconds, synthesizer_seconds)
+    pretrain_frozen_encoders(policy, [ds[i] for i in range(len(ds))], seconds=seconds, log=log)
+    log("[prepare] caching frozen features")
+    ts = build_training_set(ds, policy, tokenizer, cache_dir=run / "cache", log=log)
+    save_training_set(run / "training_set.safetensors", ts)
+    policy.save_pretrained(run / "init_policy")
+    summary = {"frames": len(ts), "seconds": time.perf_counter() - t0}
+    summary["config"] = asdict(cfg) | {"stats": "...", "tokenizer": "..."}
+    write_json(run / "prepared.json", summary)  # last: the stage is done
+    return run
+
+
+def pretrain_frozen_encoders(
+    policy: MultiViewVLAPolicy,
+    items: list[dict[str, Any]],
+    *,
+    seconds: tuple[float, float, float],
+    log: Callable[[str], None] = _log,
+) -> None:
+    """Pre-train the policy's depth encoder (on main-view depth), image autoencoder (on main
+    and side views) and view synthesiser (main view -> side latents), then freeze them.
+
+    Args:
+        policy: the policy whose frozen parts are trained in place.
+        items: dataset items with ``images`` (``main``, ``left``, ``right``) and ``depth``.
+        seconds: the budgets of the depth encoder, the autoencoder and the synthesiser.
+        log: progress lines.
+    """
+    encoder_seconds, autoencoder_seconds, synthesizer_seconds = seconds
+    size = policy.cfg.image_size
+    main = resize_images(torch.stack([it["images"]["main"] for it in items]), size)
     if policy.geometry_encoder is not None:
         depth = torch.stack([it["depth"] for it in items]).float()
         depth = F.interpolate(depth, size=(size, size), mode="nearest")
@@ -97,12 +135,6 @@ def prepare(
         info = train_autoencoder(policy.view_encoder, imgs, seconds=autoencoder_seconds, log=log)
         log(f"[prepare]   {info}")
     if policy.synthesizer is not None:
-        from examples.synthesizer import (
-            encode_side_views,
-            evaluate_synthesizer,
-            train_synthesizer,
-        )
-
         targets = encode_side_views(policy.view_encoder, side)
         log(f"[prepare] view synthesiser (main -> side latents): {synthesizer_seconds:.0f} s")
         info = train_synthesizer(
@@ -117,16 +149,3 @@ def prepare(
         )
     for enc in policy.frozen_modules():
         enc.requires_grad_(False)
-    log("[prepare] caching frozen features")
-    ts = build_training_set(ds, policy, tokenizer, cache_dir=run / "cache", log=log)
-    save_training_set(run / "training_set.safetensors", ts)
-    policy.save_pretrained(run / "init_policy")
-    write_json(
-        run / "prepared.json",
-        {
-            "frames": len(ts),
-            "seconds": time.perf_counter() - t0,
-            "config": asdict(cfg) | {"stats": "...", "tokenizer": "..."},
-        },
-    )
-    return run
