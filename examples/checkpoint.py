@@ -12,6 +12,7 @@ newest intact checkpoint.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import sys
 from collections.abc import Callable
@@ -36,6 +37,7 @@ __all__ = [
 ]
 
 MANIFEST = "manifest.json"
+_NAME = re.compile(r"step-\d{7,}")
 POLICY_DIR = "policy"
 STATE_TENSORS = "train_state.safetensors"
 STATE_JSON = "train_state.json"
@@ -56,6 +58,14 @@ def _stderr(msg: str) -> None:
 def checkpoint_step(path: Path) -> int:
     """The step in a checkpoint folder's name ``step-XXXXXXX``."""
     return int(path.name.removeprefix("step-"))
+
+
+def _checkpoint_dirs(root: Path) -> list[Path]:
+    """The checkpoint folders under ``root``, oldest first."""
+    if not root.is_dir():
+        return []
+    found = [p for p in root.glob("step-*") if p.is_dir() and _NAME.fullmatch(p.name)]
+    return sorted(found, key=checkpoint_step)
 
 
 def write_checkpoint(
@@ -127,9 +137,7 @@ def latest_checkpoint(
 
     Damaged checkpoints are skipped, newest first, each with a ``log`` line saying why.
     """
-    root = Path(run) / "checkpoints"
-    found = [p for p in root.glob("step-*") if p.is_dir()] if root.is_dir() else []
-    for ckpt in sorted(found, key=checkpoint_step, reverse=True):
+    for ckpt in reversed(_checkpoint_dirs(Path(run) / "checkpoints")):
         try:
             return verify_checkpoint(ckpt)
         except ValueError as e:
@@ -169,7 +177,7 @@ def read_checkpoint(ckpt: str | os.PathLike) -> CheckpointData:
 def prune_checkpoints(root: Path, *, step: int, keep: int) -> None:
     """Keep the ``keep`` newest checkpoints up to ``step``; later ones belong to an abandoned
     (interrupted or damaged) branch that the resumed run is rewriting."""
-    done = sorted((p for p in root.glob("step-*") if p.is_dir()), key=checkpoint_step)
+    done = _checkpoint_dirs(root)
     stale = [p for p in done if checkpoint_step(p) > step]
     current = [p for p in done if checkpoint_step(p) <= step]
     for old in [*stale, *current[:-keep]]:

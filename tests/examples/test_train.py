@@ -215,3 +215,11 @@ def test_resume_refuses_a_checkpoint_of_other_ema_settings(tmp_path):
     _trainer(run, ema_decay=0.9).fit(stop_after=3, progress=False)
     with pytest.raises(ValueError, match="EMA"):
         _trainer(run).load(latest_checkpoint(run))
+
+
+def test_foreign_folders_beside_the_checkpoints_are_ignored(tmp_path):
+    run = tiny_run(tmp_path)
+    _trainer(run).fit(stop_after=3, progress=False)
+    (run / "checkpoints" / "step-notes").mkdir()
+    (run / "checkpoints" / ".step-0000009.tmp").mkdir()  # a save that was killed
+    assert latest_checkpoint(run).name == "step-0000003"
