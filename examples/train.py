@@ -279,14 +279,6 @@ class Trainer:
             self.write_summary()
         return {"steps": self.step, "seconds": time.perf_counter() - t0}
 
-    def apply_ema(self) -> None:
-        """Copy the EMA weights into the policy (for evaluation and export)."""
-        if not self.ema:
-            return
-        with torch.no_grad():
-            for n, p in self._trainable():
-                p.copy_(self.ema[n])
-
     def write_summary(self) -> None:
         """``train_summary.json``: steps, config, the last logged row, world size."""
         write_json(
