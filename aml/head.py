@@ -38,6 +38,7 @@ from aml.flow import (
 )
 from aml.sampling import check_num_steps, euler_sample
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.io.config import ANY, retire_options
 from geometry.layers import zero_masked
 from geometry.layers.shapes import check_shape
 
@@ -109,6 +110,14 @@ class AMLHead(PretrainedMixin, nn.Module):
         >>> head.predict_action(torch.randn(2, 5, 32), state=torch.randn(2, 8)).shape
         torch.Size([2, 8, 7])
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        # options of earlier versions, each kept only in the one form that remains
+        retired = dict(num_state_tokens=1, mlp_ratio=4.0, adaln="zero", cross_attention="every")
+        retired.update(context_norm=True, dropout=0.0, sampler="euler", loss_space="velocity")
+        retired.update(sample_t_eps=None, fused_attn=ANY)
+        return retire_options(config, retired, owner=cls.__name__, where=where)
 
     def __init__(
         self,

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from geometry.adapters.latents import pack_latents
 from geometry.depth.dpt import DPTHead
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.io.config import retire_options
 from geometry.layers.shapes import check_shape
 
 __all__ = [
@@ -59,6 +60,10 @@ class DepthViT(PretrainedMixin, nn.Module):
         depth: transformer blocks.
         num_heads: attention heads.
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        return retire_options(config, {"max_depth": MAX_DEPTH}, owner=cls.__name__, where=where)
 
     def __init__(
         self,

@@ -62,6 +62,7 @@ from torch import Tensor, nn
 from examples.encoders import ImageAutoencoder, fit_with_budget, to_float_image
 from examples.schedule import cosine_with_warmup
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.io.config import retire_options
 from geometry.layers.shapes import check_shape
 
 __all__ = [
@@ -87,6 +88,10 @@ class LatentViewSynthesizer(PretrainedMixin, nn.Module):
         depth: transformer blocks over the ``V*M`` view tokens.
         num_heads: attention heads.
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        return retire_options(config, {"mlp_ratio": 2.0}, owner=cls.__name__, where=where)
 
     def __init__(
         self,

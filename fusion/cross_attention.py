@@ -24,6 +24,7 @@ from typing import Literal
 from torch import Tensor, nn
 
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.io.config import retire_options
 from geometry.layers.attention import MultiHeadAttention
 from geometry.layers.masking import zero_masked
 from geometry.layers.shapes import check_floating, check_mask, check_shape
@@ -49,6 +50,10 @@ class CrossAttentionFusion(PretrainedMixin, nn.Module):
         fused_attn: SDPA (True) or the plain-math reference path.
         norm_layer: norm class for the residual variant, called as ``norm_layer(channels)``.
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        return retire_options(config, {"qkv_bias": True}, owner=cls.__name__, where=where)
 
     def __init__(
         self,

@@ -36,7 +36,7 @@ from g3t.blocks import CrossAttentionBlock
 from g3t.embeddings import InputEmbedding
 from g3t.gating import mix_views, softmax_gate
 from g3t.model import G3TOutput
-from g3t.options import BlockOptions, EmbeddingOptions
+from g3t.options import BlockOptions, EmbeddingOptions, upgrade_flat_options
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.layers.masking import zero_masked
@@ -83,6 +83,10 @@ class _Fuser(PretrainedMixin, nn.Module):
     ``_build`` and implement ``_align`` (first stage) and optionally ``_refine`` (after the
     uniform view mixture).
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        return upgrade_flat_options(config, owner=cls.__name__, where=where)
 
     def __init__(
         self,

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from g3t._inputs import ViewLatents, check_fuser_inputs, concat_mask, latent_mask
 from g3t.alignment import CrossViewAlignment
 from g3t.gating import AdaptiveViewGate
-from g3t.options import BlockOptions, EmbeddingOptions
+from g3t.options import BlockOptions, EmbeddingOptions, upgrade_flat_options
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
 
@@ -91,6 +91,10 @@ class G3T(PretrainedMixin, nn.Module):
         >>> tuple(out.tokens.shape), tuple(out.gate.shape)
         ((2, 13, 64), (2, 4, 2))
     """
+
+    @classmethod
+    def _upgrade_config(cls, config: dict, *, where: str) -> dict:
+        return upgrade_flat_options(config, owner=cls.__name__, where=where)
 
     def __init__(
         self,

@@ -15,7 +15,9 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-__all__ = ["BlockOptions", "EmbeddingOptions"]
+from geometry.io.config import retire_options
+
+__all__ = ["BlockOptions", "EmbeddingOptions", "upgrade_flat_options"]
 
 OptionsT = TypeVar("OptionsT", bound="_Options")
 
@@ -116,3 +118,13 @@ class EmbeddingOptions(_Options):
         # a saved config holds lists; keep tuples so that equal options compare equal
         object.__setattr__(self, "vggt_grid", _grid("vggt_grid", self.vggt_grid))
         object.__setattr__(self, "latent_grid", _grid("latent_grid", self.latent_grid))
+
+
+def upgrade_flat_options(config: dict[str, Any], *, owner: str, where: str) -> dict[str, Any]:
+    """A config saved before the options objects (flat ``pre_norm=...``) in today's form."""
+    config = retire_options(config, {"qkv_bias": True}, owner=owner, where=where)
+    for key, cls in (("block", BlockOptions), ("embedding", EmbeddingOptions)):
+        flat = {f.name: config.pop(f.name) for f in dataclasses.fields(cls) if f.name in config}
+        if flat:
+            config[key] = {**(config.get(key) or {}), **flat}
+    return config

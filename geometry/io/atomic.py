@@ -192,7 +192,13 @@ def replace_dir(staged: str | os.PathLike, target: str | os.PathLike) -> Path:
                 os.rename(target, aside)
             except FileNotFoundError:
                 continue
-            os.rename(staged, target)
+            try:
+                os.rename(staged, target)
+            except OSError as err:
+                if err.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+                    raise
+                _remove(aside)  # another writer committed a newer folder meanwhile: go again
+                continue
             fsync_dir(target.parent)
             _remove(aside)
             return target

@@ -74,17 +74,22 @@ def _sync_and_hash(path: Path) -> str:
 
 def _carry_over(old: Path, new: Path) -> None:
     """Hard-link (or copy) the files of ``old`` that are not the checkpoint's into ``new``."""
-    if not old.is_dir():
-        return
-    for entry in old.iterdir():
+    try:
+        entries = list(old.iterdir())
+    except (FileNotFoundError, NotADirectoryError):
+        return  # nothing saved yet, or a concurrent writer is swapping it right now
+    for entry in entries:
         if entry.name in (CONFIG_NAME, WEIGHTS_NAME, CARD_NAME) or _TEMP.match(entry.name):
             continue
         if entry.name.startswith(".") and entry.name.endswith(".tmp"):
             continue  # an older writer's partial file
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.copytree(entry, new / entry.name, symlinks=True, copy_function=_link_or_copy)
-        else:
-            _link_or_copy(entry, new / entry.name)
+        try:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.copytree(entry, new / entry.name, symlinks=True, copy_function=_link_or_copy)
+            else:
+                _link_or_copy(entry, new / entry.name)
+        except FileNotFoundError:
+            continue  # the old folder was replaced while we read it
 
 
 def _link_or_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
@@ -276,6 +281,12 @@ class PretrainedMixin(ConfigMixin):
             )
         return config
 
+    @classmethod
+    def _upgrade_config(cls, config: dict[str, Any], *, where: str) -> dict[str, Any]:
+        """Translate a config saved by an older version into today's arguments (a subclass
+        that renamed or retired options overrides this; see ``retire_options``)."""
+        return config
+
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``config.json``, ``model.safetensors`` and ``README.md`` into ``directory``.
 
@@ -290,7 +301,7 @@ class PretrainedMixin(ConfigMixin):
         target = Path(directory).absolute()
         if target.is_symlink():
             target = target.resolve()  # replace the folder it points to, keep the link
-        if target.exists() and not target.is_dir():
+        if target.is_file():  # one stat: a concurrent swap can hide a folder for a moment
             raise ValueError(f"save_pretrained needs a folder; {target} is a file")
         if Path.cwd().resolve().is_relative_to(target.resolve()):
             raise ValueError(
@@ -393,6 +404,7 @@ class PretrainedMixin(ConfigMixin):
             time.sleep(0.01 * (attempt + 1))  # a concurrent writer: read the next version
         else:
             raise error
+        init = cls._upgrade_config(init, where=str(config_path))
         _check_arguments(cls, init, overrides, str(config_path))
         try:
             module = cls(**{**init, **overrides})

@@ -20,7 +20,7 @@ import inspect
 import math
 from typing import Any
 
-__all__ = ["ConfigMixin", "decode_config", "encode_config"]
+__all__ = ["ANY", "ConfigMixin", "decode_config", "encode_config", "retire_options"]
 
 #: Modules whose classes a config may name (and :func:`decode_config` may import).
 TRUSTED_MODULES = ("torch.nn", "aml", "g3t", "fusion", "geometry", "examples")
@@ -125,3 +125,29 @@ def _decode(value: Any) -> Any:
 def decode_config(config: dict[str, Any]) -> dict[str, Any]:
     """Inverse of :func:`encode_config` (lists stay lists; constructors accept them)."""
     return {k: _decode(v) for k, v in config.items()}
+
+
+ANY = object()
+"""A retired option whose saved value does not matter (a runtime switch such as ``fused_attn``)."""
+
+
+def retire_options(
+    config: dict[str, Any], retired: dict[str, Any], *, owner: str, where: str
+) -> dict[str, Any]:
+    """Drop the options a class no longer takes from a saved ``config``.
+
+    An old checkpoint loads when each retired option holds the one behaviour that remains
+    (``retired[name]``, or :data:`ANY`); otherwise a ``ValueError`` names the option, because
+    the saved weights were trained for a behaviour this version cannot rebuild.
+    """
+    config = dict(config)
+    for name, kept in retired.items():
+        if name not in config:
+            continue
+        value = config.pop(name)
+        if kept is not ANY and value != kept:
+            raise ValueError(
+                f"{where} was saved with {name}={value!r}; {owner} no longer supports it "
+                f"(only {name}={kept!r} remains), so these weights cannot be rebuilt"
+            )
+    return config

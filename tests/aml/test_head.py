@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+import torch.utils._device
 
 from aml import AMLHead
 from aml.dit import DiT
@@ -395,6 +396,9 @@ def test_autocast_accepts_mixed_dtypes(head_dtype, input_dtype):
 
 def _strict_generator_devices(monkeypatch):
     """Make CPU random draws refuse a generator of another device, as CUDA's do."""
+    # `with torch.device(...)` caches the set of factory functions on first use; build it from
+    # the real functions before they are patched, or later device contexts miss torch.randn.
+    torch.utils._device._device_constructors()
     for name in ("randn", "rand"):
         original = getattr(torch, name)
 
@@ -409,9 +413,8 @@ def _strict_generator_devices(monkeypatch):
 
 def test_a_cpu_generator_draws_for_tensors_on_another_device(monkeypatch):
     _strict_generator_devices(monkeypatch)
-    with torch.device("meta"):
-        head = _head()
-        ctx, actions, state = torch.randn(B, L, C), torch.randn(B, H, D), torch.randn(B, Q)
+    head = _head().to("meta")
+    ctx, actions, state = (torch.randn(*s, device="meta") for s in ((B, L, C), (B, H, D), (B, Q)))
     out = head(ctx, actions, state=state, generator=torch.Generator().manual_seed(0))
     assert out.loss.device.type == "meta" and out.noise.device.type == "meta"
     assert out.t.device.type == "meta"
@@ -429,9 +432,7 @@ def test_the_draws_of_a_cpu_generator_do_not_depend_on_the_device():
 
 
 def test_inputs_on_another_device_than_the_context_are_named():
-    with torch.device("meta"):
-        head = _head()
-        ctx = torch.randn(B, L, C)
+    head, ctx = _head().to("meta"), torch.randn(B, L, C, device="meta")
     actions, state = torch.randn(B, H, D), torch.randn(B, Q)
     with pytest.raises(ValueError, match=r"actions .*cpu.*meta"):
         head(ctx, actions, state=state.to("meta"))
