@@ -23,7 +23,7 @@ import torch
 from safetensors.torch import save_file
 from torch import Tensor
 
-from geometry.io.atomic import read_json, write_json
+from geometry.io.atomic import _pid_alive, read_json, write_json
 from geometry.io.digest import _jsonable, fingerprint_digest
 from geometry.layers.shapes import check_shape
 
@@ -42,16 +42,6 @@ class CacheLockedError(RuntimeError):
 _DTYPES = {str(d).removeprefix("torch."): d for d in (torch.float32, torch.float16, torch.bfloat16)}
 # a shard's temporary file: ".<shard name>.<writer pid>.tmp"
 _SHARD_TMP = re.compile(r"^\.(shard-[^/]+\.safetensors)\.(\d+)\.tmp$")
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _shard_digest(meta: dict[str, str], tensors: Callable[[str], Tensor]) -> str:
@@ -201,7 +191,7 @@ class LatentCache:
             match = _SHARD_TMP.match(tmp.name)
             if match:
                 pid = int(match.group(2))
-                if pid != os.getpid() and _alive(pid):
+                if pid != os.getpid() and _pid_alive(pid):
                     continue  # pid reused, or a writer that does not lock: leave it
             elif not tmp.name.startswith((f".{self.MANIFEST}.", ".shard-")):
                 continue  # not ours (a ".shard-" temporary without a pid is format 1's)
