@@ -1,6 +1,7 @@
 """Closed-loop evaluation of a trained policy on Meta-World layouts never seen in training.
 
-``python -m examples.evaluate --policy DIR --episodes 10 [--tasks ...] [--out DIR]`` runs
+``python -m examples.evaluate --policy DIR --episodes 10 [--tasks ...] [--out DIR] [--device D]``
+runs
 ``episodes`` rollouts per task on layout seeds ``eval_seed_offset + k`` (training uses seeds
 from 0, evaluation from 100000 by default), counts an episode as a success when
 ``info['success']`` is reached within ``max_steps``, and writes a per-task table
@@ -8,7 +9,8 @@ from 0, evaluation from 100000 by default), counts an episode as a success when
 
 The policy sees what it was trained on: the rendered views (main, wrist, and the side views
 whose latents feed G3T), the instruction and the proprioception ``obs[:4]``; never the
-object or goal positions.
+object or goal positions. The policy runs on its own device (``--device``); observations
+are moved there and actions come back to the CPU for the simulator.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from examples.devices import default_device, device_arg, to_device
 from examples.features import resize_images
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import INSTRUCTIONS, MetaWorldCameras, make_env, proprio
@@ -75,9 +78,11 @@ def rollout(
 ) -> dict[str, Any]:
     """One episode; returns success, steps, inference count and (if ``record``) frames.
 
-    The policy's sampling noise comes from a generator seeded with ``seed`` (the global RNG is
-    left alone).
+    The policy's sampling noise comes from a CPU generator seeded with ``seed`` (the global
+    RNG is left alone; the noise is drawn on CPU and moved, so it does not depend on the
+    device). Observations go to the device of the policy's parameters.
     """
+    device = next(policy.parameters()).device
     generator = torch.Generator().manual_seed(seed)
     env = make_env(task, rig=rig)
     phrase = INSTRUCTIONS[task][phrasing % len(INSTRUCTIONS[task])]
@@ -100,8 +105,9 @@ def rollout(
                     calls += 1
                     state = proprio(obs, prev if history else None)
                     batch = _obs_batch(policy, views, state, normalizer, ids, mask, phrase)
+                    batch = to_device(batch, device)
                     batch["generator"] = generator
-            action = policy.select_action(batch)[0]
+            action = policy.select_action(batch)[0].cpu()
             action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
             prev = obs
             obs, _, terminated, truncated, info = env.step(action)
@@ -223,12 +229,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, default=None, help="report folder (None: next to the policy, eval/)"
     )
     ap.add_argument("--no-gif", action="store_true", help="skip the rollout GIFs")
+    ap.add_argument(
+        "--device", type=device_arg, default=default_device(), help="cpu, cuda or cuda:N"
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
-    policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval()
+    policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval().to(args.device)
     cfg = policy.cfg
     tasks = tuple(args.tasks or cfg.tasks)
     unknown = [t for t in tasks if t not in INSTRUCTIONS]

@@ -1,12 +1,14 @@
 """Train the multi-view VLA policy.
 
-``python -m examples.train --run-dir RUN [--steps N | --minutes M] [--resume] ...``;
-under ``torchrun --nproc_per_node K`` it runs data-parallel (DDP; gloo on CPU, nccl on GPU).
+``python -m examples.train --run-dir RUN [--steps N | --minutes M] [--resume] [--device D]``;
+under ``torchrun --nproc_per_node K`` it runs data-parallel (DDP; the backend and each rank's
+device come from ``--device``, :mod:`examples.devices`: gloo on CPU, nccl on ``cuda:LOCAL_RANK``).
 
 * AdamW with separate learning rates for the semantic encoder and the action expert, cosine
   schedule with linear warm-up, optional bf16 autocast and EMA of the weights.
-* Batches are drawn by a generator seeded with ``(seed, step, rank)``, and so are the head's
-  noise and times: a run resumed from a checkpoint continues exactly as if never stopped.
+* Batches are drawn by a CPU generator seeded with ``(seed, step, rank)``, and so are the
+  head's noise and times (drawn on CPU, then moved to the device): a run resumed from a
+  checkpoint continues exactly as if never stopped, and the draws do not depend on the device.
 * Checkpoints (:mod:`examples.checkpoint`): ``RUN/checkpoints/step-XXXXXXX/`` holds the
   policy and the training state (optimizer, EMA, schedule, metric history) with a manifest of
   checksums; ``--resume`` continues from the newest intact one.
@@ -41,13 +43,21 @@ from examples.checkpoint import (
     read_checkpoint,
     write_checkpoint,
 )
+from examples.devices import (
+    autocast,
+    ddp_backend,
+    default_device,
+    device_arg,
+    rank_device,
+    to_device,
+)
 from examples.export import export_policy
 from examples.policy import MultiViewVLAPolicy
 from examples.run_inputs import load_run_inputs
 from examples.schedule import cosine_with_warmup
 from geometry.io.atomic import atomic_write, read_json, write_json
 
-__all__ = ["TrainConfig", "Trainer", "build_parser", "latest_checkpoint", "main"]
+__all__ = ["TrainConfig", "Trainer", "build_parser", "latest_checkpoint", "main", "setup_device"]
 
 
 @dataclass
@@ -99,14 +109,28 @@ def _quiet(msg: str) -> None:
 
 
 class Trainer:
-    """One training run of ``policy`` on a :class:`examples.features.TrainingSet`."""
+    """One training run of ``policy`` on a :class:`examples.features.TrainingSet`.
 
-    def __init__(self, policy: MultiViewVLAPolicy, data, cfg: TrainConfig, run: str | os.PathLike):
-        self.policy, self.data, self.cfg, self.run = policy, data, cfg, Path(run)
+    The policy is moved to ``device``; the training set stays where it is (CPU) and each
+    batch is drawn there and moved.
+    """
+
+    def __init__(
+        self,
+        policy: MultiViewVLAPolicy,
+        data,
+        cfg: TrainConfig,
+        run: str | os.PathLike,
+        *,
+        device: torch.device | str = "cpu",
+    ):
+        self.device = torch.device(device)
+        self.policy, self.data, self.cfg, self.run = policy.to(self.device), data, cfg, Path(run)
         self.rank, self.world = _dist()
         self.model: nn.Module = policy
         if self.world > 1:
-            self.model = nn.parallel.DistributedDataParallel(policy)
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = nn.parallel.DistributedDataParallel(policy, device_ids=ids)
         groups = policy.param_groups(lr=cfg.lr, semantic_lr=cfg.semantic_lr)
         for g in groups:
             g["weight_decay"] = cfg.weight_decay
@@ -154,7 +178,8 @@ class Trainer:
                 EMA weights that do not match this run's.
         """
         data = read_checkpoint(ckpt)
-        load_model(self.policy, str(data.policy_dir / "model.safetensors"), strict=True)
+        weights = str(data.policy_dir / "model.safetensors")
+        load_model(self.policy, weights, strict=True, device=str(self.device))
         opt_state: dict[int, dict[str, torch.Tensor]] = {}
         for key, v in data.tensors.items():
             kind, *rest = key.split("/", 2)
@@ -165,7 +190,7 @@ class Trainer:
                 f"{data.path} holds EMA weights for {len(data.ema)} parameters, this run "
                 f"(ema_decay={self.cfg.ema_decay}) has {len(self.ema)}; resume with its settings"
             )
-        self.ema = data.ema
+        self.ema = {n: t.to(self.device) for n, t in data.ema.items()}
         state = data.state
         self.opt.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
         self.step = state["step"]
@@ -208,17 +233,25 @@ class Trainer:
     def _generator(self, step: int) -> torch.Generator:
         return torch.Generator().manual_seed((self.cfg.seed * 1_000_003 + step) * 131 + self.rank)
 
+    def draw_batch(self, step: int) -> dict[str, Any]:
+        """The batch of ``step`` on the trainer's device, with its CPU ``generator`` (for the
+        head's noise and times). The draws happen on CPU, where the training set lives."""
+        g = self._generator(step)
+        with torch.device("cpu"):
+            idx = torch.randint(0, len(self.data), (self.cfg.batch_size,), generator=g)
+            batch = self.data.batch(idx, g, shift=self.cfg.image_shift)
+        batch = to_device(batch, self.device)
+        batch["generator"] = g
+        return batch
+
     def train_step(self) -> dict[str, float]:
         cfg = self.cfg
         mult = cosine_with_warmup(self.step, warmup=cfg.warmup_steps, total=cfg.steps)
         for g in self.opt.param_groups:
             g["lr"] = g["initial_lr"] * mult
-        g = self._generator(self.step)
-        idx = torch.randint(0, len(self.data), (cfg.batch_size,), generator=g)
-        batch = self.data.batch(idx, g, shift=cfg.image_shift)
-        batch["generator"] = g
+        batch = self.draw_batch(self.step)
         self.model.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with autocast(self.device, enabled=cfg.bf16):
             loss, info = self.model(batch)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -272,7 +305,8 @@ class Trainer:
             if self.step % cfg.checkpoint_every == 0 or self.step == end:
                 self.save()
                 if self.world > 1:
-                    dist.barrier()
+                    ids = [self.device.index] if self.device.type == "cuda" else None
+                    dist.barrier(device_ids=ids)
         if bar is not None:
             bar.close()
         if self.rank == 0:
@@ -288,6 +322,7 @@ class Trainer:
                 "config": asdict(self.cfg),
                 "final": self.history[-1] if self.history else {},
                 "world_size": self.world,
+                "device": str(self.device),
             },
         )
 
@@ -333,10 +368,23 @@ def calibrate_steps(trainer: Trainer, minutes: float, probe: int = 8) -> int:
         trainer.ema = {n: p.detach().clone() for n, p in trainer._trainable()}
     steps = max(1, int(minutes * 60 / per_step))
     if trainer.world > 1:  # every rank must agree
-        t = torch.tensor([steps])
+        t = torch.tensor([steps], device=trainer.device)
         dist.all_reduce(t, op=dist.ReduceOp.MIN)
         steps = int(t)
     return steps
+
+
+def setup_device(name: str, *, env: dict[str, str] | None = None) -> torch.device:
+    """This process's device for ``--device name`` (``cuda:LOCAL_RANK`` under torchrun on
+    CUDA, made the current device) and, under torchrun, the process group of its backend."""
+    env = dict(os.environ) if env is None else env
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    device = rank_device(name, env=env, device_count=count)
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if int(env.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+        dist.init_process_group(ddp_backend(device))
+    return device
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -362,6 +410,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
+    ap.add_argument(
+        "--device",
+        type=device_arg,
+        default=default_device(),
+        help="cpu, cuda or cuda:N (under torchrun on CUDA each rank uses cuda:LOCAL_RANK)",
+    )
     ap.add_argument("--seed", type=int, default=0, help="seed of batches, noise and times")
     ap.add_argument("--log-every", type=int, default=25, help="steps per logged metrics row")
     ap.add_argument("--checkpoint-every", type=int, default=500, help="steps per checkpoint")
@@ -384,12 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
-    if (
-        "WORLD_SIZE" in os.environ
-        and int(os.environ["WORLD_SIZE"]) > 1
-        and not dist.is_initialized()
-    ):
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = setup_device(args.device)
     rank, world = _dist()
     log = _log if rank == 0 else _quiet
     policy, data = load_run_inputs(args.run_dir)
@@ -408,7 +457,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             log_every=args.log_every,
             checkpoint_every=args.checkpoint_every,
         )
-    trainer = Trainer(policy, data, cfg, args.run_dir)
+    trainer = Trainer(policy, data, cfg, args.run_dir, device=device)
     if ckpt is not None:
         trainer.load(ckpt)
         log(f"resumed from {ckpt} at step {trainer.step}/{cfg.steps}")

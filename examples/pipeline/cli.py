@@ -9,6 +9,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from examples.devices import default_device, device_arg
 from examples.metaworld.env import DEFAULT_TASKS
 from examples.pipeline.prepare import prepare
 from examples.pipeline.stages import (
@@ -71,17 +74,37 @@ def build_parser() -> argparse.ArgumentParser:
     add(
         "--nproc",
         type=int,
-        default=min(2, os.cpu_count() or 1),
-        help="training processes (DDP under torchrun, one thread each); 1 trains in-process",
+        default=None,
+        help="training processes (DDP under torchrun, one thread each; 1 trains in-process); "
+        "None: one per GPU on cuda, min(2, CPU cores) on cpu",
+    )
+    add(
+        "--device",
+        type=device_arg,
+        default=default_device(),
+        help="cpu, cuda or cuda:N for training and evaluation (prepare runs on CPU)",
     )
     add("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
     add("--bf16", action="store_true", help="bfloat16 autocast in training")
     return ap
 
 
+def default_nproc(device: str) -> int:
+    """Training processes when ``--nproc`` is not given: every GPU for ``cuda``, one for
+    ``cuda:N``, ``min(2, CPU cores)`` on CPU."""
+    if device == "cuda":
+        return max(1, torch.cuda.device_count())
+    if device.startswith("cuda:"):
+        return 1
+    return min(2, os.cpu_count() or 1)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the stages up to ``stage``; returns the last stage's result."""
     args = build_parser().parse_args(argv)
+    nproc = default_nproc(args.device) if args.nproc is None else args.nproc
+    if nproc < 1:
+        raise ValueError(f"--nproc must be >= 1; got {nproc}")
     last = STAGES.index(args.stage)
     timings: dict[str, float] = {}
 
@@ -113,14 +136,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
     if last >= STAGES.index("train"):
         train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
-        train |= dict(ema=args.ema, bf16=args.bf16, nproc=args.nproc)
+        train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)
         ckpt = result = timed("train", train_stage, args.run, **train, log=_log)
     if last >= STAGES.index("export"):
         policy_dir = result = timed("export", export_stage, args.run, log=_log)
     if last >= STAGES.index("evaluate"):
         episodes, out = args.eval_episodes, args.run / "eval"
         evaluation = timed(
-            "evaluate", evaluate_stage, policy_dir, episodes=episodes, out=out, log=_log
+            "evaluate",
+            evaluate_stage,
+            policy_dir,
+            episodes=episodes,
+            out=out,
+            device=args.device,
+            log=_log,
         )
         extra = {"timings_seconds": timings, **options}
         result = report_stage(args.run, evaluation=evaluation, checkpoint=ckpt, extra=extra)

@@ -69,12 +69,14 @@ def train_stage(
     ema: float,
     bf16: bool,
     nproc: int,
+    device: str = "cpu",
     log: Log,
 ) -> Path:
-    """Train (or resume) the policy of a prepared ``run``; returns the final checkpoint.
+    """Train (or resume) the policy of a prepared ``run`` on ``device``; returns the final
+    checkpoint.
 
     ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
-    process), 1 in this process.
+    process; on CUDA one GPU per process, ``cuda:LOCAL_RANK``), 1 in this process.
     """
     ckpt = latest_checkpoint(run, log=log)
     if _finished(ckpt):
@@ -82,7 +84,7 @@ def train_stage(
         return ckpt
     args = ["--run-dir", str(run), "--batch-size", str(batch_size), "--ema", str(ema)]
     args += ["--minutes", str(minutes)] if minutes is not None else ["--steps", str(steps)]
-    args += ["--resume", *(["--bf16"] if bf16 else [])]
+    args += ["--resume", "--device", device, *(["--bf16"] if bf16 else [])]
     if nproc > 1:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
         cmd += ["--nproc_per_node", str(nproc), "-m", "examples.train", *args]
@@ -107,9 +109,12 @@ def export_stage(run: Path, *, log: Log) -> Path:
     return export_policy(ckpt if ckpt is not None else run, out, log=log)
 
 
-def evaluate_stage(policy_dir: Path, *, episodes: int, out: Path, log: Log) -> dict[str, Any]:
-    """Closed-loop evaluation of the exported policy on its tasks; the report (``out``)."""
-    policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval()
+def evaluate_stage(
+    policy_dir: Path, *, episodes: int, out: Path, device: str = "cpu", log: Log
+) -> dict[str, Any]:
+    """Closed-loop evaluation of the exported policy on its tasks, on ``device``; the report
+    (``out``)."""
+    policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval().to(device)
     cfg = policy.cfg
     done = out / "eval.json"
     if done.exists():
