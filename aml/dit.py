@@ -12,14 +12,16 @@ self-attention, cross-attention to the (LayerNorm-ed) context ``phi [B, L, Cc]``
 padding mask, and an MLP.
 
 The context's keys and values do not depend on ``t``: :meth:`DiT.encode_context` computes them
-once, and :meth:`DiT.forward` reuses them for every sampler step.
+once, and :meth:`DiT.forward` reuses them for every sampler step. The AdaLN modulations depend
+on ``t`` alone: :meth:`DiT.modulate` computes them for the times of every sampler step in one
+batched call per layer, and each step takes its rows (:meth:`Modulation.select`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 
 import torch
 from einops import rearrange
@@ -28,7 +30,14 @@ from torch import Tensor, nn
 from geometry.layers import FeedForward, MultiHeadAttention, zero_masked
 from geometry.layers.shapes import check_mask, check_shape
 
-__all__ = ["ContextCache", "DiT", "DiTBlock", "TimestepEmbedding", "timestep_sinusoid"]
+__all__ = [
+    "ContextCache",
+    "DiT",
+    "DiTBlock",
+    "Modulation",
+    "TimestepEmbedding",
+    "timestep_sinusoid",
+]
 
 MLP_RATIO = 4.0
 
@@ -39,15 +48,18 @@ def timestep_sinusoid(t: Tensor, dim: int, *, max_period: float = 10_000.0) -> T
     ``t`` is scaled by 1000 first so the frequencies resolve the unit interval as DiT's
     integer timesteps do.
     """
-    half = dim // 2
-    freqs = torch.exp(
-        -math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half
-    )
-    args = 1000.0 * t.float()[:, None] * freqs[None]
+    args = 1000.0 * t.float()[:, None] * _frequencies(dim // 2, max_period, t.device)[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     if dim % 2:
         emb = torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1)
     return emb
+
+
+@lru_cache(maxsize=16)
+def _frequencies(half: int, max_period: float, device: torch.device) -> Tensor:
+    """``[half]`` float32 ``max_period^(-i / half)``, computed once per size and device."""
+    i = torch.arange(half, device=device, dtype=torch.float32)
+    return torch.exp(-math.log(max_period) * i / half)
 
 
 class TimestepEmbedding(nn.Module):
@@ -69,6 +81,19 @@ class ContextCache:
     kv: list[tuple[Tensor, Tensor]]
     mask: Tensor | None
     batch_size: int
+
+
+@dataclass
+class Modulation:
+    """AdaLN outputs for times ``t [B]``: ``[B, 9 C]`` per block and ``[B, 2 C]`` for the last
+    layer (shift, scale, gate of each sublayer; shift, scale of the final norm)."""
+
+    blocks: list[Tensor]
+    final: Tensor
+
+    def select(self, start: int, stop: int) -> Modulation:
+        """Rows ``start:stop``, e.g. one sampler step of a modulation of every step's times."""
+        return Modulation([m[start:stop] for m in self.blocks], self.final[start:stop])
 
 
 class DiTBlock(nn.Module):
@@ -96,13 +121,19 @@ class DiTBlock(nn.Module):
     def forward(
         self,
         x: Tensor,
-        c: Tensor,
+        c: Tensor | None,
         *,
         kv: tuple[Tensor, Tensor],
         context_mask: Tensor | None = None,
+        modulation: Tensor | None = None,
     ) -> Tensor:
-        """``x [B, T, C]``, ``c [B, C]``, context keys/values from :meth:`DiT.encode_context`."""
-        mods = rearrange(self.modulation(c), "b (k p d) -> k p b 1 d", k=3, p=3)
+        """``x [B, T, C]``, ``c [B, C]``, context keys/values from :meth:`DiT.encode_context`.
+
+        ``modulation [B, 9 C]``, ``self.modulation(c)`` computed ahead, replaces ``c``.
+        """
+        if modulation is None:
+            modulation = self.modulation(c)
+        mods = rearrange(modulation, "b (k p d) -> k p b 1 d", k=3, p=3)
         sublayers = (
             self.self_attn,
             lambda h: self.cross_attn(h, kv=kv, key_mask=context_mask),
@@ -196,6 +227,18 @@ class DiT(nn.Module):
         kv = [b.cross_attn.project_kv(ctx) for b in self.blocks]
         return ContextCache(kv=kv, mask=context_mask, batch_size=dims["B"])
 
+    # ------------------------------------------------------------------ time
+
+    def modulate(self, t: Tensor) -> Modulation:
+        """AdaLN modulations of every layer for times ``t [B]``, one batched call per layer.
+
+        A sampler passes the times of all its steps at once (``[N * B]``) and gives each step
+        its rows, so every modulation weight is read once per chunk instead of once per step.
+        """
+        check_shape("t", t, ("B",))
+        c = self.time_embed(t)
+        return Modulation([b.modulation(c) for b in self.blocks], self.final_modulation(c))
+
     # ------------------------------------------------------------------ forward
 
     def forward(
@@ -207,6 +250,7 @@ class DiT(nn.Module):
         context_mask: Tensor | None = None,
         state: Tensor | None = None,
         cache: ContextCache | None = None,
+        modulation: Modulation | None = None,
     ) -> Tensor:
         """Network output for noisy actions ``x_t [B, H, D]`` at times ``t [B]``.
 
@@ -217,6 +261,8 @@ class DiT(nn.Module):
             context_mask: ``[B, L]`` bool, True = valid (ignored when ``cache`` is given).
             state: ``[B, Cq]``; required iff ``state_dim > 0``.
             cache: precomputed context keys/values.
+            modulation: :meth:`modulate` of ``t``, computed ahead (the caller vouches that it
+                is of these times); ``None`` computes it here.
 
         Returns:
             ``[B, H, D]`` in the prediction space the head trains it for.
@@ -240,9 +286,15 @@ class DiT(nn.Module):
         elif state is not None:
             raise ValueError("state was given but this model has state_dim=0")
         x = tokens + self.pos_embed
-        c = self.time_embed(t)
-        for block, kv in zip(self.blocks, cache.kv):
-            x = block(x, c, kv=kv, context_mask=cache.mask)
-        shift, scale = rearrange(self.final_modulation(c), "b (p d) -> p b 1 d", p=2)
+        if modulation is None:
+            modulation = self.modulate(t)
+        elif modulation.final.shape[0] != dims["B"]:
+            raise ValueError(
+                f"modulation batch size {modulation.final.shape[0]} does not match x_t batch "
+                f"size {dims['B']}"
+            )
+        for block, kv, mod in zip(self.blocks, cache.kv, modulation.blocks):
+            x = block(x, None, kv=kv, context_mask=cache.mask, modulation=mod)
+        shift, scale = rearrange(modulation.final, "b (p d) -> p b 1 d", p=2)
         x = self.final_norm(x) * (1 + scale) + shift
         return self.action_out(x[:, self.num_state_tokens :])

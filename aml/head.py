@@ -36,7 +36,7 @@ from aml.flow import (
     time_sampler_from_config,
     to_action,
 )
-from aml.sampling import check_num_steps, euler_sample
+from aml.sampling import check_num_steps, euler_sample, time_grid
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.config import ANY, retire_options
 from geometry.layers import zero_masked
@@ -45,9 +45,11 @@ from geometry.layers.shapes import check_shape
 __all__ = ["PRESETS", "AMLHead", "AMLOutput", "default_time_sampler"]
 
 #: Architecture presets. ``"paper"`` is the paper's 16-layer action expert of about 0.16B
-#: parameters; ``"small"`` trains on a CPU in minutes.
+#: parameters; ``"groot"`` the width of public GR00T-style action heads (512 wide, 8 layers,
+#: 8 heads); ``"small"`` trains on a CPU in minutes.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {"hidden_dim": 576, "depth": 16, "num_heads": 9},
+    "groot": {"hidden_dim": 512, "depth": 8, "num_heads": 8},
     "small": {"hidden_dim": 128, "depth": 4, "num_heads": 4},
 }
 
@@ -167,7 +169,7 @@ class AMLHead(PretrainedMixin, nn.Module):
     def from_preset(
         cls, name: str, *, action_dim: int, horizon: int, context_dim: int, **kwargs: Any
     ) -> AMLHead:
-        """Build from :data:`PRESETS` (``"paper"`` or ``"small"``); ``kwargs`` override it."""
+        """Build from :data:`PRESETS` (``"paper"``, ``"groot"``, ``"small"``); ``kwargs`` win."""
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
         return cls(action_dim, horizon, context_dim, **{**PRESETS[name], **kwargs})
@@ -341,8 +343,15 @@ class AMLHead(PretrainedMixin, nn.Module):
         else:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
         cache = self.model.encode_context(context, context_mask)
+        # the sampler's times are known ahead: modulate every step in one call per layer
+        b = dims["B"]
+        times = time_grid(steps, device=context.device)[:-1].repeat_interleave(b)
+        every_step = self.model.modulate(times)
+        step = iter(range(steps))
 
         def denoise(x_t: Tensor, t: Tensor) -> Tensor:
-            return self.model(x_t.to(self.dtype), t, cache=cache, state=state)
+            k = next(step)
+            mod = every_step.select(k * b, (k + 1) * b)
+            return self.model(x_t.to(self.dtype), t, cache=cache, state=state, modulation=mod)
 
         return euler_sample(denoise, noise.float(), steps, prediction=self.prediction)

@@ -6,11 +6,20 @@ re-projects the context at every step, in float32 and bf16 autocast. Context: ``
 ``Cc`` channels (paper: a 2048-d VLM, 256 VGGT + 256 latent tokens fused into ``L`` semantic
 tokens; here ``L = 256``).
 
+A second table sizes the ``"groot"`` preset as public GR00T-style heads run it (context
+64 x 512, 7-D actions, chunk 16, 8-D state, 4 steps): ``predict_action`` at each
+``--sizing-batch`` and the training step (forward + backward) at the largest, in float32, bf16
+autocast and bf16 weights (``head.to(torch.bfloat16)``), with the matmul FLOPs counted by
+``torch.utils.flop_counter``, the achieved GFLOP/s as a share of the machine's matmul rate
+(measured in the same run, same threads), and the 4-step loop against four bare DiT forward
+passes on a precomputed context.
+
 Run: ``python -m examples.benchmarks.aml_head [--quick] [--out DIR] [--device cpu]``.
 """
 
 from __future__ import annotations
 
+import copy
 import statistics
 import time
 from pathlib import Path
@@ -18,14 +27,17 @@ from pathlib import Path
 import torch
 
 from aml import PRESETS, AMLHead
-from aml.sampling import euler_sample
-from examples.benchmarks.common import finish, parser, start, synchronize
+from aml.sampling import euler_sample, time_grid
+from examples.benchmarks.common import finish, matmul_gflops, parser, start, synchronize
 
 DTYPES = ("float32", "bfloat16")
+#: float32; bf16 autocast over float32 weights; bf16 weights (``head.to(torch.bfloat16)``)
+MODES = ("float32", "bf16_autocast", "bf16_weights")
 
 
-def _time(fn, repeats: int, device: str) -> float:
-    """Median wall-clock seconds of ``fn`` over ``repeats`` runs after one warm-up."""
+def _time(fn, repeats: int, device: str, *, best: bool = False) -> float:
+    """Median (``best``: fastest) wall-clock seconds of ``fn`` over ``repeats`` runs after one
+    warm-up; the fastest is the run least disturbed by other work on a shared machine."""
     fn()
     ts = []
     for _ in range(repeats):
@@ -34,7 +46,7 @@ def _time(fn, repeats: int, device: str) -> float:
         fn()
         synchronize(device)
         ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return min(ts) if best else statistics.median(ts)
 
 
 def bench(
@@ -80,6 +92,136 @@ def bench(
     return row
 
 
+def _flops(fn) -> int:
+    """Matmul FLOPs of one call of ``fn`` (``torch.utils.flop_counter``)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def _rate(flops: int, ms: float, peak: float) -> dict:
+    gflops = flops / ms / 1e6
+    return {"ms": ms, "gflops": gflops, "pct_of_matmul": 100.0 * gflops / peak}
+
+
+def sizing(
+    preset: str,
+    *,
+    batch_sizes: list[int],
+    context_len: int,
+    context_dim: int,
+    repeats: int,
+    device: str = "cpu",
+) -> dict:
+    """``predict_action`` per batch size and mode, the training step at the largest batch."""
+    torch.manual_seed(0)
+    base = AMLHead.from_preset(
+        preset, action_dim=7, horizon=16, context_dim=context_dim, state_dim=8
+    )
+    with torch.no_grad():  # AdaLN-Zero starts at an exact zero output; move off it
+        for p in base.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    base.to(device)
+    kind = torch.device(device).type
+    peak = {
+        name: matmul_gflops(size=1024, dtype=getattr(torch, name), device=device) for name in DTYPES
+    }
+    doc = {"preset": preset, "parameters": base.num_parameters(), **PRESETS[preset]}
+    doc |= {"context_len": context_len, "context_dim": context_dim, "matmul_gflops": peak}
+    doc["repeats"] = repeats
+    bf16 = copy.deepcopy(base).to(torch.bfloat16)
+    cases = []
+    for b in batch_sizes:
+        g = torch.Generator().manual_seed(b)
+        ctx = torch.randn(b, context_len, context_dim, generator=g).to(device)
+        state = torch.randn(b, 8, generator=g).to(device)
+        noise = torch.randn(b, 16, 7, generator=g).to(device)
+        reference = None
+        for mode in MODES:
+            head = bf16 if mode == "bf16_weights" else base
+            cast = torch.bfloat16 if mode == "bf16_weights" else torch.float32
+            c, q = ctx.to(cast), state.to(cast)
+            autocast = torch.autocast(kind, dtype=torch.bfloat16, enabled=mode == "bf16_autocast")
+            peak_mode = peak["float32" if mode == "float32" else "bfloat16"]
+
+            def predict(head=head, c=c, q=q, noise=noise):
+                return head.predict_action(c, state=q, noise=noise)
+
+            with autocast, torch.no_grad():
+                cache = head.model.encode_context(c)
+                t = torch.full((b,), 0.5, device=device)
+                x = noise.to(cast)
+
+                def bare(head=head, x=x, t=t, cache=cache, q=q):
+                    return head.model(x, t, cache=cache, state=q)
+
+                flops = _flops(predict)
+                predict_ms = 1e3 * _time(predict, repeats, device, best=True)
+                bare_ms = 1e3 * _time(bare, repeats, device, best=True)
+                actions = predict()
+            if reference is None:
+                reference = actions
+            case = {"batch_size": b, "mode": mode, "flops": flops}
+            case |= _rate(flops, predict_ms, peak_mode)
+            case["bare_forward_ms"] = bare_ms
+            case["loop_over_4_bare"] = predict_ms / (len(time_grid(4)) - 1) / bare_ms
+            case["max_abs_diff_vs_float32"] = (actions - reference).abs().max().item()
+            cases.append(case)
+    doc["predict"] = cases
+    b = max(batch_sizes)
+    g = torch.Generator().manual_seed(0)
+    ctx = torch.randn(b, context_len, context_dim, generator=g).to(device)
+    state = torch.randn(b, 8, generator=g).to(device)
+    actions = (torch.rand(b, 16, 7, generator=g) * 2 - 1).to(device)
+    train = []
+    for mode in MODES:
+        head = (bf16 if mode == "bf16_weights" else base).train()
+        cast = torch.bfloat16 if mode == "bf16_weights" else torch.float32
+        c, q = ctx.to(cast), state.to(cast)
+        peak_mode = peak["float32" if mode == "float32" else "bfloat16"]
+
+        def step(head=head, c=c, q=q, mode=mode):
+            head.zero_grad(set_to_none=True)
+            with torch.autocast(kind, dtype=torch.bfloat16, enabled=mode == "bf16_autocast"):
+                loss = head(c, actions, state=q, generator=torch.Generator().manual_seed(0)).loss
+            loss.backward()
+            return loss
+
+        flops = _flops(step)
+        ms = 1e3 * _time(step, repeats, device, best=True)
+        train.append({"batch_size": b, "mode": mode, "flops": flops, **_rate(flops, ms, peak_mode)})
+        head.eval()
+    doc["train"] = train
+    return doc
+
+
+def format_sizing(doc: dict) -> str:
+    lines = [
+        f"\n{doc['preset']} preset: {doc['parameters'] / 1e6:.1f} M parameters, context "
+        f"{doc['context_len']} x {doc['context_dim']}; machine matmul "
+        f"{doc['matmul_gflops']['float32']:.0f} GFLOP/s fp32, "
+        f"{doc['matmul_gflops']['bfloat16']:.0f} GFLOP/s bf16 (1024^3, best of 3); "
+        f"times: best of {doc['repeats']}\n",
+        "| call | batch | mode | ms | GFLOP | GFLOP/s | % of matmul | loop / 4 bare forwards "
+        "| max abs diff vs fp32 |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["predict"]:
+        lines.append(
+            f"| predict_action | {r['batch_size']} | {r['mode']} | {r['ms']:.1f} | "
+            f"{r['flops'] / 1e9:.2f} | {r['gflops']:.0f} | {r['pct_of_matmul']:.0f}% | "
+            f"{r['loop_over_4_bare']:.2f} | {r['max_abs_diff_vs_float32']:.1e} |"
+        )
+    for r in doc["train"]:
+        lines.append(
+            f"| train step | {r['batch_size']} | {r['mode']} | {r['ms']:.1f} | "
+            f"{r['flops'] / 1e9:.2f} | {r['gflops']:.0f} | {r['pct_of_matmul']:.0f}% | | |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def format_table(rows: list[dict]) -> str:
     lines = [
         "| preset | parameters | fp32 cached ms | fp32 uncached ms | bf16 cached ms "
@@ -122,9 +264,13 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--context-len", type=int, default=256)
     ap.add_argument("--context-dim", type=int, default=2048)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--sizing-preset", default="groot")
+    ap.add_argument("--sizing-batch", type=int, nargs="+", default=[1, 32])
+    ap.add_argument("--sizing-context", type=int, nargs=2, default=[64, 512], metavar=("L", "C"))
     args = ap.parse_args(argv)
     if args.quick:
         args.presets, args.context_len, args.context_dim, args.repeats = ["small"], 16, 64, 1
+        args.sizing_preset, args.sizing_batch, args.sizing_context = "small", [1, 4], [16, 64]
     t0 = start(args)
     rows = [
         bench(
@@ -137,14 +283,22 @@ def main(argv: list[str] | None = None) -> dict:
         )
         for p in args.presets
     ]
+    sized = sizing(
+        args.sizing_preset,
+        batch_sizes=args.sizing_batch,
+        context_len=args.sizing_context[0],
+        context_dim=args.sizing_context[1],
+        repeats=args.repeats,
+        device=args.device,
+    )
     print(
         f"predict_action, 4 Euler steps, B={args.batch_size}, context {args.context_len} x "
         f"{args.context_dim}, {args.device}, {torch.get_num_threads()} threads "
         f"(median of {args.repeats})"
     )
-    return finish(
-        "aml_head", args, argv, {"rows": rows}, table=format_table(rows), started=t0, plot=plot
-    )
+    table = format_table(rows) + format_sizing(sized)
+    results = {"rows": rows, "sizing": sized}
+    return finish("aml_head", args, argv, results, table=table, started=t0, plot=plot)
 
 
 if __name__ == "__main__":
