@@ -51,7 +51,9 @@ def prepare(
         run: the run folder.
         overrides: :class:`~examples.policy.PolicyConfig` fields (geometry, prediction, ...).
         horizon: the action chunk ``H``.
-        encoder_seconds, autoencoder_seconds, synthesizer_seconds: pre-training budgets.
+        encoder_seconds: the depth encoder's pre-training budget.
+        autoencoder_seconds: the image autoencoder's.
+        synthesizer_seconds: the view synthesiser's.
         log: progress lines.
     """
     run.mkdir(parents=True, exist_ok=True)
