@@ -224,3 +224,34 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path):
     main(["export", *tiny])  # a restarted job redoes nothing
     assert (run / "prepared.json").stat().st_mtime_ns == prepared
     assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
+
+
+def test_the_default_process_count_follows_the_device(monkeypatch):
+    from examples.pipeline.cli import default_nproc
+
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 3)
+    assert default_nproc("cuda") == 3  # one process per GPU, each on cuda:LOCAL_RANK
+    assert default_nproc("cuda:2") == 1  # one named GPU: one process
+    assert default_nproc("cpu") == min(2, os.cpu_count() or 1)
+
+
+def test_the_train_stage_passes_the_device_to_training(tmp_path, monkeypatch):
+    import examples.pipeline.stages as stages
+
+    seen = []
+    monkeypatch.setattr(stages.tr, "main", seen.append)
+    run = tiny_run(tmp_path)
+    with pytest.raises(RuntimeError, match="without a final checkpoint"):
+        train_stage(
+            run,
+            steps=2,
+            minutes=None,
+            batch_size=4,
+            ema=0.0,
+            bf16=False,
+            nproc=1,
+            device="cuda:1",
+            log=lambda m: None,
+        )
+    (args,) = seen
+    assert args[args.index("--device") + 1] == "cuda:1"
