@@ -90,3 +90,18 @@ def test_a_missing_benchmark_is_skipped(tmp_path):
         report["no_such_benchmark"]["ok"]
         and "does not exist" in (report["no_such_benchmark"]["skipped"])
     )
+
+
+@pytest.mark.parametrize(("ok", "code"), [(True, 0), (False, 1)])
+def test_the_exit_code_follows_the_report(tmp_path, monkeypatch, ok, code):
+    calls = []
+
+    def run_checks(**kw):
+        calls.append(kw)
+        return {"ok": ok}
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 3)
+    monkeypatch.setattr(gc, "run_checks", run_checks)
+    assert gc.main(["--out", str(tmp_path), "--no-benchmarks"]) == code
+    assert calls == [dict(device="cuda:0", out=tmp_path, nproc=3, benchmarks=False)]
