@@ -33,6 +33,8 @@ from examples.benchmarks.common import finish, matmul_gflops, parser, start, syn
 DTYPES = ("float32", "bfloat16")
 #: float32; bf16 autocast over float32 weights; bf16 weights (``head.to(torch.bfloat16)``)
 MODES = ("float32", "bf16_autocast", "bf16_weights")
+#: the float32 head after ``head.model.compile()`` (``--compile``)
+COMPILED = "float32_compiled"
 
 
 def _time(fn, repeats: int, device: str, *, best: bool = False) -> float:
@@ -114,8 +116,13 @@ def sizing(
     context_dim: int,
     repeats: int,
     device: str = "cpu",
+    compile: bool = False,
 ) -> dict:
-    """``predict_action`` per batch size and mode, the training step at the largest batch."""
+    """``predict_action`` per batch size and mode, the training step at the largest batch.
+
+    ``compile`` adds the float32 head with its DiT compiled (``head.model.compile()``); its
+    first call per batch size, compilation included, is reported as ``first_call_s``.
+    """
     torch.manual_seed(0)
     base = AMLHead.from_preset(
         preset, action_dim=7, horizon=16, context_dim=context_dim, state_dim=8
@@ -132,19 +139,22 @@ def sizing(
     doc |= {"context_len": context_len, "context_dim": context_dim, "matmul_gflops": peak}
     doc["repeats"] = repeats
     bf16 = copy.deepcopy(base).to(torch.bfloat16)
+    heads = {"float32": base, "bf16_autocast": base, "bf16_weights": bf16}
+    if compile:
+        heads[COMPILED] = copy.deepcopy(base)
+        heads[COMPILED].model.compile()
     cases = []
     for b in batch_sizes:
         g = torch.Generator().manual_seed(b)
         ctx = torch.randn(b, context_len, context_dim, generator=g).to(device)
         state = torch.randn(b, 8, generator=g).to(device)
         noise = torch.randn(b, 16, 7, generator=g).to(device)
-        reference = None
-        for mode in MODES:
-            head = bf16 if mode == "bf16_weights" else base
+        reference, reference_flops = None, 0
+        for mode, head in heads.items():
             cast = torch.bfloat16 if mode == "bf16_weights" else torch.float32
             c, q = ctx.to(cast), state.to(cast)
             autocast = torch.autocast(kind, dtype=torch.bfloat16, enabled=mode == "bf16_autocast")
-            peak_mode = peak["float32" if mode == "float32" else "bfloat16"]
+            peak_mode = peak["bfloat16" if mode.startswith("bf16") else "float32"]
 
             def predict(head=head, c=c, q=q, noise=noise):
                 return head.predict_action(c, state=q, noise=noise)
@@ -157,13 +167,17 @@ def sizing(
                 def bare(head=head, x=x, t=t, cache=cache, q=q):
                     return head.model(x, t, cache=cache, state=q)
 
-                flops = _flops(predict)
+                first = time.perf_counter()
+                predict()
+                first = time.perf_counter() - first
+                # the compiled head runs the float32 maths: count them once, uncompiled
+                flops = reference_flops if mode == COMPILED else _flops(predict)
                 predict_ms = 1e3 * _time(predict, repeats, device, best=True)
                 bare_ms = 1e3 * _time(bare, repeats, device, best=True)
                 actions = predict()
             if reference is None:
-                reference = actions
-            case = {"batch_size": b, "mode": mode, "flops": flops}
+                reference, reference_flops = actions, flops  # float32, the first mode
+            case = {"batch_size": b, "mode": mode, "flops": flops, "first_call_s": first}
             case |= _rate(flops, predict_ms, peak_mode)
             case["bare_forward_ms"] = bare_ms
             case["loop_over_4_bare"] = predict_ms / (len(time_grid(4)) - 1) / bare_ms
@@ -180,7 +194,7 @@ def sizing(
         head = (bf16 if mode == "bf16_weights" else base).train()
         cast = torch.bfloat16 if mode == "bf16_weights" else torch.float32
         c, q = ctx.to(cast), state.to(cast)
-        peak_mode = peak["float32" if mode == "float32" else "bfloat16"]
+        peak_mode = peak["bfloat16" if mode.startswith("bf16") else "float32"]
 
         def step(head=head, c=c, q=q, mode=mode):
             head.zero_grad(set_to_none=True)
@@ -219,6 +233,10 @@ def format_sizing(doc: dict) -> str:
             f"| train step | {r['batch_size']} | {r['mode']} | {r['ms']:.1f} | "
             f"{r['flops'] / 1e9:.2f} | {r['gflops']:.0f} | {r['pct_of_matmul']:.0f}% | | |"
         )
+    first = [f"B={r['batch_size']} {r['first_call_s']:.0f} s" for r in doc["predict"]]
+    first = [f for f, r in zip(first, doc["predict"]) if r["mode"] == COMPILED]
+    if first:
+        lines.append(f"\n{COMPILED}: first call, compilation included: {', '.join(first)}")
     return "\n".join(lines) + "\n"
 
 
@@ -267,6 +285,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--sizing-preset", default="groot")
     ap.add_argument("--sizing-batch", type=int, nargs="+", default=[1, 32])
     ap.add_argument("--sizing-context", type=int, nargs=2, default=[64, 512], metavar=("L", "C"))
+    ap.add_argument("--compile", action="store_true", help="also time head.model.compile()")
     args = ap.parse_args(argv)
     if args.quick:
         args.presets, args.context_len, args.context_dim, args.repeats = ["small"], 16, 64, 1
@@ -290,6 +309,7 @@ def main(argv: list[str] | None = None) -> dict:
         context_dim=args.sizing_context[1],
         repeats=args.repeats,
         device=args.device,
+        compile=args.compile,
     )
     print(
         f"predict_action, 4 Euler steps, B={args.batch_size}, context {args.context_len} x "
