@@ -37,22 +37,20 @@ def resize_images(images: Tensor, size: int) -> Tensor:
 
 def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor:
     """DrQ-style augmentation: replicate-pad by ``pad`` and crop back at a random offset per
-    sample. ``images [B, 3, S, S]`` uint8."""
+    sample. ``images [B, 3, S, S]`` uint8.
+
+    Replicate padding then cropping is a clamped shift of the rows and columns, so it runs as
+    two ``gather`` calls on the uint8 images (no padded float copy)."""
     if pad <= 0:
         return images
-    b, _, s, _ = images.shape
-    padded = F.pad(images.float(), (pad, pad, pad, pad), mode="replicate")
+    b, c, s, _ = images.shape
     ox = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
     oy = torch.randint(0, 2 * pad + 1, (b,), generator=generator)
-    rows = (oy[:, None] + torch.arange(s)[None]).long()  # [B, S]
-    cols = (ox[:, None] + torch.arange(s)[None]).long()
-    out = padded[
-        torch.arange(b)[:, None, None, None],
-        torch.arange(3)[None, :, None, None],
-        rows[:, None, :, None],
-        cols[:, None, None, :],
-    ]
-    return out.to(torch.uint8)
+    grid = torch.arange(s)
+    rows = (oy[:, None] + grid[None] - pad).clamp_(0, s - 1)  # [B, S] source rows
+    cols = (ox[:, None] + grid[None] - pad).clamp_(0, s - 1)  # [B, S] source columns
+    out = images.gather(2, rows[:, None, :, None].expand(b, c, s, s))
+    return out.gather(3, cols[:, None, None, :].expand(b, c, s, s))
 
 
 @dataclass
