@@ -125,6 +125,8 @@ class Trainer:
         device: torch.device | str = "cpu",
     ):
         self.device = torch.device(device)
+        if self.device.type == "cuda" and self.device.index is None:  # DDP needs the index
+            self.device = torch.device("cuda", torch.cuda.current_device())
         self.policy, self.data, self.cfg, self.run = policy.to(self.device), data, cfg, Path(run)
         self.rank, self.world = _dist()
         self.model: nn.Module = policy

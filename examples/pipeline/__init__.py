@@ -8,8 +8,9 @@ downloads, one stage after another:
 2. **prepare**: normalisation statistics and tokenizer, the frozen encoders (the depth ViT as
    VGGT stand-in, the image autoencoder as VAE stand-in), their features cached per frame
    (:mod:`examples.pipeline.prepare`);
-3. **train**: ``examples.train`` for ``--steps`` (data-parallel over ``--nproc`` processes) or a
-   ``--minutes`` budget, resuming from the newest intact checkpoint;
+3. **train**: ``examples.train`` on ``--device`` for ``--steps`` (data-parallel over ``--nproc``
+   processes, one per GPU on CUDA) or a ``--minutes`` budget, resuming from the newest intact
+   checkpoint;
 4. **export**: ``RUN/policy`` from the final checkpoint, EMA weights when EMA was on
    (:func:`examples.export.export_policy`);
 5. **evaluate**: closed loop on layouts never seen in training (``examples.evaluate``), with the

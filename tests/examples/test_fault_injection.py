@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 STEPS, EVERY = 8, 2
 TRAIN_ARGS = ["--steps", str(STEPS), "--batch-size", "4", "--checkpoint-every", str(EVERY)]
 TRAIN_ARGS += ["--ema", "0.5", "--log-every", "3", "--resume"]  # rows span checkpoints
+TRAIN_ARGS += ["--device", "cpu"]  # two processes, also on a machine with one GPU
 
 
 def _arm_fault() -> None:

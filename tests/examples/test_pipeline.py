@@ -120,6 +120,7 @@ def test_pipeline_runs_as_a_module():
 
 def _train(run: Path, *extra: str) -> None:
     args = ["--run-dir", str(run), "--steps", "4", "--batch-size", "4", "--checkpoint-every", "2"]
+    args += ["--device", "cpu"]
     train_main([*args, *extra])
 
 
@@ -212,7 +213,7 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path):
     tiny = ["--tasks", "drawer-close", "--episodes", "1", "--image-size", "32"]
     tiny += ["--data", str(data), "--run", str(run), "--workers", "1", "--nproc", "1"]
     tiny += ["--encoder-seconds", "0.5", "--autoencoder-seconds", "0.5", "--steps", "2"]
-    tiny += ["--batch-size", "2", "--ema", "0.5"]
+    tiny += ["--batch-size", "2", "--ema", "0.5", "--device", "cpu"]
     assert main(["export", *tiny]) == run / "policy"
     prepared = (run / "prepared.json").stat().st_mtime_ns
     ckpt = latest_checkpoint(run)

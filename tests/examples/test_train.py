@@ -107,11 +107,13 @@ def test_two_process_ddp_run(tmp_path):
         "4",
         "--checkpoint-every",
         "2",
+        "--device",
+        "cpu",
     ]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env=env, cwd=ROOT)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     summary = json.loads((run / "train_summary.json").read_text())
-    assert summary["world_size"] == 2 and summary["steps"] == 4
+    assert summary["world_size"] == 2 and summary["steps"] == 4 and summary["device"] == "cpu"
     assert latest_checkpoint(run).name == "step-0000004"
 
 
