@@ -2,8 +2,14 @@ site_name: aml-g3t
 site_description: Multi-view latent priors and action-manifold learning for robot policies
 repo_name: aml-g3t
 strict: true
+validation:
+  anchors: warn
+# The study tables under results/ are included into the guides (pymdownx.snippets), not pages.
+exclude_docs: |
+  results/**/*.md
 theme:
   name: material
+  font: false
   features:
     - content.code.copy
     - navigation.sections
@@ -20,7 +26,10 @@ markdown_extensions:
       base_path: [docs]
       check_paths: true
 extra_javascript:
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+  - javascripts/mathjax.js
+  - javascripts/mathjax/tex-mml-chtml.js
+hooks:
+  - scripts/docs_hooks.py
 plugins:
   - search
   - mkdocstrings:
@@ -45,6 +54,7 @@ nav:
       - Depth probe, scenes, kinematics: depth.md
       - Checkpoints: checkpoints.md
       - "Tutorial: the Meta-World policy": policy.md
+  - Results: results.md
   - API:
       - aml: api/aml.md
       - g3t: api/g3t.md
