@@ -55,11 +55,23 @@ def timestep_sinusoid(t: Tensor, dim: int, *, max_period: float = 10_000.0) -> T
     return emb
 
 
-@lru_cache(maxsize=16)
 def _frequencies(half: int, max_period: float, device: torch.device) -> Tensor:
-    """``[half]`` float32 ``max_period^(-i / half)``, computed once per size and device."""
+    """``[half]`` float32 ``max_period^(-i / half)``, computed once per size and device (a
+    compiled graph computes them itself; the compiler folds them into constants)."""
+    if torch.compiler.is_compiling():
+        return _frequencies_uncached(half, max_period, device)
+    return _frequencies_cached(half, max_period, device)
+
+
+def _frequencies_uncached(half: int, max_period: float, device: torch.device) -> Tensor:
     i = torch.arange(half, device=device, dtype=torch.float32)
     return torch.exp(-math.log(max_period) * i / half)
+
+
+@lru_cache(maxsize=16)
+def _frequencies_cached(half: int, max_period: float, device: torch.device) -> Tensor:
+    with torch.inference_mode(False):  # a first call under inference mode caches a normal tensor
+        return _frequencies_uncached(half, max_period, device)
 
 
 class TimestepEmbedding(nn.Module):

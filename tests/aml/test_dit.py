@@ -92,6 +92,14 @@ def test_sinusoid_matches_its_closed_form(dim):
     assert not torch.allclose(timestep_sinusoid(t, 8), timestep_sinusoid(t, 10)[:, :8])
 
 
+def test_sinusoid_frequencies_cached_under_inference_mode_still_train():
+    with torch.inference_mode():
+        timestep_sinusoid(torch.rand(2), 14)  # the first call of this size caches them
+    t = torch.rand(2, requires_grad=True)
+    timestep_sinusoid(t, 14).sum().backward()
+    assert t.grad is not None and torch.isfinite(t.grad).all()
+
+
 def test_bf16_weights_run_end_to_end_near_float32():
     """``head.to(torch.bfloat16)``: bf16 inputs, float32 samples, losses and time arithmetic.
 
