@@ -370,6 +370,7 @@ def check_page(
     drain(False, 0.5)
     browser.send("Target.closeTarget", {"targetId": target})
 
+    urls = {}
     for msg in seen:
         method, params = msg.get("method"), msg.get("params", {})
         if method == "Runtime.exceptionThrown":
@@ -383,6 +384,7 @@ def check_page(
             e = params["entry"]
             problems.append(f"console error ({e['source']}): {e['text'][:200]} {e.get('url', '')}")
         elif method == "Network.requestWillBeSent":
+            urls[params["requestId"]] = params["request"]["url"]
             req = urlsplit(params["request"]["url"])
             if req.scheme in ("http", "https", "ws", "wss") and req.netloc != origin:
                 problems.append(f"request off the site: {params['request']['url']}")
@@ -391,7 +393,8 @@ def check_page(
             if r["status"] >= 400:
                 problems.append(f"HTTP {r['status']}: {r['url']}")
         elif method == "Network.loadingFailed" and not params.get("canceled"):
-            problems.append(f"request failed ({params.get('errorText')}): {params.get('type')}")
+            what = urls.get(params["requestId"], params.get("type"))
+            problems.append(f"request failed ({params.get('errorText')}): {what}")
     # The server's own log catches what the browser's events might miss; a path already
     # reported from the browser's side is not repeated.
     reported = " ".join(problems)

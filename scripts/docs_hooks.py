@@ -159,6 +159,8 @@ def _section(docs_dir: Path, study: Path) -> str:
             f"[{title}]({rel}{'#' + anchor if anchor else ''})" for rel, title, anchor in guides
         )
         lines += [f"Discussed in {links}.", ""]
+    else:
+        lines += ["No guide discusses this study yet.", ""]
     meta = study / "results.json"
     if meta.is_file():
         data = json.loads(meta.read_text(encoding="utf-8"))
@@ -189,13 +191,21 @@ def _section(docs_dir: Path, study: Path) -> str:
     for image in images:
         lines += [f"![{name}: {image.stem}](results/{name}/{image.name})", ""]
     if not tables and not images:
-        raise DocsHookError(f"docs: {study} has neither a table (*.md) nor an image")
+        lines += ["This study has written no table or plot yet.", ""]
     return "\n".join(lines)
+
+
+def _is_study(folder: Path) -> bool:
+    # An empty folder (a study being written, which git would not keep) is skipped.
+    return folder.is_dir() and any(
+        p.name == "results.json" or p.suffix.lower() in (".md", *IMAGE_SUFFIXES)
+        for p in folder.iterdir()
+    )
 
 
 def results_markdown(docs_dir: Path) -> str:
     """The generated part of the Results page: one section for each study folder."""
-    studies = sorted(p for p in (docs_dir / "results").iterdir() if p.is_dir())
+    studies = sorted(p for p in (docs_dir / "results").iterdir() if _is_study(p))
     if not studies:
         raise DocsHookError(f"docs: no study folders under {docs_dir / 'results'}")
     return "\n".join(_section(docs_dir, s) for s in studies)
