@@ -169,13 +169,12 @@ def encode_side_views(
     for v, x in enumerate(side_images):
         check_shape(f"side_images[{v}]", x, ("N", 3, "S", "S"), dims)
     autoencoder.eval()
-    views = [
-        torch.cat(
-            [autoencoder.encode_tokens(x[i : i + batch_size]) for i in range(0, len(x), batch_size)]
-        )
-        for x in side_images
-    ]
-    return torch.stack(views, dim=1)
+    # every view in one batch (a control-loop step is one encoder call, not one per view)
+    x = torch.cat(list(side_images))  # [V*N, 3, S, S]
+    z = torch.cat(
+        [autoencoder.encode_tokens(x[i : i + batch_size]) for i in range(0, len(x), batch_size)]
+    )
+    return rearrange(z, "(v n) m c -> n v m c", v=len(side_images))
 
 
 def _check_data(model: LatentViewSynthesizer, main_images: Tensor, side_latents: Tensor) -> None:
