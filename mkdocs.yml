@@ -54,6 +54,7 @@ nav:
       - Depth probe, scenes, kinematics: depth.md
       - Checkpoints: checkpoints.md
       - "Tutorial: the Meta-World policy": policy.md
+      - "Speed of the Meta-World policy": speed.md
   - Results: results.md
   - API:
       - aml: api/aml.md

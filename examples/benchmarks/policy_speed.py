@@ -485,7 +485,7 @@ def plot(doc: dict, path: Path) -> None:
 
     res = doc["results"]
     fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.2))
-    names = list(res["train"]) + list(res.get("ddp", {}))
+    names = list(res["train"]) + [f"{k} 2-proc DDP" for k in res.get("ddp", {})]
     rates = [r["samples_per_s"] for r in res["train"].values()]
     rates += [d["samples_per_s"] for d in res.get("ddp", {}).values()]
     a.bar(range(len(names)), rates, color=[f"C{i}" for i in range(len(names))])
