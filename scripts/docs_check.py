@@ -223,6 +223,8 @@ class Browser:
         self.pending: dict[int, queue.Queue] = {}
         self.events: dict[str | None, queue.Queue] = {}
         self.lock = threading.Lock()
+        self.closed = False
+        self.log_path = log_path
         self.reader = threading.Thread(target=self._read, daemon=True)
         self.reader.start()
 
@@ -243,6 +245,7 @@ class Browser:
                         box = self.events.setdefault(msg.get("sessionId"), queue.Queue())
                     box.put(msg)
         with self.lock:
+            self.closed = True
             for box in self.pending.values():
                 box.put({"error": {"message": "Chromium closed its DevTools pipe"}})
 
@@ -254,21 +257,36 @@ class Browser:
         timeout: float = 60.0,
     ) -> dict:
         with self.lock:
+            if self.closed:
+                raise CheckError(f"docs check: Chromium has exited ({method}){self._log_tail()}")
             self.next_id += 1
             ident = self.next_id
             box = self.pending[ident] = queue.Queue()
         msg = {"id": ident, "method": method, "params": params or {}}
         if session:
             msg["sessionId"] = session
-        os.write(self.out, json.dumps(msg).encode() + b"\0")
+        try:
+            os.write(self.out, json.dumps(msg).encode() + b"\0")
+        except OSError as exc:
+            raise CheckError(f"docs check: Chromium: {method}: {exc}{self._log_tail()}") from None
         try:
             reply = box.get(timeout=timeout)
         except queue.Empty:
             msg = f"docs check: no answer from Chromium to {method} in {timeout:.0f} s"
             raise CheckError(msg) from None
         if "error" in reply:
-            raise CheckError(f"docs check: Chromium: {method}: {reply['error'].get('message')}")
+            message = reply["error"].get("message")
+            raise CheckError(f"docs check: Chromium: {method}: {message}{self._log_tail()}")
         return reply.get("result", {})
+
+    def _log_tail(self) -> str:
+        if not self.closed:
+            return ""
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()[-10:]
+        except OSError:
+            return ""
+        return "\nChromium's last lines:\n" + "\n".join(lines)
 
     def session_events(self, session: str) -> queue.Queue:
         with self.lock:
