@@ -150,10 +150,14 @@ def _environment_line(env: dict) -> str:
     return ", ".join(parts)
 
 
-def _section(docs_dir: Path, study: Path) -> str:
-    name = study.name
-    lines = [f"## {name}", ""]
+def _section(docs_dir: Path, study: Path, depth: int = 2) -> str:
+    """Markdown for one study folder, then (one heading level down) each study folder in it,
+    such as a second run of the same study with other settings."""
+    name = study.relative_to(docs_dir / "results").as_posix()
+    lines = [f"{'#' * depth} {name}", ""]
     guides = _guides(docs_dir, name)
+    if not guides and "/" in name:  # a nested run: the guide of the study it belongs to
+        guides = _guides(docs_dir, name.split("/")[0])
     if guides:
         links = ", ".join(
             f"[{title}]({rel}{'#' + anchor if anchor else ''})" for rel, title, anchor in guides
@@ -192,6 +196,8 @@ def _section(docs_dir: Path, study: Path) -> str:
         lines += [f"![{name}: {image.stem}](results/{name}/{image.name})", ""]
     if not tables and not images:
         lines += ["This study has written no table or plot yet.", ""]
+    for sub in sorted(p for p in study.iterdir() if _is_study(p)):
+        lines += [_section(docs_dir, sub, min(depth + 1, 6)), ""]
     return "\n".join(lines)
 
 
