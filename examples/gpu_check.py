@@ -34,7 +34,7 @@ import torch.distributed as dist
 from aml import AMLHead
 from examples.devices import autocast, ddp_backend, to_device
 from examples.features import TrainingSet, instruction_texts
-from examples.policy import MultiViewVLAPolicy, PolicyConfig
+from examples.policy import TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
 from g3t import G3T
 from geometry.io.atomic import write_json
 
@@ -55,26 +55,6 @@ ROOT = Path(__file__).resolve().parents[1]
 #: largest relative error against CPU float32: per compute mode, and of the training losses
 TOLERANCES = {"float32": 1e-4, "bf16_autocast": 5e-2, "train_loss": 1e-3}
 BENCHMARKS = ("aml_head", "policy_speed")  # run when the module exists
-_TINY = dict(
-    image_size=32,
-    patch_size=16,
-    semantic_dim=32,
-    semantic_depth=1,
-    semantic_heads=2,
-    g3t_dim=32,
-    g3t_heads=2,
-    fusion_heads=2,
-    head_hidden_dim=32,
-    head_depth=2,
-    head_heads=2,
-    horizon=4,
-    n_action_steps=2,
-    vocab_size=20,
-    max_text_len=6,
-    geometry_encoder={"dim": 32, "depth": 1, "num_heads": 2},
-    view_encoder={"width": 8},
-    tasks=("drawer-open", "drawer-close"),
-)
 
 
 def relative_error(x: torch.Tensor, ref: torch.Tensor) -> float:
@@ -160,7 +140,7 @@ def tiny_run(run: Path, *, frames: int = 24, seed: int = 0) -> Path:
     """A prepared run folder (``init_policy``, ``training_set``) of a tiny random policy."""
     from examples.run_inputs import save_training_set
 
-    policy = MultiViewVLAPolicy(**asdict(PolicyConfig(**_TINY)))
+    policy = MultiViewVLAPolicy(**asdict(PolicyConfig(**TINY_POLICY)))
     cfg = policy.cfg
     g = torch.Generator().manual_seed(seed)
     images = {

@@ -55,6 +55,7 @@ __all__ = [
     "GEOMETRY_MODES",
     "IMAGE_VIEWS",
     "SIDE_VIEWS",
+    "TINY_POLICY",
     "MultiViewVLAPolicy",
     "PolicyConfig",
     "SemanticEncoder",
@@ -74,6 +75,29 @@ _FEATURES = {
 # Options that were removed from PolicyConfig, with the one value the policy now builds. A
 # config saved before then still loads when it holds that value.
 _REMOVED = {"use_wrist": True, "fusion_variant": "paper", "num_views": 2, "num_inference_steps": 4}
+
+
+#: The smallest policy that exercises every part (tests, the GPU check): seconds on one core.
+TINY_POLICY = dict(
+    image_size=32,
+    patch_size=16,
+    semantic_dim=32,
+    semantic_depth=1,
+    semantic_heads=2,
+    g3t_dim=32,
+    g3t_heads=2,
+    fusion_heads=2,
+    head_hidden_dim=32,
+    head_depth=2,
+    head_heads=2,
+    horizon=4,
+    n_action_steps=2,
+    vocab_size=20,
+    max_text_len=6,
+    geometry_encoder={"dim": 32, "depth": 1, "num_heads": 2},
+    view_encoder={"width": 8},
+    tasks=("drawer-open", "drawer-close"),
+)
 
 
 @dataclass

@@ -8,29 +8,10 @@ from pathlib import Path
 import torch
 
 from examples.features import TrainingSet
-from examples.policy import MultiViewVLAPolicy, PolicyConfig
+from examples.policy import TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
 from geometry.io.atomic import write_json
 
-TINY = dict(
-    image_size=32,
-    patch_size=16,
-    semantic_dim=32,
-    semantic_depth=1,
-    semantic_heads=2,
-    g3t_dim=32,
-    g3t_heads=2,
-    fusion_heads=2,
-    head_hidden_dim=32,
-    head_depth=2,
-    head_heads=2,
-    horizon=4,
-    n_action_steps=2,
-    vocab_size=20,
-    max_text_len=6,
-    geometry_encoder={"dim": 32, "depth": 1, "num_heads": 2},
-    view_encoder={"width": 8},
-    tasks=("drawer-open", "drawer-close"),
-)
+TINY = TINY_POLICY
 
 
 def tiny_policy(**kw) -> MultiViewVLAPolicy:
