@@ -51,11 +51,15 @@ __all__ = [
     "UniformTime",
     "expand_mask",
     "flow_matching_loss",
+    "from_reversed_denoiser",
+    "from_reversed_time",
     "interpolate",
+    "reversed_velocity",
     "target_for",
     "time_sampler_from_config",
     "to_action",
     "to_noise",
+    "to_reversed_time",
     "to_velocity",
     "velocity_consistent_loss",
 ]
@@ -541,3 +545,109 @@ def time_sampler_from_config(config: dict) -> TimeSampler:
     if name not in _SAMPLERS:
         raise ValueError(f"unknown time sampler {name!r}; expected one of {sorted(_SAMPLERS)}")
     return _SAMPLERS[name](**config)
+
+
+# ----------------------------------------------------------------------------- reversed time
+
+
+# Code ported from pi0, SmolVLA or LeRobot's flow policies runs time the other way: ``s = 1`` is
+# noise, ``s = 0`` is data, ``x_s = s * eps + (1 - s) * A`` and the velocity target is
+# ``u = dx_s/ds = eps - A``. The same point is ``x_t`` here with ``t = 1 - s``, and ``v = -u``.
+
+
+def _check_reversed_time(s: Tensor, name: str) -> None:
+    if not isinstance(s, Tensor) or not s.is_floating_point():
+        kind = s.dtype if isinstance(s, Tensor) else type(s).__name__
+        raise TypeError(f"{name} must be a floating-point tensor; got {kind}")
+    if s.device.type == "meta" or s.numel() == 0:
+        return
+    if not bool(((s >= 0) & (s <= 1)).all()):
+        sd = s.detach().double()
+        raise ValueError(
+            f"{name} must lie in [0, 1]; got min {sd.min().item():.6g}, "
+            f"max {sd.max().item():.6g}, {int(sd.isnan().sum())} NaN"
+        )
+
+
+def from_reversed_time(s: Tensor) -> Tensor:
+    """This library's time ``t = 1 - s`` for a reversed-convention time ``s`` (``s = 1`` noise).
+
+    Args:
+        s: any-shape floating-point tensor in ``[0, 1]``; ``s = 1`` is noise, ``s = 0`` data.
+
+    Returns:
+        ``t`` with the shape and dtype of ``s`` (``t = 0`` noise, ``t = 1`` data). Exact for
+        ``s`` in ``[0.5, 1]`` and on dyadic grids ``k / 2^n``; elsewhere within one rounding.
+
+    Raises:
+        TypeError: ``s`` not a floating-point tensor.
+        ValueError: an entry of ``s`` outside ``[0, 1]`` or NaN.
+    """
+    _check_reversed_time(s, "s")
+    return 1.0 - s
+
+
+def to_reversed_time(t: Tensor) -> Tensor:
+    """The reversed-convention time ``s = 1 - t`` (``s = 1`` noise) for this library's ``t``.
+
+    Args:
+        t: any-shape floating-point tensor in ``[0, 1]``; ``t = 0`` is noise, ``t = 1`` data.
+
+    Returns:
+        ``s`` with the shape and dtype of ``t``; the inverse of :func:`from_reversed_time`.
+
+    Raises:
+        TypeError: ``t`` not a floating-point tensor.
+        ValueError: an entry of ``t`` outside ``[0, 1]`` or NaN.
+    """
+    _check_reversed_time(t, "t")
+    return 1.0 - t
+
+
+def reversed_velocity(v: Tensor) -> Tensor:
+    """Velocity in the other convention: ``u = -v`` (its own inverse, so also ``v = -u``).
+
+    With ``x_t = t A + (1 - t) eps`` and ``x_s = s eps + (1 - s) A`` at ``s = 1 - t``,
+    ``v = dx/dt = A - eps`` and ``u = dx/ds = eps - A``.
+
+    Args:
+        v: ``[B, ...]`` velocity ``A - eps`` (or a reversed velocity ``eps - A``).
+
+    Returns:
+        ``-v``, same shape and dtype.
+    """
+    if not isinstance(v, Tensor):
+        raise TypeError(f"v must be a tensor; got {type(v).__name__}")
+    return -v
+
+
+def from_reversed_denoiser(denoise_fn, prediction: Prediction = "velocity"):
+    """Wrap a reversed-convention network ``f(x_s, s)`` as this library's ``denoise_fn(x_t, t)``.
+
+    The state is the same tensor in both conventions; only the time and the velocity's sign
+    change: ``f`` is called at ``s = 1 - t`` and a velocity output ``u`` becomes ``v = -u``.
+    Action and noise predictions mean the same thing in both conventions and pass unchanged.
+    Pass the result to :func:`aml.sampling.euler_sample` with the same ``prediction``.
+
+    Args:
+        denoise_fn: ``(x_s [B, ...], s [B]) -> [B, ...]`` with ``s = 1`` noise, e.g. pi0's
+            velocity head returning ``u = eps - A``.
+        prediction: what ``denoise_fn`` returns: ``"velocity"`` (``eps - A``), ``"action"`` or
+            ``"noise"``.
+
+    Returns:
+        ``(x_t [B, ...], t [B]) -> [B, ...]`` in this library's convention.
+
+    Raises:
+        TypeError: ``denoise_fn`` not callable.
+        ValueError: an unknown ``prediction``; at call time, ``t`` outside ``[0, 1]``.
+    """
+    if not callable(denoise_fn):
+        raise TypeError(f"denoise_fn must be callable; got {type(denoise_fn).__name__}")
+    _check_prediction(prediction)
+
+    def wrapped(x_t: Tensor, t: Tensor) -> Tensor:
+        out = denoise_fn(x_t, to_reversed_time(t))
+        return reversed_velocity(out) if prediction == "velocity" else out
+
+    return wrapped
