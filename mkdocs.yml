@@ -48,6 +48,7 @@ nav:
   - Home: index.md
   - Guides:
       - AML action head: aml.md
+      - "Use AMLHead in your own policy": own_policy.md
       - G3T: g3t.md
       - Fusion: fusion.md
       - Geometry adapters: geometry.md
