@@ -14,6 +14,8 @@ device come from ``--device``, :mod:`examples.devices`: gloo on CPU, nccl on ``c
   checksums; ``--resume`` continues from the newest intact one.
 * Metrics are appended to ``RUN/metrics.csv`` and ``RUN/metrics.jsonl`` as they are logged,
   ``RUN/loss.png`` is redrawn at each checkpoint; ``RUN/train_summary.json`` at the end.
+  With ``--tensorboard`` the same scalars also go to ``RUN/tensorboard/`` (rank 0; needs the
+  ``tensorboard`` package).
 * A finished run exports its policy (EMA weights when EMA was on) to ``RUN/policy``
   (:func:`examples.export.export_policy`).
 """
@@ -123,6 +125,7 @@ class Trainer:
         run: str | os.PathLike,
         *,
         device: torch.device | str = "cpu",
+        tensorboard: bool = False,
     ):
         self.device = torch.device(device)
         if self.device.type == "cuda" and self.device.index is None:  # DDP needs the index
@@ -145,6 +148,8 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         self.running: dict[str, float] = {}  # sums since the last logged row (checkpointed)
         self.running_count = 0
+        self.tensorboard = tensorboard
+        self._writer = None  # SummaryWriter over RUN/tensorboard, open during fit (rank 0)
 
     def _trainable(self):
         return [(n, p) for n, p in self.policy.named_parameters() if p.requires_grad]
@@ -229,6 +234,25 @@ class Trainer:
             w.writerow(row)
         with open(self.run / "metrics.jsonl", "a") as f:
             f.write(json.dumps(row, sort_keys=True) + "\n")
+        if self._writer is not None:
+            for k, v in row.items():
+                if k != "step":
+                    self._writer.add_scalar(k, v, global_step=int(row["step"]))
+            self._writer.flush()
+
+    def _open_tensorboard(self) -> None:
+        """Open ``RUN/tensorboard/`` (rank 0); events past the current step (logged by a killed
+        run after its last checkpoint) are purged, as the metric files drop those rows."""
+        if not self.tensorboard or self.rank != 0 or self._writer is not None:
+            return
+        summary_writer = tensorboard_writer_class()
+        purge = self.step + 1 if self.step > 0 else None
+        self._writer = summary_writer(log_dir=str(self.run / "tensorboard"), purge_step=purge)
+
+    def _close_tensorboard(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
 
     # ------------------------------------------------------------------ loop
 
@@ -272,6 +296,7 @@ class Trainer:
         end = cfg.steps if stop_after is None else min(cfg.steps, self.step + stop_after)
         self.run.mkdir(parents=True, exist_ok=True)
         self.sync_metric_files()
+        self._open_tensorboard()
         t0 = time.perf_counter()
         bar = None
         if progress and self.rank == 0:
@@ -311,6 +336,7 @@ class Trainer:
                     dist.barrier(device_ids=ids)
         if bar is not None:
             bar.close()
+        self._close_tensorboard()
         if self.rank == 0:
             self.write_summary()
         return {"steps": self.step, "seconds": time.perf_counter() - t0}
@@ -327,6 +353,23 @@ class Trainer:
                 "device": str(self.device),
             },
         )
+
+
+def tensorboard_writer_class():
+    """``torch.utils.tensorboard.SummaryWriter``, imported only when ``--tensorboard`` asks.
+
+    Raises:
+        ImportError: the ``tensorboard`` package is not installed.
+    """
+    try:
+        import tensorboard  # noqa: F401  torch's writer needs it
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError as err:
+        raise ImportError(
+            "--tensorboard needs the tensorboard package: pip install tensorboard "
+            "(or the project's sim extra)"
+        ) from err
+    return SummaryWriter
 
 
 def write_loss_plot(path: Path, history: list[dict[str, float]]) -> None:
@@ -435,11 +478,18 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="where a finished run's policy is exported (None: RUN_DIR/policy)",
     )
+    ap.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also write the logged scalars to RUN_DIR/tensorboard (needs tensorboard)",
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
+    if args.tensorboard:
+        tensorboard_writer_class()  # fail before any work when tensorboard is missing
     device = setup_device(args.device)
     rank, world = _dist()
     log = _log if rank == 0 else _quiet
@@ -459,7 +509,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             log_every=args.log_every,
             checkpoint_every=args.checkpoint_every,
         )
-    trainer = Trainer(policy, data, cfg, args.run_dir, device=device)
+    trainer = Trainer(policy, data, cfg, args.run_dir, device=device, tensorboard=args.tensorboard)
     if ckpt is not None:
         trainer.load(ckpt)
         log(f"resumed from {ckpt} at step {trainer.step}/{cfg.steps}")
