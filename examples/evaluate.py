@@ -5,7 +5,8 @@ runs
 ``episodes`` rollouts per task on layout seeds ``eval_seed_offset + k`` (training uses seeds
 from 0, evaluation from 100000 by default), counts an episode as a success when
 ``info['success']`` is reached within ``max_steps``, and writes a per-task table
-(Markdown), JSON and a GIF of the first rollout of each task.
+(Markdown), JSON and a GIF of the first rollout of each task (with ``--mp4`` also an mp4 of
+the same frames, ``videos/TASK.mp4``, through imageio's ffmpeg plugin ``imageio-ffmpeg``).
 
 The policy sees what it was trained on: the rendered views (main, wrist, and the side views
 whose latents feed G3T), the instruction and the proprioception ``obs[:4]``; never the
@@ -133,9 +134,11 @@ def evaluate(
     max_steps: int = 500,
     out: Path | None = None,
     gifs: bool = True,
+    videos: bool = False,
     log=print,
 ) -> dict[str, Any]:
-    """Success rate per task over ``episodes`` unseen layouts; writes table/JSON/GIFs to ``out``."""
+    """Success rate per task over ``episodes`` unseen layouts; writes table/JSON/GIFs (and
+    with ``videos`` mp4s of the same frames) to ``out``."""
     policy.eval()
     per_task: dict[str, dict[str, Any]] = {}
     t0 = time.perf_counter()
@@ -151,11 +154,13 @@ def evaluate(
                 tokenizer=tokenizer,
                 phrasing=k,
                 max_steps=max_steps,
-                record=gifs and out is not None and k == 0,
+                record=(gifs or videos) and out is not None and k == 0,
                 seed=k,
             )
-            if r["frames"]:
+            if r["frames"] and gifs:
                 _write_gif(out / "gifs" / f"{task}.gif", r["frames"], r["success"])
+            if r["frames"] and videos:
+                write_mp4(out / "videos" / f"{task}.mp4", _clip_frames(r["frames"], r["success"]))
             results.append({k2: v for k2, v in r.items() if k2 != "frames"})
         rate = sum(r["success"] for r in results) / len(results)
         per_task[task] = {
@@ -195,10 +200,12 @@ def format_table(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_gif(path: Path, frames: list[np.ndarray], success: bool) -> None:
-    import imageio.v2 as imageio
+FRAME_SECONDS = 0.08  # per frame of a GIF or mp4 (every second environment step)
 
-    path.parent.mkdir(parents=True, exist_ok=True)
+
+def _clip_frames(frames: list[np.ndarray], success: bool) -> list[np.ndarray]:
+    """The frames of a rollout's GIF or video: every second one, and on success the last one
+    three more times with a green border."""
     frames = frames[::2]
     if success:  # a green border on the last frame marks success
         last = frames[-1].copy()
@@ -209,7 +216,73 @@ def _write_gif(path: Path, frames: list[np.ndarray], success: bool) -> None:
             (0, 200, 0),
         )
         frames = [*frames, last, last, last]
-    imageio.mimsave(path, frames, duration=0.08, loop=0)
+    return frames
+
+
+def _write_gif(path: Path, frames: list[np.ndarray], success: bool) -> None:
+    import imageio.v2 as imageio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, _clip_frames(frames, success), duration=FRAME_SECONDS, loop=0)
+
+
+def _imageio_ffmpeg():
+    try:
+        import imageio_ffmpeg
+    except ImportError as err:
+        raise ImportError(
+            "mp4 videos need the imageio-ffmpeg package: pip install imageio-ffmpeg "
+            "(or the project's sim extra)"
+        ) from err
+    return imageio_ffmpeg
+
+
+def write_mp4(path: Path, frames: list[np.ndarray], *, fps: float = 1 / FRAME_SECONDS) -> Path:
+    """Write ``frames`` as an H.264 mp4 (yuv420p, which any player shows).
+
+    Args:
+        path: the ``.mp4`` file; its folder is created.
+        frames: ``[H, W, 3]`` uint8 RGB frames, all of one shape. An odd ``H`` or ``W`` is
+            padded by one repeated edge row or column (yuv420p needs even sizes).
+        fps: frames per second.
+
+    Raises:
+        ValueError: no frames, frames that are not ``[H, W, 3]`` uint8 or differ in shape.
+        ImportError: ``imageio-ffmpeg`` is not installed.
+    """
+    if not frames:
+        raise ValueError("frames must hold at least one [H, W, 3] uint8 frame; got none")
+    first = np.asarray(frames[0])
+    for i, f in enumerate(frames):
+        f = np.asarray(f)
+        if f.dtype != np.uint8 or f.ndim != 3 or f.shape[2] != 3 or f.shape != first.shape:
+            raise ValueError(
+                f"frames must be [H, W, 3] uint8 of one shape {first.shape}; "
+                f"frame {i} is {f.shape} {f.dtype}"
+            )
+    _imageio_ffmpeg()
+    import imageio.v2 as imageio
+
+    h, w = first.shape[:2]
+    pad = ((0, h % 2), (0, w % 2), (0, 0))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".partial.mp4")
+    writer = imageio.get_writer(
+        tmp,
+        format="FFMPEG",
+        fps=fps,
+        codec="libx264",
+        pixelformat="yuv420p",
+        macro_block_size=2,
+    )
+    try:
+        for f in frames:
+            writer.append_data(np.pad(np.asarray(f), pad, mode="edge"))
+    finally:
+        writer.close()
+    tmp.replace(path)
+    return path
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -230,6 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--no-gif", action="store_true", help="skip the rollout GIFs")
     ap.add_argument(
+        "--mp4", action="store_true", help="also write mp4 videos of the same frames (ffmpeg)"
+    )
+    ap.add_argument(
         "--device", type=device_arg, default=default_device(), help="cpu, cuda or cuda:N"
     )
     return ap
@@ -237,6 +313,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
+    if args.mp4:
+        _imageio_ffmpeg()  # fail before any rollout when the plugin is missing
     policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval().to(args.device)
     cfg = policy.cfg
     tasks = tuple(args.tasks or cfg.tasks)
@@ -255,6 +333,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         max_steps=args.max_steps,
         out=args.out or args.policy.parent / "eval",
         gifs=not args.no_gif,
+        videos=args.mp4,
     )
     print(json.dumps({"mean_success_rate": report["mean_success_rate"]}))
     return report

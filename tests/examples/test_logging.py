@@ -107,3 +107,126 @@ def test_importing_the_scripts_loads_no_tensorboard_or_imageio():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def _known_frames(n: int = 10, h: int = 48, w: int = 64) -> list:
+    """Flat frames whose colour changes from frame to frame, easy on a lossy codec."""
+    import numpy as np
+
+    return [
+        np.broadcast_to(np.array([20 * k, 255 - 20 * k, 128], dtype=np.uint8), (h, w, 3)).copy()
+        for k in range(n)
+    ]
+
+
+def _read_video(path: Path):
+    import imageio.v2 as imageio
+    import numpy as np
+
+    reader = imageio.get_reader(path, format="FFMPEG")
+    try:
+        # len(reader) is inf for ffmpeg streams, so list(reader) would not do
+        return np.stack([f for f in reader]), reader.get_meta_data()["fps"]
+    finally:
+        reader.close()
+
+
+def test_mp4_round_trip_keeps_frames_shape_and_colours(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    import numpy as np
+
+    from examples.evaluate import FRAME_SECONDS, write_mp4
+
+    frames = _known_frames()
+    path = write_mp4(tmp_path / "videos" / "task.mp4", frames)
+    assert path == tmp_path / "videos" / "task.mp4" and list(path.parent.iterdir()) == [path]
+    got, fps = _read_video(path)
+    assert got.shape == (10, 48, 64, 3) and got.dtype == np.uint8
+    assert fps == pytest.approx(1 / FRAME_SECONDS)
+    err = np.abs(got.astype(int) - np.stack(frames).astype(int))
+    assert err.mean() < 4 and err.max() < 24  # lossy, but each frame keeps its colour
+    # frame k is told apart from its neighbours (order kept)
+    means = got.reshape(10, -1, 3).mean(1)
+    assert np.all(np.diff(means[:, 0]) > 10) and np.all(np.diff(means[:, 1]) < -10)
+
+
+def test_mp4_of_odd_sized_frames_pads_one_edge_row_and_column(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    from examples.evaluate import write_mp4
+
+    got, _ = _read_video(write_mp4(tmp_path / "odd.mp4", _known_frames(3, 45, 63)))
+    assert got.shape == (3, 46, 64, 3)
+
+
+def test_mp4_and_gif_hold_the_same_frames(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio.v2 as imageio
+    import numpy as np
+
+    from examples.evaluate import _clip_frames, _write_gif, write_mp4
+
+    frames = _known_frames(9)
+    _write_gif(tmp_path / "t.gif", frames, success=True)
+    write_mp4(tmp_path / "t.mp4", _clip_frames(frames, success=True))
+    gif = np.stack(imageio.mimread(tmp_path / "t.gif"))[..., :3]
+    mp4, _ = _read_video(tmp_path / "t.mp4")
+    assert len(mp4) == 5 + 3  # every second frame, then the success border three times
+    # the GIF writer merges the three identical last frames into one longer frame
+    assert len(gif) == 6
+    # lossy: the 3-pixel border loses most to 4:2:0 chroma subsampling
+    assert np.abs(gif.astype(int) - mp4[:6].astype(int)).mean() < 12
+    assert np.abs(mp4[5:].astype(int) - gif[-1].astype(int)).mean() < 12
+    assert mp4[-1, 24, 0].tolist() == pytest.approx([0, 200, 0], abs=30)  # the green border
+
+
+def test_bad_frames_and_a_missing_plugin_are_named(tmp_path, monkeypatch):
+    import numpy as np
+
+    from examples.evaluate import main, write_mp4
+
+    with pytest.raises(ValueError, match="at least one"):
+        write_mp4(tmp_path / "x.mp4", [])
+    bad = [np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4, 3), np.float32)]
+    with pytest.raises(ValueError, match=r"frame 1 is \(4, 4, 3\) float32"):
+        write_mp4(tmp_path / "x.mp4", bad)
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)
+    with pytest.raises(ImportError, match="pip install imageio-ffmpeg"):
+        write_mp4(tmp_path / "x.mp4", _known_frames(2))
+    with pytest.raises(ImportError, match="imageio-ffmpeg"):
+        main(["--policy", str(tmp_path / "absent"), "--mp4", "--device", "cpu"])
+
+
+def test_evaluate_writes_an_mp4_beside_each_gif(tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("metaworld") is None:  # importing it here would pick MuJoCo's GL
+        pytest.skip("needs metaworld (the sim extra)")
+    pytest.importorskip("imageio_ffmpeg")
+    import imageio.v2 as imageio
+
+    from examples.evaluate import evaluate
+    from examples.metaworld.dataset import InstructionTokenizer, Normalizer
+    from examples.metaworld.env import MetaWorldCameras
+
+    from ._tiny import tiny_policy
+
+    tokenizer = InstructionTokenizer()
+    policy = tiny_policy(vocab_size=tokenizer.vocab_size).eval()
+    stats = {k: {"q01": [-1.0] * 4, "q99": [1.0] * 4} for k in ("action", "proprio")}
+    task = policy.cfg.tasks[0]
+    evaluate(
+        policy,
+        (task,),
+        episodes=1,
+        rig=MetaWorldCameras(image_size=32),
+        normalizer=Normalizer(stats, clip=False),
+        tokenizer=tokenizer,
+        max_steps=6,
+        out=tmp_path,
+        videos=True,
+        log=lambda msg: None,
+    )
+    gif = imageio.mimread(tmp_path / "gifs" / f"{task}.gif")
+    mp4, _ = _read_video(tmp_path / "videos" / f"{task}.mp4")
+    assert len(mp4) == 3  # every second of 6 frames (no success in 6 steps)
+    assert len(gif) <= len(mp4) and mp4.shape[1:3] == gif[0].shape[:2]
