@@ -59,26 +59,27 @@ from examples.benchmarks.g3t_speed import peak_step_memory
 from examples.features import TrainingSet, instruction_table
 from examples.metaworld.dataset import InstructionTokenizer
 from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
-from examples.policy import IMAGE_VIEWS, SIDE_VIEWS, MultiViewVLAPolicy, PolicyConfig
+from examples.policy import (
+    IMAGE_VIEWS,
+    SIDE_VIEWS,
+    TINY_POLICY,
+    MultiViewVLAPolicy,
+    PolicyConfig,
+)
 from examples.train import TrainConfig, Trainer
 
 PATHS = ("float32", "bf16", "bf16_math", "compile", "compile_bf16")
 STAGES = ("semantic", "geometry_encoder", "view_source", "g3t", "fusion", "head_setup")
 # the tiny policy of --quick (seconds on one core)
-QUICK = dict(
-    image_size=32,
-    semantic_dim=32,
-    semantic_depth=1,
-    semantic_heads=2,
-    g3t_dim=32,
-    g3t_heads=2,
-    fusion_heads=2,
-    head_hidden_dim=32,
-    head_depth=1,
-    head_heads=2,
-    geometry_encoder={"dim": 32, "depth": 1, "num_heads": 2},
-    view_encoder={"width": 8},
-)
+QUICK = {
+    **{
+        k: v
+        for k, v in TINY_POLICY.items()
+        if k
+        not in ("patch_size", "horizon", "n_action_steps", "vocab_size", "max_text_len", "tasks")
+    },
+    "head_depth": 1,
+}
 
 
 def policy_config(*, quick: bool = False, view_source: str = "rendered") -> dict[str, Any]:
