@@ -133,6 +133,7 @@ def evaluate_stage(
         normalizer=Normalizer(cfg.stats, clip=False),
         tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         out=out,
+        videos=True,  # mp4s beside the GIFs
         log=log,
     )
 
