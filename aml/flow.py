@@ -85,10 +85,11 @@ def _float(x: Tensor) -> Tensor:
 def _check_time(t: Tensor, name: str = "t") -> None:
     """Raise ``ValueError`` unless every entry of ``t`` lies in ``[0, 1]`` (NaN does not).
 
-    Meta tensors carry no values and pass; the check costs one device-to-host sync.
+    Meta tensors carry no values and pass, as do traces under ``torch.compile``; eagerly the
+    check costs one device-to-host sync.
     """
-    if t.device.type == "meta" or t.numel() == 0:
-        return
+    if t.device.type == "meta" or t.numel() == 0 or torch.compiler.is_compiling():
+        return  # no values to read (or, while compiling, no graph break for one)
     if not bool(((t >= 0) & (t <= 1)).all()):
         tf = t.detach().double()
         raise ValueError(

@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from examples.devices import default_device
 from geometry.io.atomic import atomic_write, read_json, write_json
 
 __all__ = [
@@ -35,11 +36,6 @@ __all__ = [
 ]
 
 KEYS = ("command", "config", "environment", "results", "seconds")
-
-
-def default_device() -> str:
-    """``"cuda"`` when a GPU is visible, else ``"cpu"``."""
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def parser(
