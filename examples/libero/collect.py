@@ -1,0 +1,298 @@
+"""Scripted-expert demonstrations on LIBERO, in the Meta-World collection's format.
+
+Glossary: ``T`` recorded steps, ``T'`` frames with images (``t % frame_stride == 0``),
+``H = W`` the image side, ``S`` the simulator state's width.
+
+One episode per (task, init state), ``episodes/<task>_<init:04d>.safetensors``:
+
+=============== ===================== ==================================================
+``state``       float32 [T, 9]        robot state before step t (:func:`proprio`)
+``sim_state``   float64 [T, S]        the simulator's flattened state before step t
+``action``      float32 [T, 7]        expert action at step t (OSC_POSE deltas, gripper)
+``success``     bool [T]              the environment's ``check_success()`` after step t
+``frame_index`` int64 [T']            the steps t that have images
+``rgb_<view>``  uint8 [T', 3, H, W]   main (agentview), wrist, left, right at state t
+``depth_main``  float16 [T', H, W]    main view depth in metres
+=============== ===================== ==================================================
+
+The manifest holds what :class:`examples.metaworld.dataset.ChunkDataset` reads (``rig``,
+``tasks``, ``instructions`` from the BDDL files, ``proprio_dim``, ``views``, one entry per
+episode), so the same data set class trains on both simulators. Episodes already on disk are
+skipped: a killed collection continues where it stopped. Images come from the fast renderer
+(:mod:`examples.libero.render`); evaluate with the same one.
+
+CLI (in the LIBERO environment, ``.venv-libero``)::
+
+    python -m examples.libero.collect --suite libero_object --episodes 50 \\
+        --out outputs/libero/object --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from examples.libero.env import LiberoEnv, proprio, suite_tasks
+from examples.libero.expert import run_expert
+from examples.libero.render import LiberoCameras, LiberoRenderer
+from examples.metaworld.collect import (
+    EPISODE_DIR,
+    _entry_from_file,
+    episode_file_name,
+    format_table,
+    summarize,
+)
+from examples.metaworld.dataset import MANIFEST_NAME
+from geometry.io.atomic import read_json, save_tensors, write_json
+
+__all__ = ["VIEWS", "collect", "main", "record_episode"]
+
+FORMAT_VERSION = 1
+VIEWS = ("main", "left", "right", "wrist")
+_SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success")
+
+
+def record_episode(
+    env: LiberoEnv,
+    renderer: LiberoRenderer | None,
+    init_index: int,
+    *,
+    frame_stride: int = 1,
+    steps_after_success: int = 10,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Roll the expert out from ``init_index``, recording the module table's arrays (images
+    only with a ``renderer``); ``(arrays, info)`` with ``info`` from :func:`run_expert` plus
+    ``render_seconds``."""
+    states, sims, actions, frame_index = [], [], [], []
+    frames: dict[str, list[np.ndarray]] = {f"rgb_{v}": [] for v in VIEWS}
+    frames["depth_main"] = []
+    clock = {"render": 0.0}
+
+    def on_step(t: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None:
+        states.append(proprio(obs))
+        sims.append(np.asarray(env.sim.get_state().flatten(), dtype=np.float64))
+        actions.append(np.asarray(action, dtype=np.float32))
+        if renderer is not None and t % frame_stride == 0:
+            t0 = time.perf_counter()
+            views = renderer.render((*VIEWS, "depth"))
+            clock["render"] += time.perf_counter() - t0
+            for v in VIEWS:
+                frames[f"rgb_{v}"].append(views[v].transpose(2, 0, 1))
+            frames["depth_main"].append(views["depth"].astype(np.float16))
+            frame_index.append(t)
+
+    info = run_expert(env, init_index, steps_after_success=steps_after_success, on_step=on_step)
+    arrays = {
+        "state": np.stack(states),
+        "sim_state": np.stack(sims),
+        "action": np.stack(actions),
+        "success": np.asarray(info.pop("successes"), dtype=bool),
+    }
+    if renderer is not None:
+        arrays["frame_index"] = np.asarray(frame_index, dtype=np.int64)
+        arrays.update({k: np.ascontiguousarray(np.stack(v)) for k, v in frames.items()})
+    return arrays, {**info, "render_seconds": clock["render"]}
+
+
+# One env and renderer per worker process, kept while consecutive jobs share the task.
+_WORKER: dict[str, Any] = {}
+
+
+def _worker(suite: str, task: int, rig: LiberoCameras) -> tuple[LiberoEnv, LiberoRenderer]:
+    if _WORKER.get("key") != (suite, task, rig):
+        _close_worker()
+        env = LiberoEnv(suite, task)
+        _WORKER.update(key=(suite, task, rig), env=env, renderer=LiberoRenderer(env, rig))
+    return _WORKER["env"], _WORKER["renderer"]
+
+
+def _close_worker() -> None:
+    if "env" in _WORKER:
+        _WORKER["renderer"].close()
+        _WORKER["env"].close()
+    _WORKER.clear()
+
+
+def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    rig = LiberoCameras.from_dict(job["rig"])
+    env, renderer = _worker(job["suite"], job["task_index"], rig)
+    arrays, info = record_episode(
+        env,
+        renderer,
+        job["init_index"],
+        frame_stride=job["frame_stride"],
+        steps_after_success=job["steps_after_success"],
+    )
+    entry = {
+        "task": job["task"],
+        "task_index": job["task_index"],
+        "init_index": job["init_index"],
+        "layout_seed": job["init_index"],
+        "length": info["length"],
+        "num_frames": len(arrays["frame_index"]),
+        "success": info["success"],
+        "first_success": info["first_success"],
+        "phases": info["phases"],
+        "file": job["file"],
+        "render_seconds": round(info["render_seconds"], 4),
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
+    metadata = {"format_version": str(FORMAT_VERSION), "entry": json.dumps(entry, sort_keys=True)}
+    tensors = {k: torch.from_numpy(v) for k, v in arrays.items()}
+    save_tensors(Path(job["out_dir"]) / job["file"], tensors, metadata=metadata)
+    return entry
+
+
+def collect(
+    suite: str,
+    episodes_per_task: int,
+    out_dir: str | Path,
+    *,
+    tasks: Sequence[int] | None = None,
+    rig: LiberoCameras = LiberoCameras(),  # noqa: B008  (frozen dataclass: immutable default)
+    frame_stride: int = 2,
+    workers: int = 1,
+    progress: bool = True,
+    steps_after_success: int = 10,
+) -> dict[str, Any]:
+    """Collect the expert's episodes from init states ``0 .. episodes_per_task - 1`` of each
+    task (indices into the suite; default all) into ``out_dir``; resumable.
+
+    Returns:
+        The manifest (``suite``, ``rig``, ``frame_stride``, ``tasks``, ``instructions``,
+        ``proprio_dim``, ``views``, ``episodes``). Failed expert episodes are kept and marked
+        ``success: False`` (training uses the successful ones).
+    """
+    listing = suite_tasks(suite)
+    tasks = list(range(len(listing))) if tasks is None else [int(t) for t in tasks]
+    bad = [t for t in tasks if not 0 <= t < len(listing)]
+    if bad or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be distinct indices in [0, {len(listing)}); got {tasks}")
+    if not 1 <= episodes_per_task <= 50:
+        raise ValueError(f"episodes_per_task must be in [1, 50]; got {episodes_per_task}")
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1; got {frame_stride}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1; got {workers}")
+    out = Path(out_dir)
+    (out / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
+    settings = {
+        "suite": suite,
+        "rig": rig.to_dict(),
+        "frame_stride": frame_stride,
+        "steps_after_success": steps_after_success,
+    }
+    path = out / MANIFEST_NAME
+    names = [listing[t].name for t in tasks]
+    if path.exists():
+        manifest = read_json(path)
+        for key in _SETTINGS:
+            if manifest.get(key) != settings[key]:
+                raise ValueError(
+                    f"{path} was collected with {key}={manifest.get(key)!r}, not "
+                    f"{settings[key]!r}; resume with the same settings or use a new out_dir"
+                )
+        if manifest["tasks"] != [t.name for t in listing]:
+            raise ValueError(f"{path} lists other tasks than {suite}")
+    else:
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            **settings,
+            # every task of the suite, so that task_index means the suite's index
+            "tasks": [t.name for t in listing],
+            "instructions": {t.name: [t.instruction] for t in listing},
+            "proprio_dim": 9,
+            "views": list(VIEWS),
+            "episodes": [],
+        }
+    done = {e["file"]: e for e in manifest["episodes"] if (out / e["file"]).exists()}
+    jobs = []
+    for t, name in zip(tasks, names, strict=True):
+        for k in range(episodes_per_task):
+            file = episode_file_name(name, k)
+            if file not in done and (out / file).exists():
+                entry = _entry_from_file(out / file)
+                if entry is not None:
+                    done[file] = entry
+            if file not in done:
+                job = {"task": name, "task_index": t, "init_index": k, "file": file}
+                jobs.append({**job, **settings, "out_dir": str(out)})
+
+    def save() -> None:
+        manifest["episodes"] = sorted(
+            done.values(), key=lambda e: (e["task_index"], e["init_index"])
+        )
+        write_json(path, manifest)
+
+    save()
+    if progress and done:
+        print(f"collect: {len(done)} episodes already in {out}, {len(jobs)} to go", file=sys.stderr)
+
+    def record(i: int, entry: dict[str, Any]) -> None:
+        done[entry["file"]] = entry
+        save()
+        if progress:
+            print(
+                f"[{i + 1}/{len(jobs)}] {entry['task']} init {entry['init_index']}: "
+                f"success={entry['success']} length={entry['length']} {entry['seconds']:.1f}s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    if workers == 1 or len(jobs) <= 1:
+        try:
+            for i, job in enumerate(jobs):
+                record(i, _collect_job(job))
+        finally:
+            _close_worker()
+    else:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(min(workers, len(jobs))) as pool:
+            for i, entry in enumerate(pool.imap(_collect_job, jobs, chunksize=1)):
+                record(i, entry)
+    return manifest
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(
+        prog="python -m examples.libero.collect",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--tasks", type=int, nargs="+", default=None, help="task indices (all)")
+    p.add_argument("--episodes", type=int, default=50, help="init states per task")
+    p.add_argument("--out", required=True, help="collection folder")
+    p.add_argument("--frame-stride", type=int, default=2)
+    p.add_argument("--image-size", type=int, default=LiberoCameras.image_size)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--quiet", action="store_true")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    manifest = collect(
+        args.suite,
+        args.episodes,
+        args.out,
+        tasks=args.tasks,
+        rig=LiberoCameras(image_size=args.image_size),
+        frame_stride=args.frame_stride,
+        workers=args.workers,
+        progress=not args.quiet,
+    )
+    print(format_table(summarize(manifest)))
+    print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")
+    return manifest
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,81 @@
+"""A short end-to-end check of the LIBERO example in its own environment: one expert episode,
+rendered by the fast renderer; prints a JSON report and exits 1 when the expert fails.
+
+    .venv-libero/bin/python -m examples.libero.smoke --suite libero_object --task 0 --init 0
+
+Needs only the simulator side (``bash scripts/setup_libero.sh --sim-only``): no torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from examples.libero.env import LiberoEnv
+from examples.libero.expert import run_expert
+from examples.libero.render import LiberoCameras, LiberoRenderer
+
+VIEWS = ("main", "wrist", "left", "right", "depth")
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(prog="python -m examples.libero.smoke", description=__doc__)
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--task", type=int, default=0)
+    p.add_argument("--init", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--frame-stride", type=int, default=10)
+    p.add_argument("--out", default=None, help="also write the report to this JSON file")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    env = LiberoEnv(args.suite, args.task)
+    made = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    renderer = LiberoRenderer(env, LiberoCameras(image_size=args.image_size))
+    built = time.perf_counter() - t0
+    shapes: dict[str, list[int]] = {}
+    render_s: list[float] = []
+
+    def on_step(t: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None:
+        if t % args.frame_stride == 0:
+            r0 = time.perf_counter()
+            images = renderer.render(VIEWS)
+            render_s.append(time.perf_counter() - r0)
+            shapes.update({k: list(v.shape) for k, v in images.items()})
+
+    t0 = time.perf_counter()
+    result = run_expert(env, args.init, on_step=on_step)
+    episode = time.perf_counter() - t0
+    report = {
+        "suite": args.suite,
+        "task": env.instruction,
+        "init": args.init,
+        "success": result["success"],
+        "length": result["length"],
+        "phases": result["phases"],
+        "make_env_s": round(made, 2),
+        "build_renderer_s": round(built, 2),
+        "decimation": renderer.decimation,
+        "step_ms": round(1e3 * (episode - sum(render_s)) / result["length"], 2),
+        "render_ms": round(1e3 * float(np.mean(render_s)), 2),
+        "image_shapes": shapes,
+    }
+    renderer.close()
+    env.close()
+    print(json.dumps(report, indent=1))
+    if args.out is not None:
+        with open(args.out, "w") as f:
+            json.dump(report, f, indent=1)
+    if not result["success"]:
+        sys.exit(1)
+    return report
+
+
+if __name__ == "__main__":
+    main()

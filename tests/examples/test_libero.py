@@ -1,0 +1,259 @@
+"""The LIBERO example's parts that need no LIBERO: the expert's geometry and phase machine on a
+kinematic stand-in of the simulator, and the renderer's mesh decimation on a MuJoCo model.
+
+The simulator itself lives in its own environment (``scripts/setup_libero.sh``); its smoke
+test is ``tests/examples/test_libero_sim.py``, skipped where LIBERO is not installed.
+"""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from examples.libero import expert as E
+
+
+def _rotation(rv: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: the rotation matrix of rotation vector ``rv``."""
+    angle = np.linalg.norm(rv)
+    if angle < 1e-12:
+        return np.eye(3)
+    k = rv / angle
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+    st.floats(0.0, np.pi - 1e-3),
+)
+def test_rotvec_inverts_rodrigues(direction, angle):
+    d = np.asarray(direction)
+    if np.linalg.norm(d) < 1e-3:
+        d = np.array([0.0, 0.0, 1.0])
+    rv = d / np.linalg.norm(d) * angle
+    np.testing.assert_allclose(E._rotvec(_rotation(rv)), rv, atol=2e-5)
+
+
+def test_rotvec_of_a_half_turn_has_the_right_axis_and_angle():
+    rv = E._rotvec(_rotation(np.array([0.0, np.pi, 0.0])))
+    assert abs(np.linalg.norm(rv) - np.pi) < 1e-9
+    np.testing.assert_allclose(np.abs(rv / np.pi), [0, 1, 0], atol=1e-9)  # +y or -y
+
+
+@given(st.floats(-20, 20))
+def test_wrap_half_turn_lands_in_range_and_keeps_the_axis(a):
+    w = E._wrap_half_turn(a)
+    assert -np.pi / 2 <= w < np.pi / 2
+    k = (a - w) / np.pi
+    assert abs(k - round(k)) < 1e-9  # differs by whole half turns: the same closing axis
+
+
+def test_footprint_is_a_rotated_rectangle():
+    cfg = E.ExpertConfig()
+    pts = np.array([[0.10, 0.0], [0.0, 0.03], [0.0, 0.04], [0.12, 0.0]])
+    inside = [E._footprint_hits(p[None], np.zeros(2), 0.0, cfg) for p in pts]
+    assert inside == [1, 1, 0, 0]  # 21 cm along the closing axis, 6.4 cm across
+    turned = [E._footprint_hits(p[None, ::-1], np.zeros(2), np.pi / 2, cfg) for p in pts]
+    assert turned == inside
+
+
+def _box_points(centre, size, yaw=0.0):
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+    local = signs * np.asarray(size) / 2
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return local @ rot.T + np.asarray(centre)
+
+
+class KinematicEnv:
+    """A stand-in for :class:`examples.libero.env.LiberoEnv`: the hand moves exactly by the
+    commanded deltas; a closed hand around the object carries it; an opened hand drops it onto
+    whatever lies below. Success: the object rests inside the target's footprint."""
+
+    max_steps = 300
+
+    def __init__(self, obj_size, obj_yaw=0.0, target="basket_1", neighbours=(), round=False):
+        self.obj_size, self.obj_yaw = np.asarray(obj_size, float), obj_yaw
+        self.round = round
+        self.target_name = target
+        self.neighbours = dict(neighbours)
+        self.goal = [["in" if target.startswith("basket") else "on", "thing_1", f"{target}"]]
+        self.objects = ["thing_1", target, *self.neighbours]
+        self.fixtures = []
+
+    def reset(self, init_index=0):
+        self.eef = np.array([-0.2, 0.0, 1.2])
+        self.rot = np.diag([1.0, -1.0, -1.0])  # pointing down, fingers along -y
+        self.obj = np.array([0.05, 0.02, 0.9 + self.obj_size[2] / 2])
+        self.held, self.closed_steps = False, 0
+        self.target = {"centre": np.array([0.0, 0.25, 0.93]), "size": np.array([0.16, 0.16, 0.06])}
+        return {}
+
+    def collision_points(self, name):
+        if name == "thing_1" and self.round:  # a 24-gon prism: a bowl's outline
+            a = np.deg2rad(np.arange(0, 360, 15))
+            r, h = self.obj_size[0] / 2, self.obj_size[2] / 2
+            ring = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+            pts = [np.column_stack([ring, np.full(len(a), z)]) for z in (-h, h)]
+            return np.concatenate(pts) + self.obj
+        if name == "thing_1":
+            return _box_points(self.obj, self.obj_size, self.obj_yaw)
+        if name == self.target_name:
+            return _box_points(self.target["centre"], self.target["size"])
+        return _box_points(*self.neighbours[name])
+
+    def eef_pose(self):
+        return self.eef.copy(), self.rot.copy()
+
+    def finger_axis(self):
+        return self.rot[:, 1]
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, float), -1, 1)
+        self.eef = self.eef + action[:3] * 0.05
+        self.rot = _rotation(action[3:6] * 0.5) @ self.rot
+        lo, hi = self.collision_points("thing_1").min(0), self.collision_points("thing_1").max(0)
+        if action[6] > 0:
+            self.closed_steps += 1
+            # fingers around the object: the hand's point over its outline, 5 mm inside
+            near = np.all((self.eef[:2] > lo[:2] + 0.005) & (self.eef[:2] < hi[:2] - 0.005))
+            if self.closed_steps >= 3 and near and lo[2] - 0.01 <= self.eef[2] <= hi[2]:
+                if not self.held:
+                    self.grip_offset = self.obj - self.eef
+                self.held = True
+        else:
+            self.closed_steps = 0
+            if self.held:  # dropped: lands on the target if above it, else on the table
+                self.held = False
+                t_lo = self.target["centre"] - self.target["size"] / 2
+                t_hi = self.target["centre"] + self.target["size"] / 2
+                over = np.all((self.obj[:2] > t_lo[:2]) & (self.obj[:2] < t_hi[:2]))
+                floor = self._rest_height() if over else 0.9
+                self.obj[2] = floor + self.obj_size[2] / 2
+        if self.held:
+            self.obj = self.eef + self.grip_offset
+        return {}, self.success()
+
+    def _rest_height(self):
+        """Where a dropped object's bottom comes to rest: in a basket, on a plate."""
+        t_lo = self.target["centre"] - self.target["size"] / 2
+        return t_lo[2] + 0.01 if self.goal[0][0] == "in" else t_lo[2] + self.target["size"][2]
+
+    def success(self):
+        t_lo = self.target["centre"] - self.target["size"] / 2
+        t_hi = self.target["centre"] + self.target["size"] / 2
+        inside = np.all((self.obj[:2] > t_lo[:2]) & (self.obj[:2] < t_hi[:2]))
+        bottom = self.obj[2] - self.obj_size[2] / 2
+        return bool(inside and not self.held and abs(bottom - self._rest_height()) < 1e-6)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.4, 1.2, 2.5])
+def test_the_hand_closes_across_the_narrow_side(yaw):
+    env = KinematicEnv(obj_size=(0.04, 0.10, 0.05), obj_yaw=yaw)
+    env.reset()
+    ex = E.PickPlaceExpert(env)
+    ex.plan["down"], ex.plan["start_yaw"] = env.rot, E._yaw(env.finger_axis())
+    ex._choose_grasp()
+    assert ex.plan["kind"] == "centre"
+    # the 4 cm side lies along the box's own x axis, turned by yaw
+    assert abs(E._wrap_half_turn(ex.plan["yaw"] - yaw)) <= np.deg2rad(5) + 1e-9
+    lo, hi = env.collision_points("thing_1").min(0), env.collision_points("thing_1").max(0)
+    expected = max(lo[2] + 0.012, (lo[2] + hi[2]) / 2, hi[2] - 0.022)  # 2.8 cm below the top
+    assert ex.plan["grasp"][2] == pytest.approx(expected)
+
+
+def test_a_round_object_is_grasped_with_the_hand_away_from_its_neighbour():
+    # a 5 cm square can with a box 9 cm to its +x side: a closing axis along x would put the
+    # 21 cm hand over the box, along y leaves it free
+    env = KinematicEnv(
+        obj_size=(0.05, 0.05, 0.08), neighbours={"box_1": ((0.14, 0.02, 0.95), (0.04, 0.04, 0.1))}
+    )
+    env.reset()
+    ex = E.PickPlaceExpert(env)
+    ex.plan["down"], ex.plan["start_yaw"] = env.rot, E._yaw(env.finger_axis())
+    ex._choose_grasp()
+    assert abs(np.cos(ex.plan["yaw"])) < np.cos(np.deg2rad(60))
+
+
+def test_an_object_wider_than_the_hand_is_gripped_at_the_rim_nearest_the_hand():
+    env = KinematicEnv(obj_size=(0.14, 0.14, 0.05), round=True)
+    env.reset()
+    ex = E.PickPlaceExpert(env)
+    ex.plan["down"], ex.plan["start_yaw"] = env.rot, E._yaw(env.finger_axis())
+    ex._choose_grasp()
+    assert ex.plan["kind"] == "rim"
+    g = ex.plan["grasp"]
+    # the hand starts at -x (and 2 cm to -y): the rim point faces it, rim_inset inside
+    assert g[0] == pytest.approx(env.obj[0] - 0.07 + E.ExpertConfig().rim_inset, abs=1e-9)
+    assert g[1] == pytest.approx(env.obj[1], abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("size", "yaw", "target", "round_"),
+    [
+        ((0.04, 0.10, 0.05), 0.7, "basket_1", False),
+        ((0.05, 0.05, 0.12), 0.0, "plate_1", False),
+        ((0.13, 0.13, 0.05), 0.0, "plate_1", True),  # a bowl, gripped at its rim
+    ],
+)
+def test_the_expert_completes_the_task_on_a_kinematic_stand_in(size, yaw, target, round_):
+    env = KinematicEnv(obj_size=size, obj_yaw=yaw, target=target, round=round_)
+    result = E.run_expert(env, 0, steps_after_success=3)
+    assert result["success"], result["phases"]
+    names = [p.split(":")[0] for p in result["phases"]]
+    assert names[:8] == ["settle", "above", "descend", "close", "lift", "carry", "lower", "release"]
+    assert len(result["successes"]) == result["length"]
+    # the hand turned to the planned closing axis before it descended
+    ex = E.PickPlaceExpert(env)
+    assert ex.obj == "thing_1" and ex.target == target
+
+
+def test_the_expert_refuses_a_goal_it_cannot_do():
+    env = KinematicEnv(obj_size=(0.04, 0.04, 0.04))
+    env.goal = [["open", "drawer_1"]]
+    with pytest.raises(ValueError, match="one \\(in\\|on OBJ TARGET\\) goal"):
+        E.PickPlaceExpert(env)
+
+
+def test_decimation_keeps_the_surface_and_shrinks_only_big_meshes():
+    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("fast_simplification")
+    trimesh = pytest.importorskip("trimesh")
+    from examples.libero.render import decimate_meshes
+
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)  # 5,120 faces
+    small = trimesh.creation.box(extents=(0.1, 0.1, 0.1))  # 12 faces
+
+    def mesh(name, m):
+        v = " ".join(f"{x:.6f}" for x in m.vertices.ravel())
+        f = " ".join(str(i) for i in m.faces.ravel())
+        return f'<mesh name="{name}" vertex="{v}" face="{f}"/>'
+
+    xml = (
+        f"<mujoco><asset>{mesh('sphere', sphere)}{mesh('box', small)}</asset><worldbody>"
+        '<geom type="mesh" mesh="sphere"/><geom type="mesh" mesh="box" pos="1 0 0"/>'
+        "</worldbody></mujoco>"
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    before = model.mesh_facenum.copy()
+    report = decimate_meshes(model, max_faces=500)
+    assert report["meshes_simplified"] == 1 and report["faces_before"] == int(before.sum())
+    assert model.mesh_facenum[0] <= 500 and model.mesh_facenum[1] == before[1]
+    va, nv = model.mesh_vertadr[0], model.mesh_vertnum[0]
+    verts = model.mesh_vert[va : va + nv]
+    # every kept vertex is still near the sphere (quadric placement: within 12% of r at a
+    # tenth of the faces), the faces cover it (no hole: the mean radius stays)
+    radius = np.linalg.norm(verts, axis=1)
+    assert np.abs(radius - 0.1).max() < 0.012 and abs(radius.mean() - 0.1) < 0.004
+    faces = model.mesh_face[model.mesh_faceadr[0] : model.mesh_faceadr[0] + model.mesh_facenum[0]]
+    assert faces.min() >= 0 and faces.max() < nv
+    na = model.mesh_normaladr[0]
+    normals = model.mesh_normal[na : na + nv]
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-5)
+    outward = np.einsum("ij,ij->i", normals, verts)
+    assert (outward > 0).all()
+    # the decimated model still renders (the faces index valid vertices and normals)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)

@@ -1,0 +1,48 @@
+"""The LIBERO example in the real simulator, run in LIBERO's own environment.
+
+LIBERO pins MuJoCo 2.3.7 and numpy 1.26, so it lives in ``.venv-libero``
+(``bash scripts/setup_libero.sh --sim-only``, which ``scripts/test.sh`` runs); this test drives
+that interpreter and is skipped where the environment was not made.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PYTHON = ROOT / os.environ.get("LIBERO_VENV", ".venv-libero") / "bin" / "python"
+
+
+@pytest.mark.skipif(not PYTHON.exists(), reason="no LIBERO environment (scripts/setup_libero.sh)")
+def test_the_expert_places_an_object_in_the_basket_and_the_views_render(tmp_path):
+    out = tmp_path / "smoke.json"
+    # the milk carton (task 7): the tallest object, grasped near its top
+    cmd = [str(PYTHON), "-m", "examples.libero.smoke", "--task", "7", "--init", "3"]
+    env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
+    (tmp_path / "cfg").mkdir()
+    done = subprocess.run([*cmd, "--out", str(out)], cwd=ROOT, env=env, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()[-3000:] + done.stdout.decode()[-2000:]
+    report = json.loads(out.read_text())
+    assert report["success"] and report["task"].startswith("pick up the milk")
+    phases = [p.split(":")[0] for p in report["phases"]]
+    assert phases[:8] == [
+        "settle",
+        "above",
+        "descend",
+        "close",
+        "lift",
+        "carry",
+        "lower",
+        "release",
+    ]
+    shapes = report["image_shapes"]
+    assert shapes == {v: [128, 128, 3] for v in ("main", "wrist", "left", "right")} | {
+        "depth": [128, 128]
+    }
+    d = report["decimation"]
+    assert d["meshes_simplified"] > 0 and d["faces_after"] < d["faces_before"] / 3
+    print(json.dumps(report), file=sys.stderr)
