@@ -143,6 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="Euler steps each row is evaluated with; None: the study's (ladder 4, grid 1 4 10)",
     )
+    add(
+        "--first-seed",
+        type=int,
+        default=0,
+        help="seeds FIRST_SEED .. FIRST_SEED + SEEDS - 1 (e.g. a row's second seed alone)",
+    )
     add("--heldout-demos", type=int, default=3, help="held-out demonstrations per task")
     add("--tasks", nargs="+", default=list(TASKS_MT10), help="Meta-World tasks")
     add("--demos", type=int, default=20, help="demonstrations per task")
@@ -530,6 +536,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = start(args)
     if min(args.inference_steps) < 1:
         raise ValueError(f"--inference-steps must be >= 1; got {args.inference_steps}")
+    if args.first_seed < 0:
+        raise ValueError(f"--first-seed must be >= 0; got {args.first_seed}")
     for flag in ("demos", "episodes", "steps", "max_steps", "nproc", "heldout_demos"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
@@ -554,7 +562,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     units: dict[str, list[dict[str, Any]]] = {name: [] for name in args.configs}
     # one (row, seed) at a time, each stored as it finishes; seed-major, so that a study cut
     # short has every row's first seed before any second one
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         for name in args.configs:
             config = {**protocol, "row": name, "options": overrides(name, seed)}
             key = f"{name}_seed{seed}"

@@ -44,6 +44,11 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
     again = ablation.main(argv)  # resumes: nothing is recomputed
     assert again["results"]["rows"] == rows
     assert [p.stat().st_mtime_ns for p in sorted((tmp_path / "units").iterdir())] == stamps
+    # --first-seed shifts the seeds: seed 1 has no unit yet, so a report finds nothing
+    with pytest.raises(SystemExit, match="no finished"):
+        ablation.main([*argv, "--report-only", "--first-seed", "1"])
+    with pytest.raises(ValueError, match="--first-seed"):
+        ablation.main([*argv, "--first-seed", "-1"])
 
 
 @pytest.mark.slow
