@@ -83,6 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
         "into --data (examples.lerobot); its frozen priors come from --frozen-from",
     )
     add(
+        "--collected",
+        action="store_true",
+        help="--data already holds a finished collection (e.g. python -m "
+        "examples.libero.collect): train on it as it is, collect nothing",
+    )
+    add(
         "--camera",
         action="append",
         default=[],
@@ -148,7 +154,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         timings[name] = time.perf_counter() - t0
         return out
 
-    if args.lerobot is not None:
+    if args.collected:
+        if args.lerobot is not None:
+            raise ValueError("--collected and --lerobot both name the training data; pass one")
+        if not (args.data / "manifest.json").exists():
+            raise FileNotFoundError(f"--collected: no manifest.json in --data {args.data}")
+        result = read_json(args.data / "manifest.json")
+    elif args.lerobot is not None:
         cameras = parse_cameras(args.camera)
         result = timed("import", import_stage, args.lerobot, args.data, cameras=cameras, log=_log)
     else:
@@ -178,7 +190,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if last >= STAGES.index("export"):
         policy_dir = result = timed("export", export_stage, args.run, log=_log)
     if last >= STAGES.index("evaluate") and not _simulated(args.data):
-        _log(f"[evaluate] skipped: {args.data} holds no Meta-World tasks to run in the simulator")
+        _log(
+            f"[evaluate] skipped: {args.data} holds no Meta-World tasks to run in the simulator"
+            " (LIBERO: python -m examples.libero.evaluate in .venv-libero)"
+        )
     elif last >= STAGES.index("evaluate"):
         episodes, out = args.eval_episodes, args.run / "eval"
         evaluation = timed(

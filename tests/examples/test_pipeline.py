@@ -206,7 +206,7 @@ def test_a_rollout_is_seeded_locally(tmp_path):
     assert a["inferences"] >= 1
 
 
-def test_prepare_then_train_and_export_through_the_cli(tmp_path):
+def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
     """The stages end to end on a tiny collection: prepare, train, export; rerun skips all."""
     from examples.pipeline import main
 
@@ -226,6 +226,21 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path):
     main(["export", *tiny])  # a restarted job redoes nothing
     assert (run / "prepared.json").stat().st_mtime_ns == prepared
     assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
+
+    # --collected trains on the folder as it is (a LIBERO collection, say): nothing collects
+    import examples.pipeline.cli as cli
+
+    def no_collection(*a, **kw):
+        raise AssertionError("--collected must not collect")
+
+    monkeypatch.setattr(cli, "collect_stage", no_collection)
+    other = ["--data", str(data), "--run", str(tmp_path / "run2"), "--frozen-from", str(run)]
+    main(["prepare", "--collected", *other, "--device", "cpu"])
+    assert (tmp_path / "run2" / "prepared.json").exists()
+    with pytest.raises(FileNotFoundError, match=r"--collected: no manifest\.json"):
+        main(["prepare", "--collected", "--data", str(tmp_path), "--run", str(tmp_path / "r3")])
+    with pytest.raises(ValueError, match="--collected and --lerobot"):
+        main(["prepare", "--collected", *other, "--lerobot", str(tmp_path)])
 
 
 def test_the_default_process_count_follows_the_device(monkeypatch):

@@ -1,0 +1,201 @@
+"""Closed-loop evaluation of an exported policy on LIBERO, the standard protocol.
+
+Per task, one trial from each of the suite's init states (50 in the standard protocol): the
+scene is reset to the init state, the robot waits 10 no-op steps while the objects settle (as
+LIBERO's own evaluation does), then the policy acts until the environment's
+``check_success()`` holds or the suite's step limit passes. The policy sees what it was trained
+on: the main (agentview) and wrist images from the same fast renderer as the demonstrations
+(:mod:`examples.libero.render`), the robot state (:func:`examples.libero.env.proprio`) and the
+task's instruction, through its LeRobot-batch interface, so its actions come back in the
+environment's units.
+
+Writes ``<out>/eval.json`` (per task: successes, steps, seconds; the mean), ``table.md`` and a
+GIF of each task's first trial. Runs in the LIBERO environment with torch (``bash
+scripts/setup_libero.sh``)::
+
+    .venv-libero/bin/python -m examples.libero.evaluate --policy RUN/policy \\
+        --suite libero_object --trials 50 --out RUN/eval_libero --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+WAIT_STEPS = 10
+
+
+def _episode(policy: Any, env: Any, renderer: Any, init: int, frames: list | None) -> dict:
+    import torch
+
+    obs = env.reset(init)
+    policy.reset()
+    for _ in range(WAIT_STEPS):
+        obs, _ = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+    from examples.libero.env import proprio
+
+    history = proprio(obs)
+    for t in range(env.max_steps):
+        images = renderer.render(("main", "wrist"))
+        if frames is not None and t % 4 == 0:
+            frames.append(np.concatenate([images["main"], images["wrist"]], 1))
+        state = proprio(obs)
+        batch: dict[str, Any] = {
+            f"observation.images.{v}": torch.from_numpy(images[v]).permute(2, 0, 1)[None]
+            for v in ("main", "wrist")
+        }
+        s = torch.from_numpy(state)[None]
+        if policy.cfg.proprio_history:  # [previous, current]
+            s = torch.stack([torch.from_numpy(history)[None], s], dim=1)
+        batch["observation.state"] = s
+        batch["task"] = [env.instruction]
+        with torch.inference_mode():
+            action = policy.select_action(batch)[0].float().numpy()
+        history = state
+        obs, success = env.step(np.clip(action, -1.0, 1.0))
+        if success:
+            return {"success": True, "steps": t + 1}
+    return {"success": False, "steps": env.max_steps}
+
+
+def evaluate_task(job: dict[str, Any]) -> dict[str, Any]:
+    """All trials of one task (runs in a worker); its report."""
+    import torch
+
+    torch.set_num_threads(1)
+    from examples.libero.env import LiberoEnv
+    from examples.libero.render import LiberoCameras, LiberoRenderer
+    from examples.policy import MultiViewVLAPolicy
+
+    policy = MultiViewVLAPolicy.from_pretrained(job["policy"]).eval()
+    env = LiberoEnv(job["suite"], job["task"])
+    rig = policy.cfg.rig if policy.cfg.rig.get("kind") == "libero" else {}
+    renderer = LiberoRenderer(env, LiberoCameras.from_dict(rig) if rig else None)
+    t0 = time.perf_counter()
+    results, frames = [], []
+    for init in job["inits"]:
+        results.append(
+            _episode(policy, env, renderer, init, frames if init == job["inits"][0] else None)
+        )
+    out = Path(job["out"])
+    if frames:
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        gif = out / f"task{job['task']:02d}_init{job['inits'][0]}.gif"
+        images[0].save(gif, save_all=True, append_images=images[1:], duration=200, loop=0)
+    renderer.close()
+    env.close()
+    return {
+        "task": job["task"],
+        "instruction": env.instruction,
+        "inits": list(job["inits"]),
+        "successes": [r["success"] for r in results],
+        "steps": [r["steps"] for r in results],
+        "success_rate": float(np.mean([r["success"] for r in results])),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def format_table(report: dict[str, Any]) -> str:
+    lines = ["| task | instruction | trials | success |", "|---|---|---|---|"]
+    for r in report["tasks"]:
+        lines.append(
+            f"| {r['task']} | {r['instruction']} | {len(r['successes'])} | "
+            f"{100 * r['success_rate']:.0f}% |"
+        )
+    lo, hi = report["ci95"]
+    lines.append(
+        f"| mean | | {report['trials']} | **{100 * report['mean_success_rate']:.1f}%** "
+        f"[{100 * lo:.1f}, {100 * hi:.1f}] |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(
+    policy: str | Path,
+    suite: str,
+    *,
+    out: str | Path,
+    tasks: Sequence[int] | None = None,
+    trials: int = 50,
+    workers: int = 1,
+) -> dict[str, Any]:
+    """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task."""
+    from examples.benchmarks.stats import wilson_interval
+    from examples.libero.env import suite_tasks
+    from geometry.io.atomic import atomic_write, write_json
+
+    if not 1 <= trials <= 50:
+        raise ValueError(f"trials must be in [1, 50]; got {trials}")
+    listing = suite_tasks(suite)
+    tasks = list(range(len(listing))) if tasks is None else [int(t) for t in tasks]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [
+        {
+            "policy": str(policy),
+            "suite": suite,
+            "task": t,
+            "inits": list(range(trials)),
+            "out": str(out),
+        }
+        for t in tasks
+    ]
+    if workers == 1:
+        rows = [evaluate_task(j) for j in jobs]
+    else:
+        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+            rows = pool.map(evaluate_task, jobs, chunksize=1)
+    k = sum(sum(r["successes"]) for r in rows)
+    n = sum(len(r["successes"]) for r in rows)
+    report = {
+        "suite": suite,
+        "policy": str(policy),
+        "inputs": "main (agentview) + wrist RGB, instruction, robot state; side-view latents "
+        "as the policy's view_source says",
+        "wait_steps": WAIT_STEPS,
+        "tasks": rows,
+        "trials": n,
+        "mean_success_rate": k / n,
+        "ci95": list(wilson_interval(k, n)),
+    }
+    write_json(out / "eval.json", report)
+    table = format_table(report)
+    atomic_write(out / "table.md", lambda tmp: Path(tmp).write_text(table))
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(
+        prog="python -m examples.libero.evaluate",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--policy", required=True, help="an exported policy folder")
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--tasks", type=int, nargs="+", default=None)
+    p.add_argument("--trials", type=int, default=50, help="init states per task")
+    p.add_argument("--out", required=True)
+    p.add_argument("--workers", type=int, default=1)
+    args = p.parse_args(argv)
+    report = evaluate(
+        args.policy,
+        args.suite,
+        out=args.out,
+        tasks=args.tasks,
+        trials=args.trials,
+        workers=args.workers,
+    )
+    print(format_table(report))
+    return report
+
+
+if __name__ == "__main__":
+    main()
