@@ -57,6 +57,7 @@ nav:
       - "Tutorial: the Meta-World policy": policy.md
       - "Speed of the Meta-World policy": speed.md
       - LeRobot data sets: lerobot.md
+      - LIBERO: libero.md
   - "The paper's claims": claims.md
   - Results: results.md
   - API:

@@ -54,7 +54,7 @@ from examples.metaworld.collect import (
 from examples.metaworld.dataset import MANIFEST_NAME
 from geometry.io.atomic import read_json, save_tensors, write_json
 
-__all__ = ["VIEWS", "collect", "main", "record_episode"]
+__all__ = ["VIEWS", "collect", "expert_table", "main", "record_episode", "write_summary"]
 
 FORMAT_VERSION = 1
 VIEWS = ("main", "left", "right", "wrist")
@@ -277,6 +277,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--image-size", type=int, default=LiberoCameras.image_size)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
+    p.add_argument(
+        "--summary",
+        default=None,
+        help="also write the expert's table (expert.json, table.md) into this folder",
+    )
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     manifest = collect(
@@ -291,7 +296,67 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     print(format_table(summarize(manifest)))
     print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")
+    if args.summary is not None:
+        write_summary(manifest, Path(args.summary))
     return manifest
+
+
+def expert_table(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The expert's success per task over the collected init states, with a Wilson 95%
+    interval for the mean, the mean episode length and the collection time."""
+    from examples.benchmarks.stats import wilson_interval
+
+    rows = []
+    for i, task in enumerate(manifest["tasks"]):
+        eps = [e for e in manifest["episodes"] if e["task"] == task]
+        if eps:
+            rows.append(
+                {
+                    "task_index": i,
+                    "instruction": manifest["instructions"][task][0],
+                    "episodes": len(eps),
+                    "successes": sum(e["success"] for e in eps),
+                    "mean_length": float(np.mean([e["length"] for e in eps])),
+                    "seconds": float(sum(e["seconds"] for e in eps)),
+                    "render_ms_per_frame": 1e3
+                    * sum(e["render_seconds"] for e in eps)
+                    / max(sum(e["num_frames"] for e in eps), 1),
+                }
+            )
+    k, n = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+    return {
+        "suite": manifest["suite"],
+        "rig": manifest["rig"],
+        "rows": rows,
+        "successes": k,
+        "episodes": n,
+        "ci95": list(wilson_interval(k, n)) if n else None,
+        "seconds": float(sum(r["seconds"] for r in rows)),
+    }
+
+
+def write_summary(manifest: dict[str, Any], out: Path) -> dict[str, Any]:
+    """``expert.json`` and ``table.md`` of :func:`expert_table` under ``out``."""
+    doc = expert_table(manifest)
+    lines = [
+        "| task | instruction | init states | expert success | mean length | collection s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in doc["rows"]:
+        lines.append(
+            f"| {r['task_index']} | {r['instruction']} | {r['episodes']} | "
+            f"{r['successes']}/{r['episodes']} | {r['mean_length']:.0f} | {r['seconds']:.0f} |"
+        )
+    if doc["episodes"]:
+        lo, hi = doc["ci95"]
+        lines.append(
+            f"| all | | {doc['episodes']} | **{doc['successes']}/{doc['episodes']}** "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}]% | | {doc['seconds']:.0f} |"
+        )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "expert.json", doc)
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    return doc
 
 
 if __name__ == "__main__":

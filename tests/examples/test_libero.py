@@ -257,3 +257,35 @@ def test_decimation_keeps_the_surface_and_shrinks_only_big_meshes():
     # the decimated model still renders (the faces index valid vertices and normals)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
+
+
+def test_the_expert_table_counts_each_task_and_pools_a_wilson_interval(tmp_path):
+    from examples.benchmarks.stats import wilson_interval
+    from examples.libero.collect import write_summary
+
+    def ep(task, ok, length):
+        return {
+            "task": task,
+            "success": ok,
+            "length": length,
+            "seconds": 2.0,
+            "render_seconds": 0.5,
+            "num_frames": 10,
+        }
+
+    manifest = {
+        "suite": "libero_object",
+        "rig": {"kind": "libero"},
+        "tasks": ["a", "b", "c"],
+        "instructions": {"a": ["pick a"], "b": ["pick b"], "c": ["pick c"]},
+        "episodes": [ep("a", True, 100), ep("a", False, 200), ep("c", True, 150)],
+    }
+    doc = write_summary(manifest, tmp_path)
+    assert [(r["task_index"], r["successes"], r["episodes"]) for r in doc["rows"]] == [
+        (0, 1, 2),
+        (2, 1, 1),
+    ]  # task b has no episode yet: no row
+    assert doc["rows"][0]["mean_length"] == 150 and doc["rows"][0]["render_ms_per_frame"] == 50
+    assert (doc["successes"], doc["episodes"]) == (2, 3)
+    assert doc["ci95"] == pytest.approx(list(wilson_interval(2, 3)))
+    assert "| all | | 3 | **2/3**" in (tmp_path / "table.md").read_text()
