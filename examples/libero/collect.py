@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 from collections.abc import Sequence
@@ -49,6 +48,8 @@ from examples.metaworld.collect import (
     _entry_from_file,
     episode_file_name,
     format_table,
+    print_progress,
+    run_jobs,
     summarize,
 )
 from examples.metaworld.dataset import MANIFEST_NAME
@@ -242,24 +243,9 @@ def collect(
         done[entry["file"]] = entry
         save()
         if progress:
-            print(
-                f"[{i + 1}/{len(jobs)}] {entry['task']} init {entry['init_index']}: "
-                f"success={entry['success']} length={entry['length']} {entry['seconds']:.1f}s",
-                file=sys.stderr,
-                flush=True,
-            )
+            print_progress(i, len(jobs), entry, f"init {entry['init_index']}")
 
-    if workers == 1 or len(jobs) <= 1:
-        try:
-            for i, job in enumerate(jobs):
-                record(i, _collect_job(job))
-        finally:
-            _close_worker()
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs))) as pool:
-            for i, entry in enumerate(pool.imap(_collect_job, jobs, chunksize=1)):
-                record(i, entry)
+    run_jobs(jobs, _collect_job, close=_close_worker, workers=workers, record=record)
     return manifest
 
 

@@ -33,7 +33,7 @@ import multiprocessing as mp
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,7 +58,9 @@ __all__ = [
     "episode_file_name",
     "format_table",
     "main",
+    "print_progress",
     "run_episode",
+    "run_jobs",
     "summarize",
 ]
 
@@ -306,26 +308,43 @@ def collect(
         done[entry["file"]] = entry
         save()
         if progress:
-            print(
-                f"[{i + 1}/{len(jobs)}] {entry['task']} layout {entry['layout_seed']}: "
-                f"success={entry['success']} length={entry['length']} "
-                f"{entry['seconds']:.1f}s",
-                file=sys.stderr,
-                flush=True,
-            )
+            print_progress(i, len(jobs), entry, f"layout {entry['layout_seed']}")
 
+    run_jobs(jobs, _collect_job, close=_close_worker_env, workers=workers, record=record)
+    return manifest
+
+
+def print_progress(i: int, n: int, entry: dict[str, Any], where: str) -> None:
+    """One line per finished episode on stderr: ``[i/n] task where: success length time``."""
+    print(
+        f"[{i + 1}/{n}] {entry['task']} {where}: success={entry['success']} "
+        f"length={entry['length']} {entry['seconds']:.1f}s",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def run_jobs(
+    jobs: list[dict[str, Any]],
+    work: Callable[[dict[str, Any]], dict[str, Any]],
+    *,
+    close: Callable[[], None],
+    workers: int,
+    record: Callable[[int, dict[str, Any]], None],
+) -> None:
+    """Run ``work(job)`` for every job, here (then ``close()``) or in ``workers`` spawned
+    processes, calling ``record(i, entry)`` with each result as it finishes."""
     if workers == 1 or len(jobs) <= 1:
         try:
             for i, job in enumerate(jobs):
-                record(i, _collect_job(job))
+                record(i, work(job))
         finally:
-            _close_worker_env()
-    else:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(min(workers, len(jobs))) as pool:
-            for i, entry in enumerate(pool.imap_unordered(_collect_job, jobs, chunksize=1)):
-                record(i, entry)
-    return manifest
+            close()
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(min(workers, len(jobs))) as pool:
+        for i, entry in enumerate(pool.imap_unordered(work, jobs, chunksize=1)):
+            record(i, entry)
 
 
 def summarize(manifest: dict[str, Any]) -> list[dict[str, Any]]:
