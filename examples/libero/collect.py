@@ -30,7 +30,6 @@ CLI (in the LIBERO environment, ``.venv-libero``)::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -38,7 +37,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from examples.libero.env import LiberoEnv, proprio, suite_tasks
 from examples.libero.expert import run_expert
@@ -51,9 +49,10 @@ from examples.metaworld.collect import (
     print_progress,
     run_jobs,
     summarize,
+    write_episode,
 )
 from examples.metaworld.dataset import MANIFEST_NAME
-from geometry.io.atomic import read_json, save_tensors, write_json
+from geometry.io.atomic import read_json, write_json
 
 __all__ = ["VIEWS", "collect", "expert_table", "main", "record_episode", "write_summary"]
 
@@ -148,9 +147,7 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
         "render_seconds": round(info["render_seconds"], 4),
         "seconds": round(time.perf_counter() - t0, 4),
     }
-    metadata = {"format_version": str(FORMAT_VERSION), "entry": json.dumps(entry, sort_keys=True)}
-    tensors = {k: torch.from_numpy(v) for k, v in arrays.items()}
-    save_tensors(Path(job["out_dir"]) / job["file"], tensors, metadata=metadata)
+    write_episode(Path(job["out_dir"]) / job["file"], arrays, entry, FORMAT_VERSION)
     return entry
 
 

@@ -62,6 +62,7 @@ __all__ = [
     "run_episode",
     "run_jobs",
     "summarize",
+    "write_episode",
 ]
 
 EPISODE_DIR = "episodes"
@@ -183,12 +184,18 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
         "render_seconds": round(info["render_seconds"], 4),
         "seconds": round(time.perf_counter() - t0, 4),
     }
-    # The entry rides in the file's metadata too, so an episode whose file was written just
-    # before a crash (and never reached the manifest) is recovered instead of re-collected.
-    metadata = {"format_version": str(FORMAT_VERSION), "entry": json.dumps(entry, sort_keys=True)}
-    tensors = {k: torch.from_numpy(v) for k, v in arrays.items()}
-    save_tensors(Path(job["out_dir"]) / job["file"], tensors, metadata=metadata)
+    write_episode(Path(job["out_dir"]) / job["file"], arrays, entry)
     return entry
+
+
+def write_episode(
+    path: Path, arrays: dict[str, np.ndarray], entry: dict[str, Any], version: int = FORMAT_VERSION
+) -> None:
+    """Write an episode's arrays atomically, its manifest entry in the file's metadata: an
+    episode written just before a crash (never listed in the manifest) is recovered from it
+    instead of being collected again."""
+    metadata = {"format_version": str(version), "entry": json.dumps(entry, sort_keys=True)}
+    save_tensors(path, {k: torch.from_numpy(v) for k, v in arrays.items()}, metadata=metadata)
 
 
 def _entry_from_file(path: Path) -> dict[str, Any] | None:
