@@ -46,7 +46,11 @@ from pathlib import Path
 from typing import Any
 
 from examples.benchmarks.common import finish, parser, start, unit, weights_fingerprint
-from examples.benchmarks.stats import difference_interval, wilson_interval
+from examples.benchmarks.stats import (
+    difference_interval,
+    drop_difference_interval,
+    wilson_interval,
+)
 from examples.checkpoint import STATE_JSON, latest_checkpoint
 from examples.evaluate import heldout_action_error
 from examples.metaworld.collect import collect
@@ -380,16 +384,48 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
             }
             cells.setdefault(pred, {}).setdefault(str(chunk), {})[k] = cell
     if cells:
+        # each prediction's drop from its shortest to its longest measured chunk
         drops = []
         for pred, by_chunk in cells.items():
-            short, long = by_chunk.get(str(CHUNKS[0]), {}), by_chunk.get(str(CHUNKS[-1]), {})
+            chunks = sorted(by_chunk, key=int)
+            if len(chunks) < 2:
+                continue
+            short, long = by_chunk[chunks[0]], by_chunk[chunks[-1]]
             for k in sorted(set(short) & set(long), key=int):
                 drop = _compare(
-                    f"{pred} H={CHUNKS[0]}", f"{pred} H={CHUNKS[-1]}", short[k], long[k]
+                    f"{pred} H={chunks[0]}", f"{pred} H={chunks[-1]}", short[k], long[k]
                 )
+                drop |= {"chunks": [int(chunks[0]), int(chunks[-1])]}
                 drops.append({"prediction": pred, "inference_steps": int(k), **drop})
         out["grid"] = cells
         out["chunk_drops"] = drops
+        # the paper's claim: the velocity (and noise) head loses more than AML as chunks grow
+        by = {(d["prediction"], d["inference_steps"]): d for d in drops}
+        contrasts = []
+        for (pred, k), d in by.items():
+            a = by.get(("action", k))
+            if pred == "action" or a is None or a["chunks"] != d["chunks"]:
+                continue
+            short, long = (str(h) for h in d["chunks"])
+            kn = {
+                (p, h): (cells[p][h][str(k)]["k"], cells[p][h][str(k)]["n"])
+                for p in (pred, "action")
+                for h in (short, long)
+            }
+            diff, low, high = drop_difference_interval(
+                (kn[pred, short], kn[pred, long]), (kn["action", short], kn["action", long])
+            )
+            contrasts.append(
+                {
+                    "prediction": pred,
+                    "inference_steps": k,
+                    "chunks": d["chunks"],
+                    "difference": diff,
+                    "ci95": [low, high],
+                    "resolved": low > 0 or high < 0,
+                }
+            )
+        out["drop_contrasts"] = contrasts
     return out
 
 
@@ -461,14 +497,34 @@ def format_grid(summary: dict[str, Any]) -> list[str]:
                     f"mse {c['heldout_mse']:.3f}"
                 )
             lines.append(f"| {pred} | {chunk} | " + " | ".join(cells) + " |")
-    lines += ["", "| prediction | steps | chunk drop (short - long) [95% CI] | resolved |"]
-    lines.append("|---|---|---|---|")
+    lines += [
+        "",
+        "| prediction | steps | chunks | drop (short - long) [95% CI] | resolved |",
+        "|---|---|---|---|---|",
+    ]
     for d in summary["chunk_drops"]:
         lo, hi = d["ci95"]
+        chunks = "{} -> {}".format(*d.get("chunks", CHUNKS[::2]))
         lines.append(
-            f"| {d['prediction']} | {d['inference_steps']} | {d['difference'] * 100:+.1f} "
-            f"[{lo * 100:+.1f}, {hi * 100:+.1f}] | {'yes' if d['resolved'] else 'no'} |"
+            f"| {d['prediction']} | {d['inference_steps']} | {chunks} | "
+            f"{d['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}] | "
+            f"{'yes' if d['resolved'] else 'no'} |"
         )
+    if summary.get("drop_contrasts"):
+        lines += [
+            "",
+            "| drop of | minus AML's | steps | chunks | difference [95% CI, MOVER] | resolved |",
+            "|---|---|---|---|---|---|",
+        ]
+        for c in summary["drop_contrasts"]:
+            lo, hi = c["ci95"]
+            lines.append(
+                f"| {c['prediction']} | action | {c['inference_steps']} | {{}} -> {{}} | ".format(
+                    *c["chunks"]
+                )
+                + f"{c['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}] | "
+                f"{'yes' if c['resolved'] else 'no'} |"
+            )
     return lines
 
 

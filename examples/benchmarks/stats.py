@@ -58,6 +58,32 @@ def difference_interval(
     return d, low, high
 
 
+def drop_difference_interval(
+    a: tuple[tuple[int, int], tuple[int, int]],
+    b: tuple[tuple[int, int], tuple[int, int]],
+    *,
+    z: float = Z95,
+) -> tuple[float, float, float]:
+    """The interval of a difference of two drops, ``(pa1 - pa2) - (pb1 - pb2)``, from the
+    Newcombe intervals of both drops combined by the MOVER rule (Zou & Donner, 2008): e.g.
+    how much more a velocity head loses than AML as the chunk grows.
+
+    Args:
+        a, b: ``((k_short, n_short), (k_long, n_long))`` for each of the two rows.
+
+    Returns:
+        ``(difference, low, high)``.
+    """
+    (ka1, na1), (ka2, na2) = a
+    (kb1, nb1), (kb2, nb2) = b
+    da, la, ua = difference_interval(ka1, na1, ka2, na2, z=z)
+    db, lb, ub = difference_interval(kb1, nb1, kb2, nb2, z=z)
+    d = da - db
+    low = d - math.sqrt((da - la) ** 2 + (ub - db) ** 2)
+    high = d + math.sqrt((ua - da) ** 2 + (db - lb) ** 2)
+    return d, low, high
+
+
 def is_resolved(k1: int, n1: int, k2: int, n2: int) -> bool:
     """Whether the 95% interval of ``p1 - p2`` excludes 0."""
     _, low, high = difference_interval(k1, n1, k2, n2)

@@ -115,7 +115,23 @@ def test_grid_summary_reports_the_chunk_drop_per_prediction():
     drops = {d["prediction"]: d for d in s["chunk_drops"]}
     assert drops["action"]["difference"] == pytest.approx(0.25)
     assert drops["velocity"]["difference"] == pytest.approx(1.0)
-    assert "| velocity | 4 | +100.0" in ablation.format_table(s)
+    assert drops["velocity"]["chunks"] == [8, 30]
+    table = ablation.format_table(s)
+    assert "| velocity | 4 | 8 -> 30 | +100.0" in table
+    # the velocity head loses 75 points more than AML; its interval is the MOVER one
+    (contrast,) = s["drop_contrasts"]
+    assert contrast["prediction"] == "velocity" and contrast["difference"] == pytest.approx(0.75)
+    from examples.benchmarks.stats import drop_difference_interval
+
+    ref = drop_difference_interval(((4, 4), (0, 4)), ((4, 4), (3, 4)))
+    assert contrast["ci95"] == pytest.approx(list(ref[1:]))
+    assert "| velocity | action | 4 | 8 -> 30 | +75.0" in table
+    # with the chunk-8 runs missing, the drop runs from the shortest chunk measured
+    del units["action_h8"], units["velocity_h8"]
+    units["full"], units["g3t_velocity"] = [unit([1, 1, 0, 0], 0.1)], [unit([1, 1, 1, 0], 0.1)]
+    drops = {d["prediction"]: d for d in ablation.summarize(units)["chunk_drops"]}
+    assert drops["velocity"]["chunks"] == [16, 30]
+    assert drops["velocity"]["difference"] == pytest.approx(0.75)
 
 
 def test_every_row_shares_the_time_sampler_and_the_view_source_unless_it_names_one():

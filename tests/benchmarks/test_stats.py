@@ -6,7 +6,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from examples.benchmarks.stats import difference_interval, is_resolved, wilson_interval
+from examples.benchmarks.stats import (
+    difference_interval,
+    drop_difference_interval,
+    is_resolved,
+    wilson_interval,
+)
 
 
 def test_wilson_matches_newcombes_worked_examples():
@@ -54,3 +59,19 @@ def test_equal_rates_are_unresolved_and_far_ones_resolved():
 def test_bad_counts_are_refused(k, n):
     with pytest.raises(ValueError, match="must be"):
         wilson_interval(k, n)
+
+
+def test_drop_difference_reduces_to_newcombe_when_the_other_drop_is_known_exactly():
+    big = 10**12  # a drop measured on so many episodes that its interval has no width
+    d, low, high = drop_difference_interval(
+        ((90, 100), (70, 100)), ((big // 2, big), (big // 2, big))
+    )
+    ref = difference_interval(90, 100, 70, 100)
+    assert (d, low, high) == pytest.approx(ref, abs=1e-6)
+
+
+def test_drop_difference_is_antisymmetric_and_covers_its_estimate():
+    a, b = ((30, 40), (20, 40)), ((35, 40), (10, 40))
+    d, low, high = drop_difference_interval(a, b)
+    assert d == pytest.approx(10 / 40 - 25 / 40) and low < d < high
+    assert drop_difference_interval(b, a) == pytest.approx((-d, -high, -low))
