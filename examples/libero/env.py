@@ -10,6 +10,9 @@ Glossary: ``N`` init states of a task (50 in every standard suite), ``P`` points
   ``success`` is the environment's own ``check_success()``.
 * :meth:`LiberoEnv.collision_points` gives the world-frame corners of an object's collision
   geoms: the privileged geometry the scripted expert (:mod:`examples.libero.expert`) plans on.
+* A LIBERO-PRO variant of a suite (``libero_object_lan``, ``_swap``, ``_object``, ``_task``)
+  opens like the suite itself and keeps its step limit; its perturbed instruction is
+  :attr:`LiberoEnv.bddl_instruction`.
 * :data:`PROPRIO_DIM`: the robot state a policy may see: end-effector position (3), orientation
   as a quaternion (4) and the two finger joints (2).
 
@@ -131,7 +134,9 @@ class LiberoEnv:
 
         self.task = tasks[task]
         self.suite = suite
-        self.max_steps = MAX_STEPS.get(suite, 300)
+        # a LIBERO-PRO variant (libero_object_swap, ...) keeps its base suite's limit
+        base = max((b for b in MAX_STEPS if suite.startswith(b)), key=len, default=None)
+        self.max_steps = MAX_STEPS[base] if base else 300
         suite_benchmark = benchmark.get_benchmark_dict()[suite]()
         self.init_states = np.asarray(suite_benchmark.get_task_init_states(task))
         self._env = OffScreenRenderEnv(
@@ -154,6 +159,13 @@ class LiberoEnv:
     @property
     def instruction(self) -> str:
         return self.task.instruction
+
+    @property
+    def bddl_instruction(self) -> str:
+        """The BDDL file's own ``(:language ...)``: where a LIBERO-PRO variant puts its
+        paraphrase (``_lan``) or its changed task (``_task``); the standard suites' differs
+        in wording from :attr:`instruction`, the text LIBERO's evaluation gives a policy."""
+        return str(self._env.language_instruction)
 
     @property
     def goal(self) -> list[list[str]]:
