@@ -31,7 +31,9 @@ import numpy as np
 WAIT_STEPS = 10
 
 
-def _episode(policy: Any, env: Any, renderer: Any, init: int, frames: list | None) -> dict:
+def _episode(
+    policy: Any, env: Any, renderer: Any, init: int, frames: list | None, instruction: str
+) -> dict:
     import torch
 
     obs = env.reset(init)
@@ -54,7 +56,7 @@ def _episode(policy: Any, env: Any, renderer: Any, init: int, frames: list | Non
         if policy.cfg.proprio_history:  # [previous, current]
             s = torch.stack([torch.from_numpy(history)[None], s], dim=1)
         batch["observation.state"] = s
-        batch["task"] = [env.instruction]
+        batch["task"] = [instruction]
         with torch.inference_mode():
             action = policy.select_action(batch)[0].float().numpy()
         history = state
@@ -79,10 +81,10 @@ def evaluate_task(job: dict[str, Any]) -> dict[str, Any]:
     renderer = LiberoRenderer(env, LiberoCameras.from_dict(rig) if rig else None)
     t0 = time.perf_counter()
     results, frames = [], []
+    text = env.bddl_instruction if job["instruction"] == "bddl" else env.instruction
     for init in job["inits"]:
-        results.append(
-            _episode(policy, env, renderer, init, frames if init == job["inits"][0] else None)
-        )
+        keep = frames if init == job["inits"][0] else None
+        results.append(_episode(policy, env, renderer, init, keep, text))
     out = Path(job["out"])
     if frames:
         from PIL import Image
@@ -94,7 +96,7 @@ def evaluate_task(job: dict[str, Any]) -> dict[str, Any]:
     env.close()
     return {
         "task": job["task"],
-        "instruction": env.instruction,
+        "instruction": text,
         "inits": list(job["inits"]),
         "successes": [r["success"] for r in results],
         "steps": [r["steps"] for r in results],
@@ -126,8 +128,16 @@ def evaluate(
     tasks: Sequence[int] | None = None,
     trials: int = 50,
     workers: int = 1,
+    instruction: str = "benchmark",
 ) -> dict[str, Any]:
-    """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task."""
+    """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task.
+
+    ``instruction``: ``"benchmark"`` gives the policy the text LIBERO's evaluation gives (the
+    one the demonstrations carry); ``"bddl"`` the BDDL file's own, where a LIBERO-PRO
+    variant puts a paraphrase or a changed task.
+    """
+    if instruction not in ("benchmark", "bddl"):
+        raise ValueError(f"instruction must be 'benchmark' or 'bddl'; got {instruction!r}")
     from examples.benchmarks.stats import wilson_interval
     from examples.libero.env import suite_tasks
     from geometry.io.atomic import atomic_write, write_json
@@ -145,6 +155,7 @@ def evaluate(
             "task": t,
             "inits": list(range(trials)),
             "out": str(out),
+            "instruction": instruction,
         }
         for t in tasks
     ]
@@ -161,6 +172,7 @@ def evaluate(
         "inputs": "main (agentview) + wrist RGB, instruction, robot state; side-view latents "
         "as the policy's view_source says",
         "wait_steps": WAIT_STEPS,
+        "instruction": instruction,
         "tasks": rows,
         "trials": n,
         "mean_success_rate": k / n,
@@ -184,6 +196,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--trials", type=int, default=50, help="init states per task")
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--instruction", default="benchmark", choices=("benchmark", "bddl"))
     args = p.parse_args(argv)
     report = evaluate(
         args.policy,
@@ -192,6 +205,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         tasks=args.tasks,
         trials=args.trials,
         workers=args.workers,
+        instruction=args.instruction,
     )
     print(format_table(report))
     return report

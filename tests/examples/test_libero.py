@@ -289,3 +289,23 @@ def test_the_expert_table_counts_each_task_and_pools_a_wilson_interval(tmp_path)
     assert (doc["successes"], doc["episodes"]) == (2, 3)
     assert doc["ci95"] == pytest.approx(list(wilson_interval(2, 3)))
     assert "| all | | 3 | **2/3**" in (tmp_path / "table.md").read_text()
+
+
+def test_the_perturbation_table_reports_the_drop_and_the_fraction_kept():
+    from examples.benchmarks.stats import difference_interval
+    from examples.libero.perturbations import FAMILIES, format_table, summarize
+
+    def report(suite, wins, instruction="benchmark"):
+        tasks = [{"successes": wins[:5]}, {"successes": wins[5:]}]
+        return {"suite": suite, "tasks": tasks, "instruction": instruction}
+
+    clean = report("libero_object", [True] * 8 + [False] * 2)
+    lan = report("libero_object_lan", [True] * 4 + [False] * 6, "bddl")
+    s = summarize(clean, {"lan": lan})
+    row = s["rows"]["lan"]
+    assert (row["k"], row["n"]) == (4, 10) and row["kept"] == pytest.approx(0.5)
+    assert [row["drop"], *row["drop_ci95"]] == pytest.approx(
+        list(difference_interval(8, 10, 4, 10))
+    )
+    assert "| lan | libero_object_lan | bddl | 10 | 40.0%" in format_table(s)
+    assert FAMILIES["lan"] == ("_lan", "bddl") and FAMILIES["swap"][1] == "benchmark"

@@ -1,0 +1,163 @@
+"""LIBERO-PRO's perturbation suites, evaluated zero-shot beside the unperturbed score.
+
+The package ships perturbed copies of each suite (same tasks, same 50 init states, changed
+scene or language). A policy trained on the standard demonstrations only is evaluated on each
+with :func:`examples.libero.evaluate.evaluate`; the table gives per family the success, the
+drop from the unperturbed suite and the fraction kept, each with its 95% interval.
+
+===========  =====================  ===================================================
+family       suite suffix           what changes (instruction given to the policy)
+===========  =====================  ===================================================
+``lan``      ``_lan``               the instruction is paraphrased (the BDDL's text)
+``object``   ``_object``            objects replaced by others of the same kind
+``swap``     ``_swap``              object positions swapped
+``task``     ``_task``              the scene asks for another task (the BDDL's text)
+===========  =====================  ===================================================
+
+Run (LIBERO's environment with torch)::
+
+    .venv-libero/bin/python -m examples.libero.perturbations --policy RUN/policy \\
+        --suite libero_object --trials 50 --out RUN/eval_pro --workers 2
+
+Each family's report is stored in ``<out>/<family>/eval.json`` as it finishes; a rerun
+evaluates only the missing ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from examples.benchmarks.stats import difference_interval, wilson_interval
+from geometry.io.atomic import read_json, write_json
+
+__all__ = ["FAMILIES", "format_table", "main", "run", "summarize"]
+
+#: family -> (suite suffix, where the policy's instruction comes from)
+FAMILIES: dict[str, tuple[str, str]] = {
+    "lan": ("_lan", "bddl"),
+    "object": ("_object", "benchmark"),
+    "swap": ("_swap", "benchmark"),
+    "task": ("_task", "bddl"),
+}
+
+
+def summarize(clean: dict[str, Any], perturbed: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Success, drop from ``clean`` (Newcombe interval) and kept fraction per family, from
+    :func:`examples.libero.evaluate.evaluate` reports."""
+
+    def counts(report: dict[str, Any]) -> tuple[int, int]:
+        k = sum(sum(t["successes"]) for t in report["tasks"])
+        return k, sum(len(t["successes"]) for t in report["tasks"])
+
+    kc, nc = counts(clean)
+    rows = {"clean": {"k": kc, "n": nc, "rate": kc / nc, "ci95": list(wilson_interval(kc, nc))}}
+    for family, report in perturbed.items():
+        k, n = counts(report)
+        drop, low, high = difference_interval(kc, nc, k, n)
+        rows[family] = {
+            "k": k,
+            "n": n,
+            "rate": k / n,
+            "ci95": list(wilson_interval(k, n)),
+            "drop": drop,
+            "drop_ci95": [low, high],
+            "kept": (k / n) / (kc / nc) if kc else None,
+            "suite": report["suite"],
+            "instruction": report.get("instruction", "benchmark"),
+        }
+    return {"rows": rows}
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    lines = [
+        "| family | suite | instruction | trials | success [95% CI] | drop [95% CI] | kept |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for family, r in summary["rows"].items():
+        lo, hi = r["ci95"]
+        cell = f"{100 * r['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
+        if family == "clean":
+            lines.append(f"| clean | | benchmark | {r['n']} | {cell} | - | - |")
+            continue
+        dlo, dhi = r["drop_ci95"]
+        kept = "-" if r["kept"] is None else f"{100 * r['kept']:.0f}%"
+        lines.append(
+            f"| {family} | {r['suite']} | {r['instruction']} | {r['n']} | {cell} | "
+            f"{100 * r['drop']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | {kept} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def run(
+    policy: str | Path,
+    suite: str,
+    out: str | Path,
+    *,
+    families: Sequence[str] = tuple(FAMILIES),
+    trials: int = 50,
+    workers: int = 1,
+    tasks: Sequence[int] | None = None,
+) -> dict[str, Any]:
+    """Evaluate ``policy`` on ``suite`` and each family's variant; the summary (also written
+    to ``<out>/summary.json`` and ``<out>/table.md``)."""
+    from examples.libero.evaluate import evaluate
+
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"families must be from {sorted(FAMILIES)}; got {unknown}")
+    out = Path(out)
+    reports = {}
+    for family in ("clean", *families):
+        suffix, instruction = ("", "benchmark") if family == "clean" else FAMILIES[family]
+        done = out / family / "eval.json"
+        want = {"suite": suite + suffix, "policy": str(policy), "instruction": instruction}
+        if done.exists() and all(read_json(done).get(k) == v for k, v in want.items()):
+            reports[family] = read_json(done)
+            continue
+        reports[family] = evaluate(
+            policy,
+            suite + suffix,
+            out=out / family,
+            tasks=tasks,
+            trials=trials,
+            workers=workers,
+            instruction=instruction,
+        )
+    summary = summarize(reports.pop("clean"), reports)
+    write_json(out / "summary.json", summary)
+    (out / "table.md").write_text(format_table(summary))
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    p = argparse.ArgumentParser(
+        prog="python -m examples.libero.perturbations",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--policy", required=True)
+    p.add_argument("--suite", default="libero_object")
+    p.add_argument("--families", nargs="+", default=list(FAMILIES), choices=list(FAMILIES))
+    p.add_argument("--tasks", type=int, nargs="+", default=None)
+    p.add_argument("--trials", type=int, default=50)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--out", required=True)
+    args = p.parse_args(argv)
+    summary = run(
+        args.policy,
+        args.suite,
+        args.out,
+        families=args.families,
+        trials=args.trials,
+        workers=args.workers,
+        tasks=args.tasks,
+    )
+    print(format_table(summary))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
