@@ -30,7 +30,6 @@ CLI (in the LIBERO environment, ``.venv-libero``)::
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -46,7 +45,6 @@ from examples.metaworld.collect import (
     _entry_from_file,
     episode_file_name,
     format_table,
-    print_progress,
     run_jobs,
     summarize,
     write_episode,
@@ -226,23 +224,18 @@ def collect(
                 job = {"task": name, "task_index": t, "init_index": k, "file": file}
                 jobs.append({**job, **settings, "out_dir": str(out)})
 
-    def save() -> None:
-        manifest["episodes"] = sorted(
-            done.values(), key=lambda e: (e["task_index"], e["init_index"])
-        )
-        write_json(path, manifest)
-
-    save()
-    if progress and done:
-        print(f"collect: {len(done)} episodes already in {out}, {len(jobs)} to go", file=sys.stderr)
-
-    def record(i: int, entry: dict[str, Any]) -> None:
-        done[entry["file"]] = entry
-        save()
-        if progress:
-            print_progress(i, len(jobs), entry, f"init {entry['init_index']}")
-
-    run_jobs(jobs, _collect_job, close=_close_worker, workers=workers, record=record)
+    run_jobs(
+        jobs,
+        _collect_job,
+        manifest=manifest,
+        path=path,
+        done=done,
+        order=lambda e: (e["task_index"], e["init_index"]),
+        where=lambda e: f"init {e['init_index']}",
+        close=_close_worker,
+        workers=workers,
+        progress=progress,
+    )
     return manifest
 
 

@@ -146,11 +146,9 @@ class PickPlaceExpert:
         pts = env.collision_points(self.obj)
         lo, hi = pts.min(0), pts.max(0)
         centre_xy = (lo[:2] + hi[:2]) / 2
-        others = [
-            _densify(env.collision_points(o)[:, :2])
-            for o in env.objects
-            if o != self.obj
-            and env.collision_points(o)[:, 2].max() > lo[2] + 0.01  # tall enough to hit
+        points = {o: env.collision_points(o) for o in env.objects if o != self.obj}
+        others = [  # neighbours tall enough for the hand to hit
+            _densify(p[:, :2]) for p in points.values() if p[:, 2].max() > lo[2] + 0.01
         ]
         neighbours = np.concatenate(others) if others else np.zeros((0, 2))
         yaws = np.deg2rad(np.arange(0, 180, 5))

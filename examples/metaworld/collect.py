@@ -58,7 +58,6 @@ __all__ = [
     "episode_file_name",
     "format_table",
     "main",
-    "print_progress",
     "run_episode",
     "run_jobs",
     "summarize",
@@ -300,47 +299,61 @@ def collect(
                 job = {"task": task, "layout_seed": seed, "file": file, "out_dir": str(out)}
                 jobs.append({**job, **settings})
 
-    def save() -> None:
-        order = {t: i for i, t in enumerate(manifest["tasks"])}
-        manifest["episodes"] = sorted(
-            done.values(), key=lambda e: (order.get(e["task"], len(order)), e["layout_seed"])
-        )
-        write_json(manifest_path, manifest)
-
-    save()
-    if progress and len(done):
-        print(f"collect: {len(done)} episodes already in {out}, {len(jobs)} to go", file=sys.stderr)
-
-    def record(i: int, entry: dict[str, Any]) -> None:
-        done[entry["file"]] = entry
-        save()
-        if progress:
-            print_progress(i, len(jobs), entry, f"layout {entry['layout_seed']}")
-
-    run_jobs(jobs, _collect_job, close=_close_worker_env, workers=workers, record=record)
-    return manifest
-
-
-def print_progress(i: int, n: int, entry: dict[str, Any], where: str) -> None:
-    """One line per finished episode on stderr: ``[i/n] task where: success length time``."""
-    print(
-        f"[{i + 1}/{n}] {entry['task']} {where}: success={entry['success']} "
-        f"length={entry['length']} {entry['seconds']:.1f}s",
-        file=sys.stderr,
-        flush=True,
+    order = {t: i for i, t in enumerate(manifest["tasks"])}
+    run_jobs(
+        jobs,
+        _collect_job,
+        manifest=manifest,
+        path=manifest_path,
+        done=done,
+        order=lambda e: (order.get(e["task"], len(order)), e["layout_seed"]),
+        where=lambda e: f"layout {e['layout_seed']}",
+        close=_close_worker_env,
+        workers=workers,
+        progress=progress,
     )
+    return manifest
 
 
 def run_jobs(
     jobs: list[dict[str, Any]],
     work: Callable[[dict[str, Any]], dict[str, Any]],
     *,
+    manifest: dict[str, Any],
+    path: Path,
+    done: dict[str, dict[str, Any]],
+    order: Callable[[dict[str, Any]], Any],
+    where: Callable[[dict[str, Any]], str],
     close: Callable[[], None],
     workers: int,
-    record: Callable[[int, dict[str, Any]], None],
+    progress: bool,
 ) -> None:
     """Run ``work(job)`` for every job, here (then ``close()``) or in ``workers`` spawned
-    processes, calling ``record(i, entry)`` with each result as it finishes."""
+    processes; each finished entry joins ``done`` and the manifest at ``path`` is rewritten
+    (episodes sorted by ``order``) at once, so a killed collection loses no finished episode.
+    """
+
+    def save() -> None:
+        manifest["episodes"] = sorted(done.values(), key=order)
+        write_json(path, manifest)
+
+    def record(i: int, entry: dict[str, Any]) -> None:
+        done[entry["file"]] = entry
+        save()
+        if progress:
+            print(
+                f"[{i + 1}/{len(jobs)}] {entry['task']} {where(entry)}: "
+                f"success={entry['success']} length={entry['length']} {entry['seconds']:.1f}s",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    save()
+    if progress and done:
+        print(
+            f"collect: {len(done)} episodes already in {path.parent}, {len(jobs)} to go",
+            file=sys.stderr,
+        )
     if workers == 1 or len(jobs) <= 1:
         try:
             for i, job in enumerate(jobs):
