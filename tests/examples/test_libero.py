@@ -205,7 +205,7 @@ def test_the_expert_completes_the_task_on_a_kinematic_stand_in(size, yaw, target
     names = [p.split(":")[0] for p in result["phases"]]
     assert names[:8] == ["settle", "above", "descend", "close", "lift", "carry", "lower", "release"]
     assert len(result["successes"]) == result["length"]
-    # the hand turned to the planned closing axis before it descended
+    # the object and the target come from the goal, the target without its region suffix
     ex = E.PickPlaceExpert(env)
     assert ex.obj == "thing_1" and ex.target == target
 
