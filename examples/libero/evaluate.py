@@ -127,10 +127,13 @@ def evaluate(
     out: str | Path,
     tasks: Sequence[int] | None = None,
     trials: int = 50,
+    first_init: int = 0,
     workers: int = 1,
     instruction: str = "benchmark",
 ) -> dict[str, Any]:
-    """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task.
+    """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task:
+    ``first_init .. first_init + trials - 1`` of the suite's 50 (the standard protocol: all 50;
+    a later start keeps the trials off the init states a smaller collection trained on).
 
     ``instruction``: ``"benchmark"`` gives the policy the text LIBERO's evaluation gives (the
     one the demonstrations carry); ``"bddl"`` the BDDL file's own, where a LIBERO-PRO
@@ -144,6 +147,11 @@ def evaluate(
 
     if not 1 <= trials <= 50:
         raise ValueError(f"trials must be in [1, 50]; got {trials}")
+    if not 0 <= first_init <= 50 - trials:
+        raise ValueError(
+            f"first_init must be in [0, {50 - trials}] so that {trials} trials fit in the "
+            f"suite's 50 init states; got {first_init}"
+        )
     listing = suite_tasks(suite)
     tasks = list(range(len(listing))) if tasks is None else [int(t) for t in tasks]
     out = Path(out)
@@ -153,7 +161,7 @@ def evaluate(
             "policy": str(policy),
             "suite": suite,
             "task": t,
-            "inits": list(range(trials)),
+            "inits": list(range(first_init, first_init + trials)),
             "out": str(out),
             "instruction": instruction,
         }
@@ -175,6 +183,7 @@ def evaluate(
         "instruction": instruction,
         "tasks": rows,
         "trials": n,
+        "first_init": first_init,
         "mean_success_rate": k / n,
         "ci95": list(wilson_interval(k, n)),
     }
@@ -194,6 +203,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--tasks", type=int, nargs="+", default=None)
     p.add_argument("--trials", type=int, default=50, help="init states per task")
+    p.add_argument(
+        "--first-init", type=int, default=0, help="the first init state (trials run from it)"
+    )
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--instruction", default="benchmark", choices=("benchmark", "bddl"))
@@ -204,6 +216,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         out=args.out,
         tasks=args.tasks,
         trials=args.trials,
+        first_init=args.first_init,
         workers=args.workers,
         instruction=args.instruction,
     )

@@ -309,3 +309,11 @@ def test_the_perturbation_table_reports_the_drop_and_the_fraction_kept():
     )
     assert "| lan | libero_object_lan | bddl | 10 | 40.0%" in format_table(s)
     assert FAMILIES["lan"] == ("_lan", "bddl") and FAMILIES["swap"][1] == "benchmark"
+
+
+@pytest.mark.parametrize(("trials", "first"), [(0, 0), (51, 0), (10, 41), (10, -1)])
+def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, trials, first):
+    from examples.libero.evaluate import evaluate
+
+    with pytest.raises(ValueError, match=r"trials|first_init"):
+        evaluate(tmp_path, "libero_object", out=tmp_path, trials=trials, first_init=first)
