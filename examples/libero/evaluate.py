@@ -20,6 +20,7 @@ scripts/setup_libero.sh``)::
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import time
 from collections.abc import Sequence
@@ -120,6 +121,52 @@ def format_table(report: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _summarise(report: dict[str, Any], out: Path) -> dict[str, Any]:
+    """Add the mean and its Wilson interval to ``report``; write ``eval.json`` and ``table.md``."""
+    from examples.benchmarks.stats import wilson_interval
+    from geometry.io.atomic import atomic_write, write_json
+
+    k = sum(sum(r["successes"]) for r in report["tasks"])
+    n = sum(len(r["successes"]) for r in report["tasks"])
+    report |= {"trials": n, "mean_success_rate": k / n, "ci95": list(wilson_interval(k, n))}
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "eval.json", report)
+    table = format_table(report)
+    atomic_write(out / "table.md", lambda tmp: Path(tmp).write_text(table))
+    return report
+
+
+def pool(reports: Sequence[dict[str, Any]], out: str | Path) -> dict[str, Any]:
+    """One report of the trials of several ``eval.json`` reports of the same policy, suite and
+    instruction on disjoint init states (e.g. ``--first-init 25 --trials 10`` and
+    ``--first-init 35 --trials 15``); written to ``out`` like :func:`evaluate`'s."""
+    if not reports:
+        raise ValueError("pool: no reports given")
+    keys = ("policy", "suite", "instruction")
+    for r in reports[1:]:
+        for key in keys:
+            if r[key] != reports[0][key]:
+                raise ValueError(
+                    f"pool: reports differ in {key}: {reports[0][key]!r} vs {r[key]!r}"
+                )
+    tasks: dict[int, dict[str, Any]] = {}
+    for r in reports:
+        for row in r["tasks"]:
+            t = tasks.setdefault(row["task"], {**row, "inits": [], "successes": [], "steps": []})
+            if t is not row and set(t["inits"]) & set(row["inits"]):
+                raise ValueError(f"pool: task {row['task']} has init states in two reports")
+            if t["inits"]:
+                t["seconds"] += row["seconds"]
+            for key in ("inits", "successes", "steps"):
+                t[key] = t[key] + list(row[key])
+    rows = [tasks[k] for k in sorted(tasks)]
+    for row in rows:
+        row["success_rate"] = float(np.mean(row["successes"]))
+    report = {key: reports[0][key] for key in (*keys, "inputs", "wait_steps")}
+    report |= {"pooled_from": len(reports), "tasks": rows}
+    return _summarise(report, Path(out))
+
+
 def evaluate(
     policy: str | Path,
     suite: str,
@@ -141,9 +188,7 @@ def evaluate(
     """
     if instruction not in ("benchmark", "bddl"):
         raise ValueError(f"instruction must be 'benchmark' or 'bddl'; got {instruction!r}")
-    from examples.benchmarks.stats import wilson_interval
     from examples.libero.env import suite_tasks
-    from geometry.io.atomic import atomic_write, write_json
 
     if not 1 <= trials <= 50:
         raise ValueError(f"trials must be in [1, 50]; got {trials}")
@@ -172,8 +217,6 @@ def evaluate(
     else:
         with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
             rows = pool.map(evaluate_task, jobs, chunksize=1)
-    k = sum(sum(r["successes"]) for r in rows)
-    n = sum(len(r["successes"]) for r in rows)
     report = {
         "suite": suite,
         "policy": str(policy),
@@ -182,15 +225,9 @@ def evaluate(
         "wait_steps": WAIT_STEPS,
         "instruction": instruction,
         "tasks": rows,
-        "trials": n,
         "first_init": first_init,
-        "mean_success_rate": k / n,
-        "ci95": list(wilson_interval(k, n)),
     }
-    write_json(out / "eval.json", report)
-    table = format_table(report)
-    atomic_write(out / "table.md", lambda tmp: Path(tmp).write_text(table))
-    return report
+    return _summarise(report, out)
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -199,7 +236,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--policy", required=True, help="an exported policy folder")
+    p.add_argument("--policy", help="an exported policy folder")
+    p.add_argument(
+        "--pool",
+        nargs="+",
+        metavar="EVAL_JSON",
+        help="instead of evaluating: pool these reports (disjoint init states) into --out",
+    )
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--tasks", type=int, nargs="+", default=None)
     p.add_argument("--trials", type=int, default=50, help="init states per task")
@@ -210,6 +253,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--instruction", default="benchmark", choices=("benchmark", "bddl"))
     args = p.parse_args(argv)
+    if args.pool:
+        report = pool([json.loads(Path(f).read_text()) for f in args.pool], args.out)
+        print(format_table(report))
+        return report
+    if args.policy is None:
+        p.error("--policy is required (unless --pool)")
     report = evaluate(
         args.policy,
         args.suite,

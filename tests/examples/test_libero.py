@@ -317,3 +317,26 @@ def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, tria
 
     with pytest.raises(ValueError, match=r"trials|first_init"):
         evaluate(tmp_path, "libero_object", out=tmp_path, trials=trials, first_init=first)
+
+
+def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
+    from examples.libero.evaluate import pool
+
+    def report(inits, successes):
+        row = {"task": 0, "instruction": "x", "inits": inits, "successes": successes}
+        row |= {"steps": [100] * len(inits), "success_rate": 0.0, "seconds": 5.0}
+        keys = {"policy": "p", "suite": "libero_object", "instruction": "benchmark"}
+        return keys | {"inputs": "i", "wait_steps": 10, "tasks": [row]}
+
+    a, b = report([0, 1], [True, False]), report([2, 3, 4], [True, True, False])
+    out = pool([a, b], tmp_path)
+    (row,) = out["tasks"]
+    assert row["inits"] == [0, 1, 2, 3, 4] and row["seconds"] == 10.0
+    assert out["trials"] == 5 and out["mean_success_rate"] == row["success_rate"] == 0.6
+    assert (tmp_path / "eval.json").exists() and "| 5 | **60.0%**" in (
+        tmp_path / "table.md"
+    ).read_text()
+    with pytest.raises(ValueError, match="init states in two reports"):
+        pool([a, a], tmp_path)
+    with pytest.raises(ValueError, match="differ in suite"):
+        pool([a, b | {"suite": "libero_spatial"}], tmp_path)
