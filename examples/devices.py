@@ -9,7 +9,9 @@ CPU), both chosen from the device, never from what the machine happens to have.
 from __future__ import annotations
 
 import argparse
-from collections.abc import Mapping
+import contextlib
+import os
+from collections.abc import Iterator, Mapping
 from contextlib import AbstractContextManager
 from typing import Any
 
@@ -17,6 +19,8 @@ import torch
 
 __all__ = [
     "autocast",
+    "available_cores",
+    "cpu_threads",
     "ddp_backend",
     "default_device",
     "device_arg",
@@ -126,6 +130,31 @@ def autocast(device: torch.device | str, *, enabled: bool) -> AbstractContextMan
     return torch.autocast(
         device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=enabled
     )
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+@contextlib.contextmanager
+def cpu_threads(n: int | None = None) -> Iterator[int]:
+    """Run the block with ``n`` torch intra-op threads (default: every available core) and
+    restore the previous count after it, also on error.
+
+    DDP training is launched with ``OMP_NUM_THREADS=1`` (one thread per process); stages that
+    run in a single process before it (pre-training the frozen priors, caching features) would
+    otherwise leave the other cores idle.
+    """
+    n = available_cores() if n is None else n
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"cpu_threads: n must be a positive int; got {n!r}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(before)
 
 
 def to_device(tree: Any, device: torch.device | str) -> Any:

@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from examples.devices import default_device, device_arg
+from examples.devices import cpu_threads, default_device, device_arg
 from examples.lerobot import parse_cameras
 from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
 from examples.pipeline.prepare import add_pretrain_arguments, prepare, pretrain_budgets
@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         overrides = {**options, "view_source": args.view_source, "fuser": args.fuser}
         overrides["seed"] = args.seed
         seconds["frozen_from"] = args.frozen_from
-        result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
+        with cpu_threads():  # one process: every core, whatever OMP_NUM_THREADS says
+            result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
     if last >= STAGES.index("train"):
         train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
         train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)

@@ -10,6 +10,8 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import examples.train as train
 from examples.devices import (
     autocast,
+    available_cores,
+    cpu_threads,
     ddp_backend,
     default_device,
     rank_device,
@@ -222,3 +224,23 @@ def test_the_step_autocasts_on_the_trainer_device(tmp_path, monkeypatch):
         a, b = plain.train_step(), mixed.train_step()
     assert calls == [(plain.device, False), (mixed.device, True)] * 2
     assert a["loss"] != b["loss"]  # bf16 autocast was in effect
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_cpu_threads_sets_and_restores_the_thread_count(n):
+    before = torch.get_num_threads()
+    with cpu_threads(n) as got:
+        assert got == n and torch.get_num_threads() == n
+    assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError), cpu_threads(n):
+        raise RuntimeError("inside")
+    assert torch.get_num_threads() == before  # restored on error too
+    with cpu_threads() as got:
+        assert got == available_cores() == torch.get_num_threads()
+    assert torch.get_num_threads() == before
+
+
+@pytest.mark.parametrize("n", [0, -1, 1.5, True])
+def test_cpu_threads_refuses_bad_counts(n):
+    with pytest.raises(ValueError, match="cpu_threads: n must be a positive int"), cpu_threads(n):
+        pass
