@@ -33,7 +33,7 @@ from typing import Any
 from examples.benchmarks.stats import difference_interval, wilson_interval
 from geometry.io.atomic import read_json, write_json
 
-__all__ = ["FAMILIES", "format_table", "main", "run", "summarize"]
+__all__ = ["FAMILIES", "format_table", "main", "reusable", "run", "summarize"]
 
 #: family -> (suite suffix, where the policy's instruction comes from)
 FAMILIES: dict[str, tuple[str, str]] = {
@@ -91,6 +91,18 @@ def format_table(summary: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def reusable(
+    report: dict[str, Any], want: dict[str, Any], tasks: Sequence[int], inits: Sequence[int]
+) -> bool:
+    """Whether a stored ``report`` is the evaluation asked for: the same ``want`` fields
+    (suite, policy, instruction) and, for exactly the tasks ``tasks``, the init states
+    ``inits`` (a report of 10 trials a task does not stand in for one of 50)."""
+    if any(report.get(k) != v for k, v in want.items()):
+        return False
+    rows = {int(r["task"]): list(r["inits"]) for r in report.get("tasks", [])}
+    return rows == {int(t): list(inits) for t in tasks}
+
+
 def run(
     policy: str | Path,
     suite: str,
@@ -108,13 +120,16 @@ def run(
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         raise ValueError(f"families must be from {sorted(FAMILIES)}; got {unknown}")
+    from examples.libero.env import suite_tasks
+
     out = Path(out)
     reports = {}
     for family in ("clean", *families):
         suffix, instruction = ("", "benchmark") if family == "clean" else FAMILIES[family]
         done = out / family / "eval.json"
         want = {"suite": suite + suffix, "policy": str(policy), "instruction": instruction}
-        if done.exists() and all(read_json(done).get(k) == v for k, v in want.items()):
+        ids = range(len(suite_tasks(suite + suffix))) if tasks is None else tasks
+        if done.exists() and reusable(read_json(done), want, ids, range(trials)):
             reports[family] = read_json(done)
             continue
         reports[family] = evaluate(

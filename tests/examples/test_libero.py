@@ -311,6 +311,21 @@ def test_the_perturbation_table_reports_the_drop_and_the_fraction_kept():
     assert FAMILIES["lan"] == ("_lan", "bddl") and FAMILIES["swap"][1] == "benchmark"
 
 
+def test_a_stored_family_report_is_reused_only_for_the_same_trials():
+    from examples.libero.perturbations import reusable
+
+    want = {"suite": "libero_object_lan", "policy": "p", "instruction": "bddl"}
+    rows = [{"task": t, "inits": list(range(10))} for t in range(2)]
+    report = want | {"tasks": rows}
+    assert reusable(report, want, range(2), range(10))
+    assert not reusable(report, want, range(2), range(50))  # 10 trials a task, 50 asked
+    assert not reusable(report, want, range(3), range(10))  # a task missing
+    assert not reusable(report, want, [0], range(10))  # a task more than asked
+    assert not reusable(report, want | {"policy": "q"}, range(2), range(10))
+    shifted = want | {"tasks": [{"task": t, "inits": list(range(25, 35))} for t in range(2)]}
+    assert not reusable(shifted, want, range(2), range(10))  # other init states
+
+
 @pytest.mark.parametrize(("trials", "first"), [(0, 0), (51, 0), (10, 41), (10, -1)])
 def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, trials, first):
     from examples.libero.evaluate import evaluate
