@@ -32,11 +32,31 @@ import numpy as np
 WAIT_STEPS = 10
 
 
+def trial_seed(seed: int, task: int, init: int) -> int:
+    """The torch seed of one trial: a function of the run's ``seed``, the task and the init
+    state only, so a trial's action noise does not depend on which trials its worker ran
+    before it (and a rerun of any subset repeats the same trials)."""
+    for name, v in (("seed", seed), ("task", task), ("init", init)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"trial_seed: {name} must be a non-negative int; got {v!r}")
+    if task >= 1000 or init >= 1000:
+        raise ValueError(f"trial_seed: task and init must be < 1000; got {task}, {init}")
+    return seed * 1_000_000 + task * 1000 + init
+
+
 def _episode(
-    policy: Any, env: Any, renderer: Any, init: int, frames: list | None, instruction: str
+    policy: Any,
+    env: Any,
+    renderer: Any,
+    init: int,
+    frames: list | None,
+    instruction: str,
+    seed: int | None = None,
 ) -> dict:
     import torch
 
+    if seed is not None:
+        torch.manual_seed(seed)
     obs = env.reset(init)
     policy.reset()
     for _ in range(WAIT_STEPS):
@@ -85,7 +105,8 @@ def evaluate_task(job: dict[str, Any]) -> dict[str, Any]:
     text = env.bddl_instruction if job["instruction"] == "bddl" else env.instruction
     for init in job["inits"]:
         keep = frames if init == job["inits"][0] else None
-        results.append(_episode(policy, env, renderer, init, keep, text))
+        seed = trial_seed(job["seed"], job["task"], init)
+        results.append(_episode(policy, env, renderer, init, keep, text, seed))
     out = Path(job["out"])
     if frames:
         from PIL import Image
@@ -177,6 +198,7 @@ def evaluate(
     first_init: int = 0,
     workers: int = 1,
     instruction: str = "benchmark",
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task:
     ``first_init .. first_init + trials - 1`` of the suite's 50 (the standard protocol: all 50;
@@ -185,6 +207,10 @@ def evaluate(
     ``instruction``: ``"benchmark"`` gives the policy the text LIBERO's evaluation gives (the
     one the demonstrations carry); ``"bddl"`` the BDDL file's own, where a LIBERO-PRO
     variant puts a paraphrase or a changed task.
+
+    ``seed``: each trial's torch generator is seeded with :func:`trial_seed` of it, the task
+    and the init state, so the report does not depend on ``workers`` or on the order trials
+    ran in.
     """
     if instruction not in ("benchmark", "bddl"):
         raise ValueError(f"instruction must be 'benchmark' or 'bddl'; got {instruction!r}")
@@ -197,6 +223,7 @@ def evaluate(
             f"first_init must be in [0, {50 - trials}] so that {trials} trials fit in the "
             f"suite's 50 init states; got {first_init}"
         )
+    trial_seed(seed, 0, 0)  # validates seed before any worker starts
     listing = suite_tasks(suite)
     tasks = list(range(len(listing))) if tasks is None else [int(t) for t in tasks]
     out = Path(out)
@@ -209,6 +236,7 @@ def evaluate(
             "inits": list(range(first_init, first_init + trials)),
             "out": str(out),
             "instruction": instruction,
+            "seed": seed,
         }
         for t in tasks
     ]
@@ -226,6 +254,7 @@ def evaluate(
         "instruction": instruction,
         "tasks": rows,
         "first_init": first_init,
+        "seed": seed,
     }
     return _summarise(report, out)
 
@@ -252,6 +281,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--out", required=True)
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--instruction", default="benchmark", choices=("benchmark", "bddl"))
+    p.add_argument("--seed", type=int, default=0, help="seeds each trial with (seed, task, init)")
     args = p.parse_args(argv)
     if args.pool:
         report = pool([json.loads(Path(f).read_text()) for f in args.pool], args.out)
@@ -268,6 +298,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         first_init=args.first_init,
         workers=args.workers,
         instruction=args.instruction,
+        seed=args.seed,
     )
     print(format_table(report))
     return report

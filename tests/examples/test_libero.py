@@ -355,3 +355,56 @@ def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
         pool([a, a], tmp_path)
     with pytest.raises(ValueError, match="differ in suite"):
         pool([a, b | {"suite": "libero_spatial"}], tmp_path)
+
+
+def test_trial_seeds_are_distinct_and_validated():
+    from examples.libero.evaluate import trial_seed
+
+    seeds = {trial_seed(s, t, i) for s in range(3) for t in range(10) for i in range(50)}
+    assert len(seeds) == 3 * 10 * 50
+    for bad in [(-1, 0, 0), (0, 1000, 0), (0, 0, 1000), (0, 0, 1.5), (True, 0, 0)]:
+        with pytest.raises(ValueError, match="trial_seed"):
+            trial_seed(*bad)
+
+
+def test_an_episode_depends_only_on_its_seed_not_on_what_ran_before():
+    import torch
+
+    from examples.libero.evaluate import _episode
+
+    obs = {
+        "robot0_eef_pos": np.zeros(3),
+        "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+        "robot0_gripper_qpos": np.zeros(2),
+    }
+
+    class Env:  # succeeds once the policy's random action crosses a threshold
+        max_steps = 50
+
+        def reset(self, init):
+            return obs
+
+        def step(self, action):
+            return obs, bool(action[0] > 0.9)
+
+    class Renderer:
+        def render(self, views):
+            return {v: np.zeros((8, 8, 3), np.uint8) for v in views}
+
+    class Policy:  # samples its actions from torch's global generator, as the head does
+        class cfg:
+            proprio_history = False
+
+        def reset(self):
+            pass
+
+        def select_action(self, batch):
+            return torch.rand(1, 7)
+
+    def run(seed, burn):
+        torch.rand(burn)  # other trials ran before this one in the worker
+        return _episode(Policy(), Env(), Renderer(), 0, None, "x", seed)
+
+    a, b = run(7, 3), run(7, 11)
+    assert a == b
+    assert {run(s, 0)["steps"] for s in range(6)} != {a["steps"]}  # the seed matters
