@@ -20,7 +20,11 @@ Run (LIBERO's environment with torch)::
         --suite libero_object --trials 50 --out RUN/eval_pro --workers 2
 
 Each family's report is stored in ``<out>/<family>/eval.json`` as it finishes; a rerun
-evaluates only the missing ones.
+evaluates only the missing ones. A stored report is reused only if it is the evaluation asked
+for: the same suite, policy, instruction, ``--seed``, tasks and init states (a report from
+before trials were seeded records no seed and is never reused). The table covers every family
+stored under ``<out>`` for that evaluation, so families can be run one at a time
+(``--families object``) without the table losing the others.
 """
 
 from __future__ import annotations
@@ -95,8 +99,9 @@ def reusable(
     report: dict[str, Any], want: dict[str, Any], tasks: Sequence[int], inits: Sequence[int]
 ) -> bool:
     """Whether a stored ``report`` is the evaluation asked for: the same ``want`` fields
-    (suite, policy, instruction) and, for exactly the tasks ``tasks``, the init states
-    ``inits`` (a report of 10 trials a task does not stand in for one of 50)."""
+    (suite, policy, instruction, seed; a field the report lacks counts as ``None``) and, for
+    exactly the tasks ``tasks``, the init states ``inits`` (a report of 10 trials a task does
+    not stand in for one of 50)."""
     if any(report.get(k) != v for k, v in want.items()):
         return False
     rows = {int(r["task"]): list(r["inits"]) for r in report.get("tasks", [])}
@@ -112,9 +117,12 @@ def run(
     trials: int = 50,
     workers: int = 1,
     tasks: Sequence[int] | None = None,
+    seed: int = 0,
 ) -> dict[str, Any]:
-    """Evaluate ``policy`` on ``suite`` and each family's variant; the summary (also written
-    to ``<out>/summary.json`` and ``<out>/table.md``)."""
+    """Evaluate ``policy`` on ``suite`` and each family's variant (trials seeded from
+    ``seed``, see :func:`examples.libero.evaluate.trial_seed`); the summary of these and of
+    every other family already stored under ``out`` for the same evaluation (also written to
+    ``<out>/summary.json`` and ``<out>/table.md``)."""
     from examples.libero.evaluate import evaluate
 
     unknown = [f for f in families if f not in FAMILIES]
@@ -124,24 +132,34 @@ def run(
 
     out = Path(out)
     reports = {}
-    for family in ("clean", *families):
+    for family in ("clean", *FAMILIES):
         suffix, instruction = ("", "benchmark") if family == "clean" else FAMILIES[family]
         done = out / family / "eval.json"
-        want = {"suite": suite + suffix, "policy": str(policy), "instruction": instruction}
+        want = {
+            "suite": suite + suffix,
+            "policy": str(policy),
+            "instruction": instruction,
+            "seed": seed,
+        }
+        asked = family == "clean" or family in families
+        if not (asked or done.exists()):
+            continue
         ids = range(len(suite_tasks(suite + suffix))) if tasks is None else tasks
         if done.exists() and reusable(read_json(done), want, ids, range(trials)):
             reports[family] = read_json(done)
-            continue
-        reports[family] = evaluate(
-            policy,
-            suite + suffix,
-            out=out / family,
-            tasks=tasks,
-            trials=trials,
-            workers=workers,
-            instruction=instruction,
-        )
+        elif asked:
+            reports[family] = evaluate(
+                policy,
+                suite + suffix,
+                out=out / family,
+                tasks=tasks,
+                trials=trials,
+                workers=workers,
+                instruction=instruction,
+                seed=seed,
+            )
     summary = summarize(reports.pop("clean"), reports)
+    summary["seed"], summary["trials_per_task"] = seed, trials
     write_json(out / "summary.json", summary)
     (out / "table.md").write_text(format_table(summary))
     return summary
@@ -159,6 +177,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--tasks", type=int, nargs="+", default=None)
     p.add_argument("--trials", type=int, default=50)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="seeds each trial with (seed, task, init)")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     summary = run(
@@ -169,6 +188,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         trials=args.trials,
         workers=args.workers,
         tasks=args.tasks,
+        seed=args.seed,
     )
     print(format_table(summary))
     return summary

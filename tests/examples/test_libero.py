@@ -326,6 +326,47 @@ def test_a_stored_family_report_is_reused_only_for_the_same_trials():
     assert not reusable(shifted, want, range(2), range(10))  # other init states
 
 
+def test_perturbation_runs_accumulate_families_and_rerun_other_seeds(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    import examples.libero.env as env
+    import examples.libero.evaluate as ev
+    from examples.libero.perturbations import run
+    from geometry.io.atomic import read_json, write_json
+
+    calls = []
+
+    def fake_evaluate(policy, suite, *, out, tasks, trials, workers, instruction, seed):
+        calls.append((suite, seed))
+        wins = [suite.endswith("_lan") or i % 2 == 0 for i in range(trials)]
+        rows = [{"task": t, "inits": list(range(trials)), "successes": wins} for t in range(2)]
+        report = {"suite": suite, "policy": str(policy), "instruction": instruction}
+        report |= {"seed": seed, "tasks": rows}
+        write_json(Path(out) / "eval.json", report)
+        return report
+
+    monkeypatch.setattr(ev, "evaluate", fake_evaluate)
+    monkeypatch.setattr(env, "suite_tasks", lambda suite: [None, None])
+    s = run("p", "libero_object", tmp_path, families=["lan"], trials=4)
+    assert calls == [("libero_object", 0), ("libero_object_lan", 0)]
+    assert list(s["rows"]) == ["clean", "lan"] and s["rows"]["lan"]["rate"] == 1.0
+    calls.clear()
+    s = run("p", "libero_object", tmp_path, families=["swap"], trials=4)
+    assert calls == [("libero_object_swap", 0)]  # clean and lan are reused
+    assert list(s["rows"]) == ["clean", "lan", "swap"]  # the stored family stays in the table
+    assert (s["seed"], s["trials_per_task"]) == (0, 4)
+    calls.clear()
+    s = run("p", "libero_object", tmp_path, families=["swap"], trials=4, seed=1)
+    assert calls == [("libero_object", 1), ("libero_object_swap", 1)]
+    assert list(s["rows"]) == ["clean", "swap"]  # lan of seed 0 is another evaluation
+    unseeded = read_json(tmp_path / "lan" / "eval.json")
+    unseeded.pop("seed")
+    write_json(tmp_path / "lan" / "eval.json", unseeded)
+    calls.clear()
+    run("p", "libero_object", tmp_path, families=["lan"], trials=4, seed=1)
+    assert calls == [("libero_object_lan", 1)]  # a report without a seed is never reused
+
+
 @pytest.mark.parametrize(("trials", "first"), [(0, 0), (51, 0), (10, 41), (10, -1)])
 def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, trials, first):
     from examples.libero.evaluate import evaluate
