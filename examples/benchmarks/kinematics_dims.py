@@ -312,26 +312,33 @@ def format_table(results: dict[str, Any]) -> str:
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:
+    """Success (top) and the median final error of the worst arm (bottom, log scale: success
+    within 2 cm reaches 0 for every target at 4 arms, the error still ranks them) against the
+    action dimension, one column per chunk length."""
     import matplotlib.pyplot as plt
 
     runs = doc["results"]["runs"]
     chunks = sorted({r["chunk"] for r in runs})
-    fig, axes = plt.subplots(1, len(chunks), figsize=(4 * len(chunks), 3.4), squeeze=False)
-    for ax, h in zip(axes[0], chunks, strict=True):
+    fig, axes = plt.subplots(2, len(chunks), figsize=(4 * len(chunks), 6.4), squeeze=False)
+    for col, h in enumerate(chunks):
+        top, bottom = axes[0][col], axes[1][col]
         for pred in PREDICTIONS:
             rs = sorted(
                 (r for r in runs if r["chunk"] == h and r["prediction"] == pred),
                 key=lambda r: r["arms"],
             )
             if rs:
-                ax.plot(
-                    [7 * r["arms"] for r in rs], [r["success"] * 100 for r in rs], "o-", label=pred
-                )
-        ax.set_title(f"chunk {h}")
-        ax.set_xlabel("action dimension (joints)")
-        ax.set_ylabel("success within 2 cm (%)")
-        ax.set_ylim(0, 100)
-        ax.legend()
+                dims = [7 * r["arms"] for r in rs]
+                top.plot(dims, [r["success"] * 100 for r in rs], "o-", label=pred)
+                bottom.plot(dims, [r["final_error_median"] * 100 for r in rs], "o-", label=pred)
+        top.set_title(f"chunk {h}")
+        top.set_ylabel("success within 2 cm (%)")
+        top.set_ylim(0, 100)
+        top.legend()
+        bottom.axhline(SUCCESS_M * 100, color="grey", lw=0.8, ls="--")
+        bottom.set_yscale("log")
+        bottom.set_xlabel("action dimension (joints)")
+        bottom.set_ylabel("median final error, worst arm (cm)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
