@@ -145,8 +145,9 @@ def run(
         if not (asked or done.exists()):
             continue
         ids = range(len(suite_tasks(suite + suffix))) if tasks is None else tasks
-        if done.exists() and reusable(read_json(done), want, ids, range(trials)):
-            reports[family] = read_json(done)
+        stored = read_json(done) if done.exists() else None
+        if stored is not None and reusable(stored, want, ids, range(trials)):
+            reports[family] = stored
         elif asked:
             reports[family] = evaluate(
                 policy,
