@@ -14,7 +14,9 @@ Run: ``python -m examples.benchmarks.robustness`` (rows ``full`` and ``baseline`
 10 layouts per task: about 21 perturbed evaluations of 100 episodes per row, roughly 1.5
 hours of 2 CPU cores per row); ``--families``, ``--severities``, ``--rows``, ``--episodes``
 narrow it; ``--quick`` for CI. Each (row, family, severity) is stored in ``<out>/units/`` as it
-finishes.
+finishes, keyed by the work folder and the priors' budgets as well as the protocol. A work
+folder whose priors were pre-trained for a step budget takes the same ``--pretrain-steps``
+(a row missing from it is trained with them).
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ from examples.evaluate import evaluate
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import MetaWorldCameras
 from examples.metaworld.perturb import FAMILIES, SEVERITIES, Perturbation
+from examples.pipeline.prepare import add_pretrain_arguments, pretrain_budget_record
 from examples.policy import MultiViewVLAPolicy
 
-__all__ = ["build_parser", "main", "summarize"]
+__all__ = ["build_parser", "main", "summarize", "training_arguments"]
 
 KEEP_TARGET = 0.8  # of the clean success, at severity 1
 
@@ -47,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--episodes", type=int, default=10, help="unseen layouts per task")
     add("--nproc", type=int, default=2, help="evaluation workers")
     add("--work", type=Path, default=Path("outputs/ablation"), help="the ablation study's runs")
+    add_pretrain_arguments(ap)  # how a row missing from --work is trained: its priors' budgets
     return ap
 
 
@@ -142,11 +146,20 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = build_parser().parse_args(argv)
-    # how a row that is not trained yet is trained: the ablation study's defaults
+def training_arguments(args: argparse.Namespace) -> argparse.Namespace:
+    """How a row missing from ``--work`` is trained: the ablation study's defaults, with this
+    run's work folder, rows and priors' budgets (so a work folder whose priors were pre-trained
+    for a step budget is not refused)."""
     ab = ablation.build_parser().parse_args(["--work", str(args.work)])
     ab.configs, ab.inference_steps = list(args.rows), [4]
+    for flag in ("encoder_seconds", "autoencoder_seconds", "synthesizer_seconds", "pretrain_steps"):
+        setattr(ab, flag, getattr(args, flag))
+    return ab
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = build_parser().parse_args(argv)
+    ab = training_arguments(args)
     args.max_steps = 500
     if args.quick:
         args.rows, args.families, args.severities = ["full"], ["lighting", "instruction"], [1]
@@ -159,7 +172,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for flag in ("episodes", "nproc"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag} must be >= 1; got {getattr(args, flag)}")
-    protocol = {"episodes": args.episodes, "max_steps": args.max_steps, "seed": args.seed}
+    priors = pretrain_budget_record(
+        [ab.encoder_seconds, ab.autoencoder_seconds, ab.synthesizer_seconds], ab.pretrain_steps
+    )
+    # a stored unit is reused only for the same runs: the same work folder and priors' budgets
+    protocol = {
+        "episodes": args.episodes,
+        "max_steps": args.max_steps,
+        "seed": args.seed,
+        "work": str(args.work),
+        "priors": priors,
+    }
     units: dict[str, dict[str, Any]] = {}
     for row in args.rows:
         policy_dir = _policy_dir(args, ab, row)

@@ -1,8 +1,11 @@
 """The robustness study: its tiny CI version, and the drop and kept-fraction statistics."""
 
+import json
+
 import pytest
 
-from examples.benchmarks import robustness
+from examples.benchmarks import ablation, robustness
+from examples.pipeline.prepare import pretrain_budgets
 from tests.benchmarks._schema import check_document
 
 
@@ -31,3 +34,26 @@ def test_summary_computes_the_drop_and_the_kept_fraction():
     assert rows["camera:1"]["drop"]["difference"] == pytest.approx(0.25)
     assert not rows["camera:1"]["drop"]["resolved"]
     assert "| full | camera:1 | 50.0%" in robustness.format_table({"rows": {"full": rows}})
+
+
+def test_rows_missing_from_the_work_folder_train_with_its_priors_budgets(tmp_path):
+    args = robustness.build_parser().parse_args(
+        ["--work", str(tmp_path), "--rows", "baseline", "--pretrain-steps", "30", "20", "50"]
+    )
+    ab = robustness.training_arguments(args)
+    assert ab.work == tmp_path and ab.configs == ["baseline"] and ab.inference_steps == [4]
+    budgets = pretrain_budgets(ab)
+    assert budgets["pretrain_steps"] == (30, 20, 50)
+    # a donor pre-trained for those steps is accepted; one pre-trained for seconds is refused
+    donor = tmp_path / "donor"
+    donor.mkdir()
+    record = {"budgets": {"seconds": None, "steps": [30, 20, 50]}}
+    (donor / "prepared.json").write_text(json.dumps({"pretraining": record}))
+    ablation.check_donor_budgets(donor, budgets)
+    plain = pretrain_budgets(
+        robustness.training_arguments(
+            robustness.build_parser().parse_args(["--work", str(tmp_path)])
+        )
+    )
+    with pytest.raises(ValueError, match="budgets"):
+        ablation.check_donor_budgets(donor, plain)
