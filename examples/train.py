@@ -59,7 +59,15 @@ from examples.run_inputs import load_run_inputs
 from examples.schedule import cosine_with_warmup
 from geometry.io.atomic import atomic_write, read_json, write_json
 
-__all__ = ["TrainConfig", "Trainer", "build_parser", "latest_checkpoint", "main", "setup_device"]
+__all__ = [
+    "TrainConfig",
+    "Trainer",
+    "adamw_implementation",
+    "build_parser",
+    "latest_checkpoint",
+    "main",
+    "setup_device",
+]
 
 
 @dataclass
@@ -89,6 +97,18 @@ class TrainConfig:
             )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
+
+
+def adamw_implementation(device: torch.device | str) -> dict[str, bool | None]:
+    """AdamW's implementation flags for parameters on ``device``: ``fused`` (one kernel for the
+    whole update) on CPU and CUDA, torch's own choice elsewhere.
+
+    On CPU torch's default is a Python loop over the tensors; fused is 4-5x faster on the
+    policy's 191 tensors and agrees with the loop to float32 rounding
+    (``python -m examples.benchmarks.optimizer_step``).
+    """
+    fused = torch.device(device).type in ("cpu", "cuda")
+    return {"fused": True, "foreach": False} if fused else {"fused": None, "foreach": None}
 
 
 def _dist() -> tuple[int, int]:
@@ -140,7 +160,7 @@ class Trainer:
         for g in groups:
             g["weight_decay"] = cfg.weight_decay
             g["initial_lr"] = g["lr"]
-        self.opt = torch.optim.AdamW(groups)
+        self.opt = torch.optim.AdamW(groups, **adamw_implementation(self.device))
         self.step = 0
         self.ema: dict[str, torch.Tensor] = {}
         if cfg.ema_decay > 0:
@@ -199,7 +219,10 @@ class Trainer:
             )
         self.ema = {n: t.to(self.device) for n, t in data.ema.items()}
         state = data.state
-        self.opt.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
+        # the implementation is this run's device's, whatever the checkpoint's run used
+        impl = adamw_implementation(self.device)
+        groups = [{**g, **impl} for g in state["param_groups"]]
+        self.opt.load_state_dict({"state": opt_state, "param_groups": groups})
         self.step = state["step"]
         self.history = state["history"]
         self.running, self.running_count = state["running"], state["running_count"]

@@ -225,3 +225,26 @@ def test_foreign_folders_beside_the_checkpoints_are_ignored(tmp_path):
     (run / "checkpoints" / "step-notes").mkdir()
     (run / "checkpoints" / ".step-0000009.tmp").mkdir()  # a save that was killed
     assert latest_checkpoint(run).name == "step-0000003"
+
+
+def test_adamw_is_fused_on_cpu_even_resuming_a_checkpoint_of_the_loop(tmp_path, monkeypatch):
+    import examples.train as train
+
+    run = tiny_run(tmp_path)
+    assert all(g["fused"] for g in _trainer(run).opt.param_groups)
+    loop = {"fused": None, "foreach": False}
+    with monkeypatch.context() as m:  # a run trained with torch's loop (e.g. an older one)
+        m.setattr(train, "adamw_implementation", lambda device: loop)
+        a = _trainer(run)
+        assert not any(g["fused"] for g in a.opt.param_groups)
+        a.fit(stop_after=3, progress=False)
+    b = _trainer(run)
+    b.load(latest_checkpoint(run))
+    assert all(g["fused"] and not g["foreach"] for g in b.opt.param_groups)
+    sa, sb = a.opt.state_dict()["state"], b.opt.state_dict()["state"]
+    assert sa.keys() == sb.keys()
+    for i in sa:
+        for k in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(sa[i][k], sb[i][k]), (i, k)
+    b.fit(progress=False)  # the fused update continues from the loop's moments
+    assert b.step == 6 and all(torch.isfinite(p).all() for p in b.policy.parameters())
