@@ -52,20 +52,20 @@ def run(*, quick: bool, steps: int, repeats: int, seed: int = 0) -> dict[str, An
         if value < 1:
             raise ValueError(f"{flag} must be >= 1; got {value}")
     policy = random_policy(policy_config(quick=quick), seed=seed)
-    params = [p for g in _groups(policy) for p in g["params"]]
+    base = _groups(policy)
+    params = [p for grp in base for p in grp["params"]]
     g = torch.Generator().manual_seed(seed)
     grads = [torch.randn(p.shape, generator=g) * 1e-2 for p in params]
-
-    index = {id(p): i for i, p in enumerate(params)}
 
     def fresh(kwargs: dict[str, bool]) -> tuple[torch.optim.Optimizer, list[torch.Tensor]]:
         copies = [p.detach().clone().requires_grad_(True) for p in params]
         for c, grad in zip(copies, grads, strict=True):
             c.grad = grad.clone()
-        groups = [
-            {**grp, "params": [copies[index[id(p)]] for p in grp["params"]]}
-            for grp in _groups(policy)
-        ]
+        groups, i = [], 0  # the groups of base, over the copies (params lists base in order)
+        for grp in base:
+            n = len(grp["params"])
+            groups.append({**grp, "params": copies[i : i + n]})
+            i += n
         return torch.optim.AdamW(groups, **kwargs), copies
 
     finals: dict[str, list[torch.Tensor]] = {}
