@@ -166,6 +166,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="summarise the (row, seed) units already stored under --out; compute nothing",
     )
     add("--work", type=Path, default=Path("outputs/ablation"), help="data, runs and caches")
+    add(
+        "--frozen-from",
+        type=Path,
+        default=None,
+        help="a prepared run whose frozen priors every row copies (e.g. another work folder's "
+        "donor, for a study on more demonstrations with the same priors): nothing is "
+        "pre-trained, and the run's budgets must be the ones given; None: the work folder's "
+        "own donor",
+    )
     add_pretrain_arguments(ap)
     return ap
 
@@ -208,8 +217,8 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         progress=False,
     )
     seconds = pretrain_budgets(args)
-    donor = work / "runs" / DONOR / "seed0"
-    if not (donor / "prepared.json").exists():
+    donor = work / "runs" / DONOR / "seed0" if args.frozen_from is None else args.frozen_from
+    if args.frozen_from is None and not (donor / "prepared.json").exists():
         prepare(data, donor, overrides=overrides(DONOR, 0), log=_log, **seconds)
     check_donor_budgets(donor, seconds)
     run = work / "runs" / name / f"seed{seed}"
@@ -597,6 +606,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for flag in ("demos", "episodes", "steps", "max_steps", "nproc", "heldout_demos"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
+    if args.frozen_from is not None and not (args.frozen_from / "prepared.json").exists():
+        raise ValueError(
+            f"--frozen-from must be a prepared run (with prepared.json); got {args.frozen_from}"
+        )
     protocol = {
         "tasks": list(args.tasks),
         "demos": args.demos,
@@ -615,6 +628,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     if args.pretrain_steps is not None:  # absent otherwise: units stored before stay valid
         protocol["pretrain_steps"] = list(args.pretrain_steps)
+    if args.frozen_from is not None:  # likewise
+        protocol["frozen_from"] = str(args.frozen_from)
     units: dict[str, list[dict[str, Any]]] = {name: [] for name in args.configs}
     # one (row, seed) at a time, each stored as it finishes; seed-major, so that a study cut
     # short has every row's first seed before any second one

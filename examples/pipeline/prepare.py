@@ -126,6 +126,11 @@ def prepare(
     pretraining: dict[str, Any] = {"frozen_from": str(frozen_from)}
     if frozen_from is not None:
         copy_frozen_encoders(policy, Path(frozen_from), log=log)
+        # the donor's budgets, so that this run can itself be checked as a donor
+        donor_summary = Path(frozen_from) / "prepared.json"
+        if donor_summary.exists():
+            budgets = read_json(donor_summary).get("pretraining", {}).get("budgets")
+            pretraining["budgets"] = budgets
     else:
         seconds = (encoder_seconds, autoencoder_seconds, synthesizer_seconds)
         items = [ds[i] for i in range(len(ds))]

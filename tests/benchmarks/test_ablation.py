@@ -49,6 +49,21 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
         ablation.main([*argv, "--report-only", "--first-seed", "1"])
     with pytest.raises(ValueError, match="--first-seed"):
         ablation.main([*argv, "--first-seed", "-1"])
+    # another work folder copies these priors (--frozen-from): its runs pre-train nothing and
+    # record the donor and its budgets; its units are keyed by the donor
+    donor = runs / "full" / "seed0"
+    more = tmp_path / "more"
+    other = ablation.main(["--quick", "--out", str(more), "--frozen-from", str(donor)])
+    assert other["config"]["frozen_from"] == str(donor)
+    prepared = json.loads((more / "work" / "runs" / "full" / "seed0" / "prepared.json").read_text())
+    donor_prepared = json.loads((donor / "prepared.json").read_text())
+    assert prepared["pretraining"]["frozen_from"] == str(donor)
+    assert prepared["pretraining"]["budgets"] == donor_prepared["pretraining"]["budgets"]
+    moved = json.loads((more / "units" / "full_seed0.json").read_text())
+    assert moved["result"]["priors"] == stored["full_seed0.json"]["priors"]
+    assert moved["config"]["frozen_from"] == str(donor)
+    with pytest.raises(ValueError, match="--frozen-from must be a prepared run"):
+        ablation.main([*argv, "--frozen-from", str(tmp_path / "nothing")])
 
 
 @pytest.mark.slow
