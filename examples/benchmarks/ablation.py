@@ -462,7 +462,8 @@ def format_table(summary: dict[str, Any]) -> str:
             f"{len(r['per_seed'])} | {r['n']} | **{r['rate'] * 100:.1f}%** "
             f"[{lo * 100:.1f}, {hi * 100:.1f}] | {seeds} | {mse} |{cells}"
         )
-    lines += ["", "| comparison | difference [95% CI] | resolved |", "|---|---|---|"]
+    if summary["comparisons"]:  # none with a single row
+        lines += ["", "| comparison | difference [95% CI] | resolved |", "|---|---|---|"]
     for c in summary["comparisons"]:
         lo, hi = c["ci95"]
         lines.append(

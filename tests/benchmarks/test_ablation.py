@@ -112,6 +112,8 @@ def test_summary_pools_episodes_and_compares_rows():
     units["baseline"][0]["priors"] = "ignored"  # the baseline has no frozen module
     table = ablation.format_table(ablation.summarize(units))
     assert "hashes it alone): full: unrecorded, abc." in table
+    alone = ablation.format_table(ablation.summarize({"full": units["full"]}))
+    assert "| full |" in alone and "comparison" not in alone  # no empty comparison table
 
 
 def test_grid_summary_reports_the_chunk_drop_per_prediction():
