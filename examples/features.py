@@ -23,7 +23,13 @@ from examples.policy import FEATURE_NAMES, MultiViewVLAPolicy, resize_images
 from geometry.io.cache import LatentCache
 from geometry.io.digest import module_digest
 
-__all__ = ["TrainingSet", "build_training_set", "random_shift", "resize_images"]
+__all__ = [
+    "TrainingSet",
+    "build_training_set",
+    "random_brightness",
+    "random_shift",
+    "resize_images",
+]
 
 
 def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor:
@@ -42,6 +48,25 @@ def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor
     cols = (ox[:, None] + grid[None] - pad).clamp_(0, s - 1)  # [B, S] source columns
     out = images.gather(2, rows[:, None, :, None].expand(b, c, s, s))
     return out.gather(3, cols[:, None, None, :].expand(b, c, s, s))
+
+
+def random_brightness(
+    images: dict[str, Tensor], spread: float, generator: torch.Generator
+) -> dict[str, Tensor]:
+    """Photometric augmentation: every image of sample ``b`` scaled by one factor drawn
+    uniformly from ``[1 - spread, 1 + spread]`` (a change of light reaches every camera
+    alike), rounded and clipped to uint8. ``images``: view -> ``[B, 3, S, S]`` uint8.
+    ``spread = 0`` returns the images unchanged and draws nothing."""
+    if spread <= 0:
+        return images
+    if not spread < 1:
+        raise ValueError(f"spread must lie in [0, 1); got {spread}")
+    b = next(iter(images.values())).shape[0]
+    factor = 1 + spread * (2 * torch.rand(b, generator=generator) - 1)  # [B]
+    scale = factor[:, None, None, None]
+    return {
+        k: (v.float() * scale).round_().clamp_(0, 255).to(torch.uint8) for k, v in images.items()
+    }
 
 
 @dataclass
@@ -63,14 +88,17 @@ class TrainingSet:
         return self.proprio.shape[0]
 
     def batch(
-        self, idx: Tensor, generator: torch.Generator, *, shift: int = 0
+        self, idx: Tensor, generator: torch.Generator, *, shift: int = 0, brightness: float = 0.0
     ) -> dict[str, Tensor]:
-        """A training batch for frame indices ``idx [B]``: augmented images, a random
-        instruction phrasing per sample, and the cached frozen features."""
+        """A training batch for frame indices ``idx [B]``: augmented images (a random shift of
+        up to ``shift`` pixels, then :func:`random_brightness` with ``brightness``), a random
+        instruction phrasing per sample, and the cached frozen features (computed from the
+        unaugmented images)."""
         phr = torch.randint(0, self.instruction_ids.shape[1], (len(idx),), generator=generator)
         task = self.task_index[idx]
+        images = {k: random_shift(v[idx], shift, generator) for k, v in self.images.items()}
         out: dict = {
-            "images": {k: random_shift(v[idx], shift, generator) for k, v in self.images.items()},
+            "images": random_brightness(images, brightness, generator),
             "proprio": self.proprio[idx],
             "actions": self.actions[idx],
             "action_is_pad": self.action_is_pad[idx],

@@ -84,6 +84,7 @@ class TrainConfig:
     ema_decay: float = 0.0  # 0 disables EMA
     bf16: bool = False
     image_shift: int = 4
+    image_brightness: float = 0.0  # random_brightness spread (0: off)
     seed: int = 0
     log_every: int = 25
     checkpoint_every: int = 500
@@ -97,6 +98,8 @@ class TrainConfig:
             )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
+        if not 0.0 <= self.image_brightness < 1.0:
+            raise ValueError(f"image_brightness must lie in [0, 1); got {self.image_brightness}")
 
 
 def adamw_implementation(device: torch.device | str) -> dict[str, bool | None]:
@@ -288,7 +291,9 @@ class Trainer:
         g = self._generator(step)
         with torch.device("cpu"):
             idx = torch.randint(0, len(self.data), (self.cfg.batch_size,), generator=g)
-            batch = self.data.batch(idx, g, shift=self.cfg.image_shift)
+            batch = self.data.batch(
+                idx, g, shift=self.cfg.image_shift, brightness=self.cfg.image_brightness
+            )
         batch = to_device(batch, self.device)
         batch["generator"] = g
         return batch
@@ -479,6 +484,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     ap.add_argument(
+        "--image-brightness",
+        type=float,
+        default=0.0,
+        help="photometric augmentation: each sample's images scaled by a factor drawn from "
+        "[1 - x, 1 + x] (0: off)",
+    )
+    ap.add_argument(
         "--device",
         type=device_arg,
         default=default_device(),
@@ -528,6 +540,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             semantic_lr=args.semantic_lr,
             ema_decay=args.ema,
             bf16=args.bf16,
+            image_brightness=args.image_brightness,
             seed=args.seed,
             log_every=args.log_every,
             checkpoint_every=args.checkpoint_every,

@@ -90,6 +90,12 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "cross_attention": {"geometry": "g3t", "prediction": "action", "fuser": "cross_attention"},
     "self_attention": {"geometry": "g3t", "prediction": "action", "fuser": "self_attention"},
     "g3t_noise": {"geometry": "g3t", "prediction": "noise"},
+    # the full model trained with photometric augmentation (TrainConfig.image_brightness)
+    "full_brightness": {
+        "geometry": "g3t",
+        "prediction": "action",
+        "train": {"image_brightness": 0.5},
+    },
 }
 LADDER = ("baseline", "tokens", "g3t_velocity", "full")
 DONOR = "full"  # the row whose first seed pre-trains the shared frozen encoders
@@ -225,6 +231,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
     frozen = None if run == donor else donor
     options = overrides(name, seed)
     horizon = options.pop("horizon", 16)
+    training = options.pop("train", {})  # TrainConfig options, not PolicyConfig ones
     prepare(
         data,
         run,
@@ -249,6 +256,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         device="cpu",
         seed=seed,
         log=_log,
+        **training,
     )
     # the training's wall time when this call trained it (None: trained by an earlier call)
     train_seconds = None if trained_before else time.perf_counter() - t0

@@ -120,6 +120,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
     add("--bf16", action="store_true", help="bfloat16 autocast in training")
+    add(
+        "--image-brightness",
+        type=float,
+        default=0.0,
+        help="photometric augmentation in training: each sample's images scaled by a factor "
+        "from [1 - x, 1 + x] (0: off; the frozen features stay those of the unaugmented images)",
+    )
     return ap
 
 
@@ -186,6 +193,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if last >= STAGES.index("train"):
         train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
         train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)
+        train["image_brightness"] = args.image_brightness
         train["seed"] = args.seed
         ckpt = result = timed("train", train_stage, args.run, **train, log=_log)
     if last >= STAGES.index("export"):

@@ -107,10 +107,11 @@ def train_stage(
     nproc: int,
     device: str = "cpu",
     seed: int = 0,
+    image_brightness: float = 0.0,
     log: Log,
 ) -> Path:
     """Train (or resume) the policy of a prepared ``run`` on ``device``; returns the final
-    checkpoint.
+    checkpoint (``image_brightness``: :attr:`examples.train.TrainConfig.image_brightness`).
 
     ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
     process; on CUDA one GPU per process, ``cuda:LOCAL_RANK``), 1 in this process.
@@ -122,6 +123,7 @@ def train_stage(
     args = ["--run-dir", str(run), "--batch-size", str(batch_size), "--ema", str(ema)]
     args += ["--minutes", str(minutes)] if minutes is not None else ["--steps", str(steps)]
     args += ["--resume", "--device", device, "--seed", str(seed), *(["--bf16"] if bf16 else [])]
+    args += ["--image-brightness", str(image_brightness)]
     if nproc > 1:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
         cmd += ["--nproc_per_node", str(nproc), "-m", "examples.train", *args]

@@ -1,7 +1,8 @@
+import pytest
 import torch
 import torch.nn.functional as F
 
-from examples.features import random_shift
+from examples.features import random_brightness, random_shift
 
 
 def padded_crop(images, pad, generator):
@@ -23,3 +24,47 @@ def test_random_shift_is_the_padded_crop():
     # offsets vary per sample: some sample moved, and the image is not returned unchanged
     assert not torch.equal(random_shift(images, 4, torch.Generator().manual_seed(0)), images)
     assert random_shift(images, 0, torch.Generator()) is images
+
+
+def test_random_brightness_scales_every_view_of_a_sample_by_one_factor():
+    g = torch.Generator().manual_seed(0)
+    flat = torch.full((64, 3, 4, 4), 100, dtype=torch.uint8)
+    ramp = torch.arange(48, dtype=torch.uint8).reshape(1, 3, 4, 4).expand(64, -1, -1, -1)
+    out = random_brightness({"main": flat, "wrist": ramp}, 0.5, g)
+    factor = torch.rand(64, generator=torch.Generator().manual_seed(0)) * 2 * 0.5 + 0.5
+    # the exact reference: one factor per sample, in [0.5, 1.5], rounded to uint8
+    assert torch.equal(
+        out["main"], (100 * factor).round().to(torch.uint8)[:, None, None, None].expand(64, 3, 4, 4)
+    )
+    ref = (ramp.float() * factor[:, None, None, None]).round().to(torch.uint8)
+    assert out["wrist"].dtype == torch.uint8 and torch.equal(out["wrist"], ref)
+    assert 50 <= int(out["main"].min()) and int(out["main"].max()) <= 150
+    assert out["main"][:, 0, 0, 0].unique().numel() > 32  # the factor varies per sample
+    # saturation is clipped, never wrapped
+    bright = random_brightness({"main": torch.full((64, 3, 2, 2), 250, dtype=torch.uint8)}, 0.5, g)
+    assert int(bright["main"].max()) == 255 and int(bright["main"].min()) >= 125
+    # off: the images unchanged and nothing drawn from the generator
+    g0 = torch.Generator().manual_seed(3)
+    assert random_brightness({"main": flat}, 0.0, g0)["main"] is flat
+    assert torch.equal(
+        torch.rand(1, generator=g0), torch.rand(1, generator=torch.Generator().manual_seed(3))
+    )
+    with pytest.raises(ValueError, match="spread must lie in"):
+        random_brightness({"main": flat}, 1.0, g)
+
+
+def test_a_training_batch_without_brightness_is_the_one_before_the_option():
+    """brightness=0 leaves the batch and the generator's stream as they were, so runs trained
+    before the option resume bit for bit; brightness > 0 changes only the images."""
+    from tests.examples._tiny import tiny_policy, tiny_training_set
+
+    data = tiny_training_set(tiny_policy())
+    idx = torch.arange(8)
+    plain = data.batch(idx, torch.Generator().manual_seed(1), shift=2)
+    off = data.batch(idx, torch.Generator().manual_seed(1), shift=2, brightness=0.0)
+    lit = data.batch(idx, torch.Generator().manual_seed(1), shift=2, brightness=0.5)
+    for k in plain["images"]:
+        assert torch.equal(plain["images"][k], off["images"][k])
+        assert not torch.equal(plain["images"][k], lit["images"][k])
+    for k in ("proprio", "actions", "instruction_ids", "vggt_tokens", "view_latents"):
+        assert torch.equal(plain[k], lit[k])

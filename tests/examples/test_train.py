@@ -85,6 +85,20 @@ def test_bad_train_config():
         TrainConfig(ema_decay=1.0)
     with pytest.raises(ValueError, match="steps"):
         TrainConfig(steps=0)
+    with pytest.raises(ValueError, match="image_brightness must lie in"):
+        TrainConfig(image_brightness=1.0)
+
+
+def test_the_brightness_flag_reaches_the_saved_training_config(tmp_path):
+    from examples import train
+    from examples.train import STATE_JSON
+
+    run = tiny_run(tmp_path)
+    train.main(
+        ["--run-dir", str(run), "--steps", "2", "--image-brightness", "0.3", "--device", "cpu"]
+    )
+    saved = json.loads((latest_checkpoint(run) / STATE_JSON).read_text())["config"]
+    assert saved["image_brightness"] == 0.3 and saved["image_shift"] == 4
 
 
 def test_two_process_ddp_run(tmp_path):
