@@ -11,7 +11,7 @@ batches are plain tensor indexing.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -26,9 +26,11 @@ from geometry.io.digest import module_digest
 __all__ = [
     "TrainingSet",
     "build_training_set",
+    "check_brightness_levels",
     "random_brightness",
     "random_shift",
     "resize_images",
+    "scale_brightness",
 ]
 
 
@@ -50,6 +52,21 @@ def random_shift(images: Tensor, pad: int, generator: torch.Generator) -> Tensor
     return out.gather(3, cols[:, None, None, :].expand(b, c, s, s))
 
 
+def scale_brightness(images: Tensor, factor: Tensor | float) -> Tensor:
+    """``images [B, 3, S, S]`` uint8 scaled by ``factor`` (a number, or one per sample ``[B]``),
+    rounded and clipped to uint8: the photometric change both augmentations apply."""
+    factor = torch.as_tensor(factor, dtype=torch.float32)
+    if factor.ndim == 1:
+        if factor.shape[0] != images.shape[0]:
+            raise ValueError(
+                f"factor: expected one per image ({images.shape[0]}); got {factor.shape[0]}"
+            )
+        factor = factor[:, None, None, None]
+    elif factor.ndim != 0:
+        raise ValueError(f"factor: expected a number or shape [B]; got {tuple(factor.shape)}")
+    return (images.float() * factor).round_().clamp_(0, 255).to(torch.uint8)
+
+
 def random_brightness(
     images: dict[str, Tensor], spread: float, generator: torch.Generator
 ) -> dict[str, Tensor]:
@@ -63,10 +80,19 @@ def random_brightness(
         raise ValueError(f"spread must lie in [0, 1); got {spread}")
     b = next(iter(images.values())).shape[0]
     factor = 1 + spread * (2 * torch.rand(b, generator=generator) - 1)  # [B]
-    scale = factor[:, None, None, None]
-    return {
-        k: (v.float() * scale).round_().clamp_(0, 255).to(torch.uint8) for k, v in images.items()
-    }
+    return {k: scale_brightness(v, factor) for k, v in images.items()}
+
+
+def check_brightness_levels(levels: Sequence[float]) -> tuple[float, ...]:
+    """``levels`` as a tuple of distinct positive factors other than 1 (the unscaled images,
+    always cached); raises ``ValueError`` naming the offending value."""
+    out = tuple(float(f) for f in levels)
+    for f in out:
+        if not f > 0 or f == 1.0:
+            raise ValueError(f"brightness_levels: expected positive factors other than 1; got {f}")
+    if len(set(out)) != len(out):
+        raise ValueError(f"brightness_levels: expected distinct factors; got {list(out)}")
+    return out
 
 
 @dataclass
@@ -83,20 +109,64 @@ class TrainingSet:
     vggt_tokens: Tensor | None  # [F, N, Cv] float16
     view_latents: Tensor | None  # [F, V, M, Cz] float16
     instruction_text: list[list[str]] | None = None  # [num_tasks][phrasings], for a VLM
+    # factors besides 1 at which the frozen features were also computed, from the images
+    # scaled by scale_brightness; lit_features: feature name -> [L, F, ...] float16
+    brightness_levels: tuple[float, ...] = ()
+    lit_features: dict[str, Tensor] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.brightness_levels = check_brightness_levels(self.brightness_levels)
+        n = len(self.brightness_levels)
+        for name in FEATURE_NAMES:
+            base, lit = getattr(self, name), self.lit_features.get(name)
+            if (base is None or n == 0) != (lit is None):
+                raise ValueError(
+                    f"lit_features[{name!r}]: expected one tensor per brightness level for each "
+                    f"cached feature ({n} levels, feature cached: {base is not None}); got "
+                    f"{None if lit is None else tuple(lit.shape)}"
+                )
+            if lit is not None and tuple(lit.shape) != (n, *base.shape):
+                raise ValueError(
+                    f"lit_features[{name!r}]: expected shape {(n, *base.shape)}; got "
+                    f"{tuple(lit.shape)}"
+                )
 
     def __len__(self) -> int:
         return self.proprio.shape[0]
 
     def batch(
-        self, idx: Tensor, generator: torch.Generator, *, shift: int = 0, brightness: float = 0.0
+        self,
+        idx: Tensor,
+        generator: torch.Generator,
+        *,
+        shift: int = 0,
+        brightness: float = 0.0,
+        relight: bool = False,
     ) -> dict[str, Tensor]:
         """A training batch for frame indices ``idx [B]``: augmented images (a random shift of
         up to ``shift`` pixels, then :func:`random_brightness` with ``brightness``), a random
         instruction phrasing per sample, and the cached frozen features (computed from the
-        unaugmented images)."""
+        unaugmented images).
+
+        ``relight``: each sample draws one of the cached factors ``(1, *brightness_levels)``
+        uniformly; its images are scaled by it and its frozen features are the ones computed
+        from images scaled by it, so the change of light reaches the frozen priors' inputs
+        too. It excludes ``brightness``."""
+        if relight and brightness > 0:
+            raise ValueError("relight and brightness exclude each other; pass one")
+        if relight and not self.brightness_levels:
+            raise ValueError(
+                "relight: this training set caches no brightness levels (prepare it with "
+                "brightness_levels)"
+            )
         phr = torch.randint(0, self.instruction_ids.shape[1], (len(idx),), generator=generator)
         task = self.task_index[idx]
         images = {k: random_shift(v[idx], shift, generator) for k, v in self.images.items()}
+        level = None
+        if relight:
+            factors = torch.tensor((1.0, *self.brightness_levels))
+            level = torch.randint(0, len(factors), (len(idx),), generator=generator)
+            images = {k: scale_brightness(v, factors[level]) for k, v in images.items()}
         out: dict = {
             "images": random_brightness(images, brightness, generator),
             "proprio": self.proprio[idx],
@@ -109,10 +179,15 @@ class TrainingSet:
             out["instruction"] = [
                 self.instruction_text[t][p] for t, p in zip(task.tolist(), phr.tolist())
             ]
-        if self.vggt_tokens is not None:
-            out["vggt_tokens"] = self.vggt_tokens[idx].float()
-        if self.view_latents is not None:
-            out["view_latents"] = self.view_latents[idx].float()
+        for name in FEATURE_NAMES:
+            base = getattr(self, name)
+            if base is None:
+                continue
+            feat = base[idx]
+            if level is not None:
+                lit = level > 0
+                feat[lit] = self.lit_features[name][level[lit] - 1, idx[lit]]
+            out[name] = feat.float()
         return out
 
 
@@ -150,9 +225,15 @@ def build_training_set(
     *,
     cache_dir: str | Path,
     batch_size: int = 128,
+    brightness_levels: Sequence[float] = (),
     log=print,
 ) -> TrainingSet:
-    """Materialise ``dataset`` (a :class:`ChunkDataset` or a list of its items) for ``policy``."""
+    """Materialise ``dataset`` (a :class:`ChunkDataset` or a list of its items) for ``policy``.
+
+    ``brightness_levels``: factors besides 1 at which every frozen feature is computed as well,
+    from the images scaled by :func:`scale_brightness` (cached as ``<name>@x<factor>``), for
+    :meth:`TrainingSet.batch`'s ``relight``."""
+    levels = check_brightness_levels(brightness_levels)
     cfg = policy.cfg
     size = cfg.image_size
     items = [dataset[i] for i in range(len(dataset))]
@@ -163,22 +244,43 @@ def build_training_set(
     index = {k: i for i, k in enumerate(ids)}
 
     feats: dict[str, Tensor | None] = dict.fromkeys(FEATURE_NAMES)
+    lit: dict[str, list[Tensor]] = {}
     for name in policy.feature_names:
         encoder, inputs = policy.feature_source(name)
+        for factor in (1.0, *levels):
 
-        def compute(batch_ids: list[str], name: str = name, inputs: tuple = inputs) -> Tensor:
-            sel = [items[index[k]] for k in batch_ids]
-            images = {
-                v: resize_images(torch.stack([it["images"][v] for it in sel]), size) for v in inputs
+            def compute(
+                batch_ids: list[str], name: str = name, inputs: tuple = inputs, f: float = factor
+            ) -> Tensor:
+                sel = [items[index[k]] for k in batch_ids]
+                images = {
+                    v: resize_images(torch.stack([it["images"][v] for it in sel]), size)
+                    for v in inputs
+                }
+                if f != 1.0:
+                    images = {v: scale_brightness(x, f) for v, x in images.items()}
+                return policy.encode_feature(name, images)  # the policy's own feature path
+
+            source = {
+                "encoder": type(encoder).__name__,
+                "digest": module_digest(encoder),
+                "size": size,
             }
-            return policy.encode_feature(name, images)  # the policy's own feature path
-
-        source = {"encoder": type(encoder).__name__, "digest": module_digest(encoder), "size": size}
-        cache = LatentCache(Path(cache_dir) / name, source=source, dtype=torch.float16, reset=True)
-        n = cache.fill(ids, compute, batch_size=batch_size)
-        feats[name] = cache.get_many(ids)
-        log(f"  {name} {tuple(feats[name].shape)}: {n} computed, cached in {cache.directory}")
-        cache.close()
+            folder = name
+            if factor != 1.0:
+                source["brightness"] = factor
+                folder = f"{name}@x{factor:g}"
+            cache = LatentCache(
+                Path(cache_dir) / folder, source=source, dtype=torch.float16, reset=True
+            )
+            n = cache.fill(ids, compute, batch_size=batch_size)
+            values = cache.get_many(ids)
+            if factor == 1.0:
+                feats[name] = values
+            else:
+                lit.setdefault(name, []).append(values)
+            log(f"  {folder} {tuple(values.shape)}: {n} computed, cached in {cache.directory}")
+            cache.close()
     # rows indexed by the data set's task_index: into TASKS_MT10, or the tasks of a collection
     # with its own instructions (an imported one)
     tasks, instructions = (
@@ -198,4 +300,6 @@ def build_training_set(
         instruction_text=instruction_texts(tasks, instructions),
         vggt_tokens=feats["vggt_tokens"],
         view_latents=feats["view_latents"],
+        brightness_levels=levels,
+        lit_features={k: torch.stack(v) for k, v in lit.items()},
     )

@@ -10,6 +10,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import torch
+
 from examples.features import TrainingSet, instruction_texts
 from examples.policy import MultiViewVLAPolicy
 from geometry.io.atomic import load_tensors, save_tensors
@@ -32,6 +34,9 @@ def save_training_set(path: str | os.PathLike, ts: TrainingSet) -> None:
     """Write a :class:`TrainingSet` as one safetensors file."""
     tensors = {f"images.{k}": v for k, v in ts.images.items()}
     tensors.update({k: getattr(ts, k) for k in _SET_KEYS if getattr(ts, k) is not None})
+    if ts.brightness_levels:
+        tensors["brightness_levels"] = torch.tensor(ts.brightness_levels, dtype=torch.float64)
+        tensors.update({f"lit.{k}": v for k, v in ts.lit_features.items()})
     save_tensors(path, tensors)
 
 
@@ -39,9 +44,15 @@ def load_training_set(path: str | os.PathLike) -> TrainingSet:
     """Read what :func:`save_training_set` wrote."""
     t = load_tensors(path)
     images = {k.split(".", 1)[1]: v for k, v in t.items() if k.startswith("images.")}
+    lit = {k.split(".", 1)[1]: v for k, v in t.items() if k.startswith("lit.")}
+    levels = t.get("brightness_levels")
     # rows follow task_index, i.e. TASKS_MT10
     return TrainingSet(
-        images=images, instruction_text=instruction_texts(), **{k: t.get(k) for k in _SET_KEYS}
+        images=images,
+        instruction_text=instruction_texts(),
+        brightness_levels=() if levels is None else tuple(levels.tolist()),
+        lit_features=lit,
+        **{k: t.get(k) for k in _SET_KEYS},
     )
 
 

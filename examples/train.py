@@ -85,6 +85,9 @@ class TrainConfig:
     bf16: bool = False
     image_shift: int = 4
     image_brightness: float = 0.0  # random_brightness spread (0: off)
+    # each sample lit at one of the training set's cached brightness levels, images and frozen
+    # features alike (TrainingSet.batch's relight); excludes image_brightness
+    prior_brightness: bool = False
     seed: int = 0
     log_every: int = 25
     checkpoint_every: int = 500
@@ -100,6 +103,11 @@ class TrainConfig:
             raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
         if not 0.0 <= self.image_brightness < 1.0:
             raise ValueError(f"image_brightness must lie in [0, 1); got {self.image_brightness}")
+        if self.prior_brightness and self.image_brightness > 0:
+            raise ValueError(
+                "prior_brightness and image_brightness exclude each other; got "
+                f"image_brightness={self.image_brightness} with prior_brightness=True"
+            )
 
 
 def adamw_implementation(device: torch.device | str) -> dict[str, bool | None]:
@@ -292,7 +300,11 @@ class Trainer:
         with torch.device("cpu"):
             idx = torch.randint(0, len(self.data), (self.cfg.batch_size,), generator=g)
             batch = self.data.batch(
-                idx, g, shift=self.cfg.image_shift, brightness=self.cfg.image_brightness
+                idx,
+                g,
+                shift=self.cfg.image_shift,
+                brightness=self.cfg.image_brightness,
+                relight=self.cfg.prior_brightness,
             )
         batch = to_device(batch, self.device)
         batch["generator"] = g
@@ -491,6 +503,13 @@ def build_parser() -> argparse.ArgumentParser:
         "[1 - x, 1 + x] (0: off)",
     )
     ap.add_argument(
+        "--prior-brightness",
+        action="store_true",
+        help="photometric augmentation that reaches the frozen priors: each sample lit at one "
+        "of the brightness levels the run was prepared with (prepare's brightness_levels), "
+        "its images and its cached frozen features alike",
+    )
+    ap.add_argument(
         "--device",
         type=device_arg,
         default=default_device(),
@@ -541,6 +560,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ema_decay=args.ema,
             bf16=args.bf16,
             image_brightness=args.image_brightness,
+            prior_brightness=args.prior_brightness,
             seed=args.seed,
             log_every=args.log_every,
             checkpoint_every=args.checkpoint_every,

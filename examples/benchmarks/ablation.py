@@ -96,6 +96,14 @@ CONFIGS: dict[str, dict[str, Any]] = {
         "prediction": "action",
         "train": {"image_brightness": 0.5},
     },
+    # the same augmentation reaching the frozen priors: their features cached at four more
+    # brightness levels, each sample lit at one of them (TrainConfig.prior_brightness)
+    "full_prior_brightness": {
+        "geometry": "g3t",
+        "prediction": "action",
+        "prepare": {"brightness_levels": [0.5, 0.75, 1.25, 1.5]},
+        "train": {"prior_brightness": True},
+    },
 }
 LADDER = ("baseline", "tokens", "g3t_velocity", "full")
 DONOR = "full"  # the row whose first seed pre-trains the shared frozen encoders
@@ -232,6 +240,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
     options = overrides(name, seed)
     horizon = options.pop("horizon", 16)
     training = options.pop("train", {})  # TrainConfig options, not PolicyConfig ones
+    preparing = options.pop("prepare", {})  # prepare's own options
     prepare(
         data,
         run,
@@ -239,6 +248,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         horizon=horizon,
         frozen_from=frozen,
         log=_log,
+        **preparing,
         **seconds,
     )
     trained_before = latest_checkpoint(run) is not None and training_finished(

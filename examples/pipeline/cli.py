@@ -127,6 +127,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="photometric augmentation in training: each sample's images scaled by a factor "
         "from [1 - x, 1 + x] (0: off; the frozen features stay those of the unaugmented images)",
     )
+    add(
+        "--brightness-levels",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="FACTOR",
+        help="photometric augmentation that reaches the frozen priors: prepare caches the "
+        "frozen features of the images scaled by each factor as well, and training lights "
+        "each sample at one of 1 and these factors, images and features alike "
+        "(e.g. 0.5 0.75 1.25 1.5; excludes --image-brightness)",
+    )
     return ap
 
 
@@ -188,12 +199,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         overrides = {**options, "view_source": args.view_source, "fuser": args.fuser}
         overrides["seed"] = args.seed
         seconds["frozen_from"] = args.frozen_from
+        seconds["brightness_levels"] = tuple(args.brightness_levels or ())
         with cpu_threads():  # one process: every core, whatever OMP_NUM_THREADS says
             result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
     if last >= STAGES.index("train"):
         train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
         train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)
         train["image_brightness"] = args.image_brightness
+        train["prior_brightness"] = bool(args.brightness_levels)
         train["seed"] = args.seed
         ckpt = result = timed("train", train_stage, args.run, **train, log=_log)
     if last >= STAGES.index("export"):

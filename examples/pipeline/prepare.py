@@ -46,6 +46,7 @@ def prepare(
     synthesizer_seconds: float = 120.0,
     pretrain_steps: tuple[int, int, int] | None = None,
     frozen_from: Path | None = None,
+    brightness_levels: Sequence[float] = (),
     log: Callable[[str], None] = _log,
 ) -> Path:
     """Write the run inputs of ``run`` from the demonstrations in ``data`` (skipped when
@@ -67,10 +68,22 @@ def prepare(
             pre-training its own (the budgets are then unused), so that runs which differ in
             their trained parts share the same frozen priors. It must hold every frozen module
             this run's configuration needs, of the same shapes.
+        brightness_levels: factors besides 1 at which the frozen features are cached as well
+            (:func:`examples.features.build_training_set`), for training with
+            :attr:`examples.train.TrainConfig.prior_brightness`.
         log: progress lines.
+
+    Raises:
+        ValueError: ``run`` is prepared already with other ``brightness_levels``.
     """
     run.mkdir(parents=True, exist_ok=True)
     if (run / "prepared.json").exists():
+        have = read_json(run / "prepared.json").get("brightness_levels", [])
+        if [float(f) for f in have] != [float(f) for f in brightness_levels]:
+            raise ValueError(
+                f"{run} is prepared with brightness_levels {have}; asked for "
+                f"{list(brightness_levels)}: use another run folder"
+            )
         log(f"[prepare] {run} already prepared")
         return run
     manifest = read_json(data / "manifest.json")
@@ -139,10 +152,13 @@ def prepare(
             policy, items, seconds=seconds, steps=pretrain_steps, log=log
         )
     log("[prepare] caching frozen features")
-    ts = build_training_set(ds, policy, tokenizer, cache_dir=run / "cache", log=log)
+    ts = build_training_set(
+        ds, policy, tokenizer, cache_dir=run / "cache", brightness_levels=brightness_levels, log=log
+    )
     save_training_set(run / "training_set.safetensors", ts)
     policy.save_pretrained(run / "init_policy")
     summary = {"frames": len(ts), "seconds": time.perf_counter() - t0, "pretraining": pretraining}
+    summary["brightness_levels"] = list(ts.brightness_levels)
     summary["config"] = asdict(cfg) | {"stats": "...", "tokenizer": "..."}
     write_json(run / "prepared.json", summary)  # last: the stage is done
     return run

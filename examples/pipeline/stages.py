@@ -108,10 +108,12 @@ def train_stage(
     device: str = "cpu",
     seed: int = 0,
     image_brightness: float = 0.0,
+    prior_brightness: bool = False,
     log: Log,
 ) -> Path:
     """Train (or resume) the policy of a prepared ``run`` on ``device``; returns the final
-    checkpoint (``image_brightness``: :attr:`examples.train.TrainConfig.image_brightness`).
+    checkpoint (``image_brightness``, ``prior_brightness``: those of
+    :class:`examples.train.TrainConfig`).
 
     ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
     process; on CUDA one GPU per process, ``cuda:LOCAL_RANK``), 1 in this process.
@@ -124,6 +126,7 @@ def train_stage(
     args += ["--minutes", str(minutes)] if minutes is not None else ["--steps", str(steps)]
     args += ["--resume", "--device", device, "--seed", str(seed), *(["--bf16"] if bf16 else [])]
     args += ["--image-brightness", str(image_brightness)]
+    args += ["--prior-brightness"] if prior_brightness else []
     if nproc > 1:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
         cmd += ["--nproc_per_node", str(nproc), "-m", "examples.train", *args]

@@ -186,3 +186,20 @@ def test_a_work_folder_with_priors_of_other_budgets_is_refused(tmp_path):
     ablation.check_donor_budgets(tmp_path, {**seconds, "pretrain_steps": None})
     with pytest.raises(ValueError, match="None"):
         ablation.check_donor_budgets(tmp_path, asked)
+
+
+def test_rows_name_real_prepare_and_training_options():
+    """A row's "prepare" and "train" options are keyword arguments of the stages that take them
+    (a misspelt one would fail only after an hour of study)."""
+    import inspect
+
+    from examples.features import check_brightness_levels
+    from examples.pipeline.prepare import prepare
+    from examples.pipeline.stages import train_stage
+
+    for name, config in ablation.CONFIGS.items():
+        for key, stage in (("prepare", prepare), ("train", train_stage)):
+            assert set(config.get(key, {})) <= set(inspect.signature(stage).parameters), name
+    row = ablation.CONFIGS["full_prior_brightness"]
+    assert check_brightness_levels(row["prepare"]["brightness_levels"]) == (0.5, 0.75, 1.25, 1.5)
+    assert row["train"] == {"prior_brightness": True}

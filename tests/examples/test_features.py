@@ -68,3 +68,84 @@ def test_a_training_batch_without_brightness_is_the_one_before_the_option():
         assert not torch.equal(plain["images"][k], lit["images"][k])
     for k in ("proprio", "actions", "instruction_ids", "vggt_tokens", "view_latents"):
         assert torch.equal(plain[k], lit[k])
+
+
+def test_scale_brightness_is_the_rounded_clipped_product():
+    from examples.features import scale_brightness
+
+    x = torch.tensor([0, 10, 101, 200, 255], dtype=torch.uint8).reshape(1, 1, 1, 5)
+    x = x.repeat(2, 3, 5, 1)
+    got = scale_brightness(x, torch.tensor([0.5, 1.5]))
+    assert got.dtype == torch.uint8
+    assert got[0, 0, 0].tolist() == [0, 5, 50, 100, 128]  # round half to even: 50.5 -> 50
+    assert got[1, 0, 0].tolist() == [0, 15, 152, 255, 255]
+    assert torch.equal(scale_brightness(x, 1.0), x)
+    with pytest.raises(ValueError, match="factor: expected one per image"):
+        scale_brightness(x, torch.ones(3))
+
+
+def test_bad_brightness_levels_are_named():
+    from examples.features import check_brightness_levels
+
+    assert check_brightness_levels([0.5, 1.5]) == (0.5, 1.5)
+    for bad in ([1.0], [0.0], [-0.5], [0.5, 0.5]):
+        with pytest.raises(ValueError, match="brightness_levels"):
+            check_brightness_levels(bad)
+
+
+def lit_training_set(levels=(0.5, 1.5)):
+    """The tiny training set with lit features that identify their level: level i holds the
+    base features times i + 2."""
+    from dataclasses import replace
+
+    from tests.examples._tiny import tiny_policy, tiny_training_set
+
+    data = tiny_training_set(tiny_policy())
+    lit = {
+        name: torch.stack([getattr(data, name) * (i + 2) for i in range(len(levels))])
+        for name in ("vggt_tokens", "view_latents")
+    }
+    return data, replace(data, brightness_levels=levels, lit_features=lit)
+
+
+def test_relight_lights_images_and_frozen_features_alike():
+    """Each sample draws one factor of (1, *levels): its images are the shifted images scaled by
+    that factor, and its frozen features are the ones cached for that factor."""
+    from examples.features import scale_brightness
+
+    plain, data = lit_training_set()
+    idx = torch.arange(16) % len(data)
+    ref = plain.batch(idx, torch.Generator().manual_seed(3), shift=2)
+    got = data.batch(idx, torch.Generator().manual_seed(3), shift=2, relight=True)
+    base = ref["vggt_tokens"]
+    # the level of each sample, read off its features: base * (1, 2, 3)
+    b, t = base.flatten(1), got["vggt_tokens"].flatten(1)
+    ratio = (b * t).sum(1) / (b * b).sum(1)
+    level = ratio.round().long() - 1
+    assert set(level.tolist()) == {0, 1, 2}  # 16 draws of 3 levels reach all of them
+    factors = torch.tensor([1.0, 0.5, 1.5])[level]
+    for k, v in ref["images"].items():  # the shift draws came first: same crops
+        assert torch.equal(got["images"][k], scale_brightness(v, factors))
+    for name in ("vggt_tokens", "view_latents"):
+        mult = (level + 1).float().view(-1, *[1] * (ref[name].ndim - 1))
+        torch.testing.assert_close(got[name], (ref[name].half() * mult.half()).float())
+    for k in ("proprio", "actions", "instruction_ids"):
+        assert torch.equal(ref[k], got[k])
+    # the default path ignores the cached levels
+    off = data.batch(idx, torch.Generator().manual_seed(3), shift=2)
+    assert torch.equal(off["vggt_tokens"], ref["vggt_tokens"])
+
+
+def test_relight_needs_levels_and_excludes_brightness():
+    from dataclasses import replace
+
+    plain, data = lit_training_set()
+    g = torch.Generator().manual_seed(0)
+    with pytest.raises(ValueError, match="caches no brightness levels"):
+        plain.batch(torch.arange(2), g, relight=True)
+    with pytest.raises(ValueError, match="exclude each other"):
+        data.batch(torch.arange(2), g, relight=True, brightness=0.2)
+    with pytest.raises(ValueError, match=r"lit_features\['vggt_tokens'\]: expected shape"):
+        replace(data, brightness_levels=(0.5,))
+    with pytest.raises(ValueError, match="expected one tensor per brightness level"):
+        replace(plain, brightness_levels=(0.5,))

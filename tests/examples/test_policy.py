@@ -324,6 +324,66 @@ def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
     assert torch.equal(ts.images["main"], images["main"])
 
 
+def test_feature_cache_builder_lights_the_frozen_inputs_at_each_level(tmp_path):
+    """brightness_levels: the frozen features of the images scaled by each factor, through the
+    policy's own path, beside the unscaled ones; a run's training set keeps them on disk."""
+    from examples.features import build_training_set, resize_images, scale_brightness
+    from examples.metaworld.dataset import InstructionTokenizer
+    from examples.run_inputs import load_training_set, save_training_set
+
+    policy = tiny_policy(synthesizer=SYN).eval()
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    stored = tiny_batch(policy, b=4, seed=3, size=32)
+    items = [
+        {
+            "images": {k: v[i] for k, v in stored["images"].items()},
+            "proprio": stored["proprio"][i],
+            "actions": stored["actions"][i],
+            "action_is_pad": stored["action_is_pad"][i],
+            "task_index": 1,
+            "episode": 0,
+            "frame": i,
+        }
+        for i in range(4)
+    ]
+    ts = build_training_set(
+        items,
+        policy,
+        InstructionTokenizer(),
+        cache_dir=tmp_path / "cache",
+        brightness_levels=(0.6, 1.4),
+        log=lambda m: m,
+    )
+    images = {k: resize_images(v, policy.cfg.image_size) for k, v in stored["images"].items()}
+    assert ts.brightness_levels == (0.6, 1.4)
+    for i, factor in enumerate(ts.brightness_levels):
+        want = policy.geometry_features({k: scale_brightness(v, factor) for k, v in images.items()})
+        for name, value in want.items():
+            lit = ts.lit_features[name][i]
+            torch.testing.assert_close(lit.float(), value, atol=2e-3, rtol=2e-3)
+            assert not torch.allclose(lit.float(), getattr(ts, name).float(), atol=1e-2)
+    assert torch.equal(ts.images["main"], images["main"])  # the stored images stay unscaled
+    save_training_set(tmp_path / "set.safetensors", ts)
+    back = load_training_set(tmp_path / "set.safetensors")
+    assert back.brightness_levels == ts.brightness_levels
+    for name, value in ts.lit_features.items():
+        assert torch.equal(back.lit_features[name], value)
+
+
+def test_prepare_refuses_a_run_prepared_with_other_brightness_levels(tmp_path):
+    from examples.pipeline.prepare import prepare
+    from geometry.io.atomic import write_json
+
+    run = tmp_path / "run"
+    run.mkdir()
+    write_json(run / "prepared.json", {"frames": 1, "brightness_levels": []})
+    with pytest.raises(ValueError, match=r"prepared with brightness_levels \[\]"):
+        prepare(tmp_path / "data", run, brightness_levels=(0.5,), log=lambda m: m)
+    assert prepare(tmp_path / "data", run, log=lambda m: m) == run  # the same: reused
+
+
 def test_frozen_encoders_are_copied_from_a_donor_run(tmp_path):
     from examples.pipeline.prepare import FROZEN, copy_frozen_encoders
 

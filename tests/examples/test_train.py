@@ -87,6 +87,8 @@ def test_bad_train_config():
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match="image_brightness must lie in"):
         TrainConfig(image_brightness=1.0)
+    with pytest.raises(ValueError, match="exclude each other"):
+        TrainConfig(image_brightness=0.2, prior_brightness=True)
 
 
 def test_the_brightness_flag_reaches_the_saved_training_config(tmp_path):
@@ -99,6 +101,29 @@ def test_the_brightness_flag_reaches_the_saved_training_config(tmp_path):
     )
     saved = json.loads((latest_checkpoint(run) / STATE_JSON).read_text())["config"]
     assert saved["image_brightness"] == 0.3 and saved["image_shift"] == 4
+    assert saved["prior_brightness"] is False
+
+
+def test_prior_brightness_trains_on_a_set_with_levels_and_refuses_one_without(tmp_path):
+    from dataclasses import replace
+
+    from examples import train
+    from examples.run_inputs import load_training_set, save_training_set
+    from examples.train import STATE_JSON
+
+    run = tiny_run(tmp_path / "plain")
+    args = ["--steps", "2", "--prior-brightness", "--device", "cpu"]
+    with pytest.raises(ValueError, match="caches no brightness levels"):
+        train.main(["--run-dir", str(run), *args])
+    data = load_training_set(run / "training_set.safetensors")
+    lit = {k: torch.stack([getattr(data, k)] * 2) for k in ("vggt_tokens", "view_latents")}
+    save_training_set(
+        run / "training_set.safetensors",
+        replace(data, brightness_levels=(0.5, 1.5), lit_features=lit),
+    )
+    train.main(["--run-dir", str(run), *args])
+    state = json.loads((latest_checkpoint(run) / STATE_JSON).read_text())
+    assert state["config"]["prior_brightness"] is True and state["step"] == 2
 
 
 def test_two_process_ddp_run(tmp_path):
