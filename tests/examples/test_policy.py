@@ -289,6 +289,22 @@ def test_only_the_missing_cached_feature_is_computed():
     torch.testing.assert_close(got, ref)
 
 
+def dataset_items(stored: dict, task_index: int) -> list[dict]:
+    """A batch as the items of a ``ChunkDataset`` (two frames an episode)."""
+    return [
+        {
+            "images": {k: v[i] for k, v in stored["images"].items()},
+            "proprio": stored["proprio"][i],
+            "actions": stored["actions"][i],
+            "action_is_pad": stored["action_is_pad"][i],
+            "task_index": task_index,
+            "episode": i // 2,
+            "frame": i % 2,
+        }
+        for i in range(len(stored["proprio"]))
+    ]
+
+
 @pytest.mark.parametrize("view_source", ["rendered", "learned"])
 def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
     from examples.features import build_training_set, resize_images
@@ -299,18 +315,7 @@ def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
     stored = tiny_batch(policy, b=5, seed=2, size=48)  # stored at 48 px, the policy's is 32
-    items = [
-        {
-            "images": {k: v[i] for k, v in stored["images"].items()},
-            "proprio": stored["proprio"][i],
-            "actions": stored["actions"][i],
-            "action_is_pad": stored["action_is_pad"][i],
-            "task_index": 4,
-            "episode": i // 2,
-            "frame": i % 2,
-        }
-        for i in range(5)
-    ]
+    items = dataset_items(stored, task_index=4)
     ts = build_training_set(
         items, policy, InstructionTokenizer(), cache_dir=tmp_path, batch_size=2, log=lambda m: m
     )
@@ -336,18 +341,7 @@ def test_feature_cache_builder_lights_the_frozen_inputs_at_each_level(tmp_path):
         for p in policy.parameters():
             p.add_(0.05 * torch.randn_like(p))
     stored = tiny_batch(policy, b=4, seed=3, size=32)
-    items = [
-        {
-            "images": {k: v[i] for k, v in stored["images"].items()},
-            "proprio": stored["proprio"][i],
-            "actions": stored["actions"][i],
-            "action_is_pad": stored["action_is_pad"][i],
-            "task_index": 1,
-            "episode": 0,
-            "frame": i,
-        }
-        for i in range(4)
-    ]
+    items = dataset_items(stored, task_index=1)
     ts = build_training_set(
         items,
         policy,
