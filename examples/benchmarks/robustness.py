@@ -8,7 +8,10 @@ at a time (camera pose, lighting, table and background colours, image noise, the
 start, layouts outside the training box, unseen instruction paraphrases), at severities 1-3,
 and once clean. For each (row, family, severity): the success rate with its 95% Wilson
 interval, the drop from clean (Newcombe's interval: resolved or not) and the fraction of the
-clean success it keeps; the goal is to keep at least 80% at the mildest severity.
+clean success it keeps; the goal is to keep at least 80% at the mildest severity. Each row
+after the first is compared with the first under every perturbation: the difference of their
+successes (Newcombe) and of their drops from clean (MOVER), e.g. ``--rows full baseline``
+asks whether the geometry priors lose less than the baseline.
 
 Run: ``python -m examples.benchmarks.robustness`` (rows ``full`` and ``baseline``, seed 0,
 10 layouts per task: about 21 perturbed evaluations of 100 episodes per row, roughly 1.5
@@ -27,7 +30,11 @@ from typing import Any
 
 from examples.benchmarks import ablation
 from examples.benchmarks.common import finish, parser, start, unit
-from examples.benchmarks.stats import difference_interval, wilson_interval
+from examples.benchmarks.stats import (
+    difference_interval,
+    drop_difference_interval,
+    wilson_interval,
+)
 from examples.evaluate import evaluate
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import MetaWorldCameras
@@ -97,7 +104,35 @@ def summarize(units: dict[str, dict[str, dict[str, list[bool]]]]) -> dict[str, A
             r["drop"] = {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0}
             r["kept"] = r["rate"] / clean["rate"] if clean["rate"] > 0 else None
         out[row] = pooled
-    return {"rows": out, "keep_target": KEEP_TARGET}
+    return {"rows": out, "comparisons": compare_rows(out), "keep_target": KEEP_TARGET}
+
+
+def compare_rows(rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each later row against the first, under every perturbation both were evaluated on:
+    the difference of their successes (Newcombe) and of their drops from clean (MOVER), e.g.
+    whether the geometry priors make the policy lose less under a perturbation than the
+    baseline does."""
+    names = list(rows)
+    out = []
+    for name in names[1:]:
+        first, other = rows[names[0]], rows[name]
+        for key in (k for k in other if k in first):
+            a, b = other[key], first[key]
+            d, lo, hi = difference_interval(a["k"], a["n"], b["k"], b["n"])
+            entry: dict[str, Any] = {
+                "row": name,
+                "against": names[0],
+                "perturbation": key,
+                "success": {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0},
+            }
+            if key != "clean" and "clean" in first and "clean" in other:
+                ca, cb = other["clean"], first["clean"]
+                d, lo, hi = drop_difference_interval(
+                    ((ca["k"], ca["n"]), (a["k"], a["n"])), ((cb["k"], cb["n"]), (b["k"], b["n"]))
+                )
+                entry["drop"] = {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0}
+            out.append(entry)
+    return out
 
 
 def format_table(summary: dict[str, Any]) -> str:
@@ -121,6 +156,26 @@ def format_table(summary: dict[str, Any]) -> str:
                 f"| {row} | {key} | {r['rate'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] | "
                 f"{drop} | {kept} |"
             )
+    if summary.get("comparisons"):
+        lines += [
+            "",
+            "| row - first row | perturbation | success difference [95% CI] | "
+            "drop difference [95% CI, MOVER] |",
+            "|---|---|---|---|",
+        ]
+
+    def cell(c: dict[str, Any] | None) -> str:
+        if c is None:
+            return "-"
+        mark = "" if c["resolved"] else " (unresolved)"
+        lo, hi = c["ci95"]
+        return f"{c['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}]{mark}"
+
+    for c in summary.get("comparisons", []):
+        lines.append(
+            f"| {c['row']} - {c['against']} | {c['perturbation']} | {cell(c['success'])} | "
+            f"{cell(c.get('drop'))} |"
+        )
     return "\n".join(lines) + "\n"
 
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from examples.benchmarks import ablation, robustness
+from examples.benchmarks import ablation, robustness, stats
 from examples.pipeline.prepare import pretrain_budgets
 from tests.benchmarks._schema import check_document
 
@@ -34,6 +34,32 @@ def test_summary_computes_the_drop_and_the_kept_fraction():
     assert rows["camera:1"]["drop"]["difference"] == pytest.approx(0.25)
     assert not rows["camera:1"]["drop"]["resolved"]
     assert "| full | camera:1 | 50.0%" in robustness.format_table({"rows": {"full": rows}})
+
+
+def test_later_rows_are_compared_with_the_first_in_success_and_in_drop():
+    full = {
+        "clean": {"reach": [1] * 8 + [0] * 2},
+        "camera:1": {"reach": [1] * 6 + [0] * 4},
+        "lighting:1": {"reach": [1] * 2 + [0] * 8},
+    }
+    base = {"clean": {"reach": [1] * 6 + [0] * 4}, "camera:1": {"reach": [1] * 6 + [0] * 4}}
+    summary = robustness.summarize({"full": full, "baseline": base})
+    by_key = {c["perturbation"]: c for c in summary["comparisons"]}
+    assert set(by_key) == {"clean", "camera:1"}  # lighting: the baseline was not evaluated
+    assert all(c["row"] == "baseline" and c["against"] == "full" for c in by_key.values())
+    assert by_key["clean"]["success"]["difference"] == pytest.approx(-0.2)
+    assert "drop" not in by_key["clean"]
+    cam = by_key["camera:1"]
+    assert cam["success"]["difference"] == pytest.approx(0.0)
+    # the baseline loses 0 points, the full model 20: the baseline's drop is 20 points smaller
+    assert cam["drop"]["difference"] == pytest.approx(-0.2)
+    want = stats.drop_difference_interval(((6, 10), (6, 10)), ((8, 10), (6, 10)))
+    assert cam["drop"]["ci95"] == pytest.approx(list(want[1:]))
+    assert not cam["drop"]["resolved"]
+    table = robustness.format_table(summary)
+    assert "| baseline - full | camera:1 | +0.0 [" in table
+    # a single row has nothing to compare
+    assert robustness.summarize({"full": full})["comparisons"] == []
 
 
 def test_rows_missing_from_the_work_folder_train_with_its_priors_budgets(tmp_path):
