@@ -16,7 +16,8 @@ The ladder (each row adds one thing to the one before):
 
 Extra rows, each against ``full``: ``oracle`` (rendered side cameras instead of synthesised
 views: an upper bound, not the paper's setting) and ``concat``, ``cross_attention``,
-``self_attention`` (G3T replaced by the ablation fusers of :data:`g3t.BASELINES`).
+``inverse_cross_attention``, ``self_attention`` (G3T replaced by each ablation fuser of
+:data:`g3t.BASELINES`).
 
 Every row trains with the same time sampler (``LogitNormalTime(-0.8, 0.8)``, AML's default), so
 ``g3t_velocity`` and ``full`` differ in the prediction target alone. The frozen encoders (depth
@@ -88,6 +89,11 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "oracle": {"geometry": "g3t", "prediction": "action", "view_source": "rendered"},
     "concat": {"geometry": "g3t", "prediction": "action", "fuser": "concat"},
     "cross_attention": {"geometry": "g3t", "prediction": "action", "fuser": "cross_attention"},
+    "inverse_cross_attention": {
+        "geometry": "g3t",
+        "prediction": "action",
+        "fuser": "inverse_cross_attention",
+    },
     "self_attention": {"geometry": "g3t", "prediction": "action", "fuser": "self_attention"},
     "g3t_noise": {"geometry": "g3t", "prediction": "noise"},
     # the full model trained with photometric augmentation (TrainConfig.image_brightness)
@@ -106,6 +112,8 @@ CONFIGS: dict[str, dict[str, Any]] = {
     },
 }
 LADDER = ("baseline", "tokens", "g3t_velocity", "full")
+#: The rows with G3T replaced by an ablation fuser, one per entry of g3t.BASELINES.
+FUSER_ROWS = ("concat", "cross_attention", "inverse_cross_attention", "self_attention")
 DONOR = "full"  # the row whose first seed pre-trains the shared frozen encoders
 
 #: The prediction x chunk grid (the full model's inputs; chunk 16 is the ladder's own rows).
@@ -129,7 +137,7 @@ for _p in PREDICTIONS:
 STUDIES = {
     # the ladder, then the extra rows; evaluated with the paper's 4 denoising steps
     "ladder": (
-        ["full", *LADDER[:-1], "oracle", "concat", "cross_attention", "self_attention"],
+        ["full", *LADDER[:-1], "oracle", *FUSER_ROWS],
         [4],
     ),
     # AML against velocity and noise prediction: chunk x denoising steps
@@ -395,7 +403,7 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
         rows[name]["priors"] = [u.get("priors", "unrecorded") if frozen else None for u in us]
     pairs = [(b, a) for a, b in itertools.pairwise(LADDER)]
     pairs += [("full", "baseline")]
-    extras = ("oracle", "concat", "cross_attention", "self_attention")
+    extras = ("oracle", *FUSER_ROWS)
     pairs += [(x, "full") for x in (*extras, "full_brightness", "full_prior_brightness")]
     comparisons = [_compare(a, b, rows[a], rows[b]) for a, b in pairs if a in rows and b in rows]
     out: dict[str, Any] = {"rows": rows, "comparisons": comparisons}
@@ -562,11 +570,8 @@ def plot(doc: dict[str, Any], path: Path) -> None:
 
     results = doc["results"]
     rows, grid = results["rows"], results.get("grid")
-    ladder = [
-        n
-        for n in rows
-        if n in LADDER or n in ("oracle", "concat", "cross_attention", "self_attention")
-    ]
+    # every row but the grid's own (chunk 8 / 30) cells, which the second panel shows
+    ladder = [n for n in rows if n in LADDER or n not in GRID.values()]
     panels = int(bool(ladder)) + int(bool(grid))
     fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 3.8), squeeze=False)
     ax_iter = iter(axes[0])

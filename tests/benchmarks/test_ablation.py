@@ -203,3 +203,15 @@ def test_rows_name_real_prepare_and_training_options():
     row = ablation.CONFIGS["full_prior_brightness"]
     assert check_brightness_levels(row["prepare"]["brightness_levels"]) == (0.5, 0.75, 1.25, 1.5)
     assert row["train"] == {"prior_brightness": True}
+
+
+def test_every_ablation_fuser_has_a_row_that_builds_it():
+    import g3t
+    from examples.policy import MultiViewVLAPolicy
+
+    assert set(ablation.FUSER_ROWS) == set(g3t.BASELINES)
+    for name in ablation.FUSER_ROWS:
+        config = ablation.CONFIGS[name]
+        assert config["fuser"] == name and config["prediction"] == "action", name
+        fuser = MultiViewVLAPolicy(fuser=config["fuser"]).g3t
+        assert type(fuser) is g3t.BASELINES[name]
