@@ -570,10 +570,13 @@ def plot(doc: dict[str, Any], path: Path) -> None:
 
     results = doc["results"]
     rows, grid = results["rows"], results.get("grid")
-    # every row but the grid's own (chunk 8 / 30) cells, which the second panel shows
-    ladder = [n for n in rows if n in LADDER or n not in GRID.values()]
+    # the ladder in its order, then every other row but the grid's own (chunk 8 / 30) cells,
+    # which the second panel shows (results.json stores the rows sorted by name)
+    ladder = [n for n in LADDER if n in rows]
+    ladder += [n for n in rows if n not in LADDER and n not in GRID.values()]
     panels = int(bool(ladder)) + int(bool(grid))
-    fig, axes = plt.subplots(1, panels, figsize=(6.5 * panels, 3.8), squeeze=False)
+    width = max(6.5, 0.75 * len(ladder))  # room for every row's label
+    fig, axes = plt.subplots(1, panels, figsize=(width * panels, 3.8), squeeze=False)
     ax_iter = iter(axes[0])
     if ladder:
         ax = next(ax_iter)
@@ -588,7 +591,7 @@ def plot(doc: dict[str, Any], path: Path) -> None:
         ax.set_ylabel("MT10 success (%), 95% Wilson")
         ax.set_ylim(0, 100)
         ax.set_title("Ablation ladder (blue) and extra rows (grey); dots: seeds")
-        plt.setp(ax.get_xticklabels(), rotation=20, ha="right")
+        plt.setp(ax.get_xticklabels(), rotation=30, ha="right", fontsize=8)
     if grid:
         ax = next(ax_iter)
         for pred, by_chunk in grid.items():
