@@ -49,6 +49,7 @@ from typing import Any
 from examples.benchmarks.common import finish, parser, start, unit, weights_fingerprint
 from examples.benchmarks.stats import (
     difference_interval,
+    difference_record,
     drop_difference_interval,
     wilson_interval,
 )
@@ -382,8 +383,11 @@ def _pool(outcomes: list[dict[str, list[bool]]]) -> dict[str, Any]:
 
 
 def _compare(a: str, b: str, ra: dict[str, Any], rb: dict[str, Any]) -> dict[str, Any]:
-    d, low, high = difference_interval(ra["k"], ra["n"], rb["k"], rb["n"])
-    return {"a": a, "b": b, "difference": d, "ci95": [low, high], "resolved": low > 0 or high < 0}
+    return {
+        "a": a,
+        "b": b,
+        **difference_record(*difference_interval(ra["k"], ra["n"], rb["k"], rb["n"])),
+    }
 
 
 def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> dict[str, Any]:
@@ -448,7 +452,7 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
                 for p in (pred, "action")
                 for h in (short, long)
             }
-            diff, low, high = drop_difference_interval(
+            contrast = drop_difference_interval(
                 (kn[pred, short], kn[pred, long]), (kn["action", short], kn["action", long])
             )
             contrasts.append(
@@ -456,9 +460,7 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
                     "prediction": pred,
                     "inference_steps": k,
                     "chunks": d["chunks"],
-                    "difference": diff,
-                    "ci95": [low, high],
-                    "resolved": low > 0 or high < 0,
+                    **difference_record(*contrast),
                 }
             )
         out["drop_contrasts"] = contrasts

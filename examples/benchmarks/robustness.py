@@ -32,6 +32,7 @@ from examples.benchmarks import ablation
 from examples.benchmarks.common import finish, parser, start, unit
 from examples.benchmarks.stats import (
     difference_interval,
+    difference_record,
     drop_difference_interval,
     wilson_interval,
 )
@@ -100,8 +101,9 @@ def summarize(units: dict[str, dict[str, dict[str, list[bool]]]]) -> dict[str, A
         for key, r in pooled.items():
             if key == "clean" or clean is None:
                 continue
-            d, lo, hi = difference_interval(clean["k"], clean["n"], r["k"], r["n"])
-            r["drop"] = {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0}
+            r["drop"] = difference_record(
+                *difference_interval(clean["k"], clean["n"], r["k"], r["n"])
+            )
             r["kept"] = r["rate"] / clean["rate"] if clean["rate"] > 0 else None
         out[row] = pooled
     return {"rows": out, "comparisons": compare_rows(out), "keep_target": KEEP_TARGET}
@@ -118,21 +120,31 @@ def compare_rows(rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
         first, other = rows[names[0]], rows[name]
         for key in (k for k in other if k in first):
             a, b = other[key], first[key]
-            d, lo, hi = difference_interval(a["k"], a["n"], b["k"], b["n"])
             entry: dict[str, Any] = {
                 "row": name,
                 "against": names[0],
                 "perturbation": key,
-                "success": {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0},
+                "success": difference_record(*difference_interval(a["k"], a["n"], b["k"], b["n"])),
             }
             if key != "clean" and "clean" in first and "clean" in other:
                 ca, cb = other["clean"], first["clean"]
-                d, lo, hi = drop_difference_interval(
-                    ((ca["k"], ca["n"]), (a["k"], a["n"])), ((cb["k"], cb["n"]), (b["k"], b["n"]))
+                entry["drop"] = difference_record(
+                    *drop_difference_interval(
+                        ((ca["k"], ca["n"]), (a["k"], a["n"])),
+                        ((cb["k"], cb["n"]), (b["k"], b["n"])),
+                    )
                 )
-                entry["drop"] = {"difference": d, "ci95": [lo, hi], "resolved": lo > 0 or hi < 0}
             out.append(entry)
     return out
+
+
+def _cell(c: dict[str, Any] | None) -> str:
+    """A stored difference (:func:`~examples.benchmarks.stats.difference_record`) in points."""
+    if c is None:
+        return "-"
+    mark = "" if c["resolved"] else " (unresolved)"
+    lo, hi = c["ci95"]
+    return f"{c['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}]{mark}"
 
 
 def format_table(summary: dict[str, Any]) -> str:
@@ -143,18 +155,10 @@ def format_table(summary: dict[str, Any]) -> str:
     for row, pooled in summary["rows"].items():
         for key, r in pooled.items():
             lo, hi = r["ci95"]
-            drop, kept = "-", "-"
-            if "drop" in r:
-                d = r["drop"]
-                mark = "" if d["resolved"] else " (unresolved)"
-                drop = (
-                    f"{d['difference'] * 100:+.1f} [{d['ci95'][0] * 100:+.1f}, "
-                    f"{d['ci95'][1] * 100:+.1f}]{mark}"
-                )
-                kept = "-" if r["kept"] is None else f"{r['kept'] * 100:.0f}%"
+            kept = "-" if r.get("kept") is None else f"{r['kept'] * 100:.0f}%"
             lines.append(
                 f"| {row} | {key} | {r['rate'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] | "
-                f"{drop} | {kept} |"
+                f"{_cell(r.get('drop'))} | {kept} |"
             )
     if summary.get("comparisons"):
         lines += [
@@ -163,18 +167,10 @@ def format_table(summary: dict[str, Any]) -> str:
             "drop difference [95% CI, MOVER] |",
             "|---|---|---|---|",
         ]
-
-    def cell(c: dict[str, Any] | None) -> str:
-        if c is None:
-            return "-"
-        mark = "" if c["resolved"] else " (unresolved)"
-        lo, hi = c["ci95"]
-        return f"{c['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}]{mark}"
-
     for c in summary.get("comparisons", []):
         lines.append(
-            f"| {c['row']} - {c['against']} | {c['perturbation']} | {cell(c['success'])} | "
-            f"{cell(c.get('drop'))} |"
+            f"| {c['row']} - {c['against']} | {c['perturbation']} | {_cell(c['success'])} | "
+            f"{_cell(c.get('drop'))} |"
         )
     return "\n".join(lines) + "\n"
 

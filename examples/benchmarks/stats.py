@@ -10,8 +10,16 @@ is called *resolved* when that interval excludes 0.
 from __future__ import annotations
 
 import math
+from typing import Any
 
-__all__ = ["Z95", "difference_interval", "is_resolved", "wilson_interval"]
+__all__ = [
+    "Z95",
+    "difference_interval",
+    "difference_record",
+    "drop_difference_interval",
+    "is_resolved",
+    "wilson_interval",
+]
 
 Z95 = 1.959963984540054  # the standard normal's 97.5% quantile
 
@@ -82,6 +90,12 @@ def drop_difference_interval(
     low = d - math.sqrt((da - la) ** 2 + (ub - db) ** 2)
     high = d + math.sqrt((ua - da) ** 2 + (db - lb) ** 2)
     return d, low, high
+
+
+def difference_record(difference: float, low: float, high: float) -> dict[str, Any]:
+    """A difference and its 95% interval as the studies store it: ``difference``, ``ci95``
+    and ``resolved`` (the interval excludes 0)."""
+    return {"difference": difference, "ci95": [low, high], "resolved": low > 0 or high < 0}
 
 
 def is_resolved(k1: int, n1: int, k2: int, n2: int) -> bool:
