@@ -100,5 +100,4 @@ def difference_record(difference: float, low: float, high: float) -> dict[str, A
 
 def is_resolved(k1: int, n1: int, k2: int, n2: int) -> bool:
     """Whether the 95% interval of ``p1 - p2`` excludes 0."""
-    _, low, high = difference_interval(k1, n1, k2, n2)
-    return low > 0 or high < 0
+    return difference_record(*difference_interval(k1, n1, k2, n2))["resolved"]
