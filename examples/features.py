@@ -109,6 +109,7 @@ class TrainingSet:
     vggt_tokens: Tensor | None  # [F, N, Cv] float16
     view_latents: Tensor | None  # [F, V, M, Cz] float16
     instruction_text: list[list[str]] | None = None  # [num_tasks][phrasings], for a VLM
+    state: Tensor | None = None  # [F, S] float32 raw privileged state (auxiliary targets only)
     # factors besides 1 at which the frozen features were also computed, from the images
     # scaled by scale_brightness; lit_features: feature name -> [L, F, ...] float16
     brightness_levels: tuple[float, ...] = ()
@@ -131,6 +132,12 @@ class TrainingSet:
                     f"{tuple(lit.shape)}"
                 )
 
+        if self.state is not None and (self.state.ndim != 2 or len(self.state) != len(self)):
+            raise ValueError(
+                f"state: expected [{len(self)}, S] (one row per frame); got "
+                f"{tuple(self.state.shape)}"
+            )
+
     def __len__(self) -> int:
         return self.proprio.shape[0]
 
@@ -146,7 +153,8 @@ class TrainingSet:
         """A training batch for frame indices ``idx [B]``: augmented images (a random shift of
         up to ``shift`` pixels, then :func:`random_brightness` with ``brightness``), a random
         instruction phrasing per sample, and the cached frozen features (computed from the
-        unaugmented images).
+        unaugmented images); and the raw privileged ``state`` when the set has it (the target of
+        an auxiliary loss, never a policy input).
 
         ``relight``: each sample draws one of the cached factors ``(1, *brightness_levels)``
         uniformly; its images are scaled by it and its frozen features are the ones computed
@@ -175,6 +183,8 @@ class TrainingSet:
             "instruction_ids": self.instruction_ids[task, phr],
             "instruction_mask": self.instruction_mask[task, phr],
         }
+        if self.state is not None:
+            out["state"] = self.state[idx]
         if self.instruction_text is not None:
             out["instruction"] = [
                 self.instruction_text[t][p] for t, p in zip(task.tolist(), phr.tolist())
@@ -298,6 +308,11 @@ def build_training_set(
         instruction_ids=t_ids,
         instruction_mask=t_mask,
         instruction_text=instruction_texts(tasks, instructions),
+        state=(
+            torch.stack([it["state"] for it in items]).float()
+            if items and all("state" in it for it in items)
+            else None
+        ),
         vggt_tokens=feats["vggt_tokens"],
         view_latents=feats["view_latents"],
         brightness_levels=levels,

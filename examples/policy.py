@@ -67,17 +67,22 @@ __all__ = [
     "FUSERS",
     "GEOMETRY_MODES",
     "IMAGE_VIEWS",
+    "OBJECT_GOAL_DIMS",
     "SIDE_VIEWS",
     "TINY_POLICY",
     "MultiViewVLAPolicy",
     "PolicyConfig",
     "SemanticEncoder",
+    "StateProbe",
     "resize_images",
 ]
 
 GEOMETRY_MODES = ("g3t", "tokens", "views", "none")
 FUSERS = ("g3t", *BASELINES)  # PolicyConfig.fuser
 IMAGE_VIEWS = ("main", "wrist")  # what the semantic encoder sees
+#: Meta-World's object position obs[4:7] and goal position obs[36:39]: the targets of
+#: PolicyConfig.aux_state_dims when the policy learns to locate them
+OBJECT_GOAL_DIMS = (4, 5, 6, 36, 37, 38)
 LEROBOT_STATE, LEROBOT_TASK, LEROBOT_ACTION = "observation.state", "task", "action"
 
 
@@ -142,6 +147,13 @@ class PolicyConfig:
     (``{"name": "BetaTime", "alpha": 1.5, ...}``); None takes the head's default for
     ``prediction``, and the resolved one is what the policy's ``config`` records. ``seed``
     seeds the parameter initialisation (the global RNG is left as it was).
+
+    ``aux_state_dims`` (an option beyond the paper, off by default): indices into the data's
+    privileged simulator state (Meta-World's 39-d observation; :data:`OBJECT_GOAL_DIMS` are the
+    object's and the goal's positions) that the policy learns to predict from its fused context
+    during training, an auxiliary loss weighted by ``aux_weight`` and added to the action
+    head's. The state is a training target only: the policy never reads it, and acting needs
+    nothing beyond the paper's inputs. The targets are standardised with ``stats["state"]``.
     """
 
     action_dim: int = 4
@@ -180,6 +192,9 @@ class PolicyConfig:
     prediction: str = "action"
     time_sampler: dict | None = None
     num_inference_steps: int = 4  # Euler steps of an action chunk (the paper's 4)
+    # auxiliary privileged-state prediction (training only; () = off, the paper's objective)
+    aux_state_dims: tuple = ()
+    aux_weight: float = 0.25
     head_hidden_dim: int = 128
     head_depth: int = 4
     head_heads: int = 4
@@ -234,6 +249,7 @@ class PolicyConfig:
                     "leave it out"
                 )
         self._check_proprio()
+        self._check_aux()
         if self.time_sampler is not None:
             if not isinstance(self.time_sampler, dict):
                 raise TypeError(
@@ -264,6 +280,25 @@ class PolicyConfig:
                     f"{self.proprio_history})"
                 )
 
+    def _check_aux(self) -> None:
+        dims = self.aux_state_dims = tuple(self.aux_state_dims)
+        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in dims):
+            raise ValueError(f"aux_state_dims must be non-negative ints; got {dims}")
+        if len(set(dims)) != len(dims):
+            raise ValueError(f"aux_state_dims must be distinct; got {dims}")
+        if not self.aux_weight > 0:
+            raise ValueError(f"aux_weight must be > 0; got {self.aux_weight}")
+        if dims:
+            if "state" not in self.stats:
+                raise ValueError(
+                    "aux_state_dims needs stats['state'] (the privileged state's statistics, "
+                    "written by examples.metaworld.dataset.compute_stats); these stats have "
+                    f"{sorted(self.stats)}"
+                )
+            width = len(self.stats["state"]["mean"])
+            if max(dims) >= width:
+                raise ValueError(f"aux_state_dims must index the {width}-d state; got {dims}")
+
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
         """A config from its fields; a config saved before the removed options went (it holds
@@ -287,6 +322,27 @@ class PolicyConfig:
     @property
     def image_views(self) -> tuple[str, ...]:
         return IMAGE_VIEWS
+
+
+class StateProbe(nn.Module):
+    """Attention pooling of the fused context by one learned query, then an MLP: ``[B, L, C]``
+    tokens (``mask [B, L]``, True = valid) -> ``[B, K]`` (the auxiliary state estimate)."""
+
+    def __init__(self, dim: int, out_dim: int, *, num_heads: int = 4) -> None:
+        super().__init__()
+        self.query = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+        self.norm = nn.LayerNorm(dim)
+        self.attn = nn.MultiheadAttention(dim, num_heads, batch_first=True)
+        self.mlp = nn.Sequential(
+            nn.LayerNorm(dim), nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, out_dim)
+        )
+
+    def forward(self, tokens: Tensor, mask: Tensor | None = None) -> Tensor:
+        kv = self.norm(tokens)
+        q = self.query.expand(len(tokens), -1, -1)
+        pad = None if mask is None else ~mask.bool()
+        pooled, _ = self.attn(q, kv, kv, key_padding_mask=pad, need_weights=False)
+        return self.mlp(pooled[:, 0])
 
 
 class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
@@ -382,6 +438,11 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             num_inference_steps=cfg.num_inference_steps,
         )
         cfg.time_sampler = self.head.time_sampler.to_config()  # None resolved to the default
+        self.aux_head = (
+            StateProbe(cfg.semantic_dim, len(cfg.aux_state_dims), num_heads=cfg.head_heads)
+            if cfg.aux_state_dims
+            else None
+        )
 
     # ------------------------------------------------------------------ parameters
 
@@ -510,7 +571,45 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             action_mask=mask,
             generator=batch.get("generator"),
         )
-        return out.loss, out.metrics()
+        if self.aux_head is None:
+            return out.loss, out.metrics()
+        if "state" not in batch:
+            raise ValueError(
+                f"aux_state_dims={self.cfg.aux_state_dims}: the training batch needs 'state' "
+                "(the raw privileged state [B, S], the auxiliary loss's target)"
+            )
+        target = self._standardise_state(batch["state"], len(context))
+        pred = self.aux_head(context, context_mask)
+        aux = F.mse_loss(pred.float(), target)
+        loss = out.loss + self.cfg.aux_weight * aux
+        return loss, {
+            **out.metrics(),
+            "loss": float(loss.detach()),
+            "aux_state_mse": float(aux.detach()),
+        }
+
+    def _state_affine(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        stats = self.cfg.stats["state"]
+        dims = list(self.cfg.aux_state_dims)
+        mean = torch.tensor(stats["mean"], dtype=torch.float32, device=like.device)[dims]
+        std = torch.tensor(stats["std"], dtype=torch.float32, device=like.device)[dims]
+        return mean, std.clamp_min(1e-6)
+
+    def _standardise_state(self, state: Tensor, batch_size: int) -> Tensor:
+        width = len(self.cfg.stats["state"]["mean"])
+        check_shape("batch['state']", state, ("B", width), {"B": batch_size})
+        mean, std = self._state_affine(state)
+        return (state[:, list(self.cfg.aux_state_dims)].float() - mean) / std
+
+    @torch.no_grad()
+    def predict_state(self, batch: dict[str, Any]) -> Tensor:
+        """``[B, K]`` the auxiliary probe's estimate of the privileged state dims
+        ``cfg.aux_state_dims``, in the state's units (a policy trained with them only)."""
+        if self.aux_head is None:
+            raise ValueError("predict_state needs a policy trained with aux_state_dims")
+        context, mask = self._context(batch)
+        mean, std = self._state_affine(context)
+        return self.aux_head(context, mask).float() * std + mean
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], *, noise: Tensor | None = None) -> Tensor:

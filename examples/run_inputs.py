@@ -27,6 +27,7 @@ _SET_KEYS = (
     "instruction_mask",
     "vggt_tokens",
     "view_latents",
+    "state",
 )
 
 

@@ -71,7 +71,7 @@ from examples.pipeline.stages import (
     train_stage,
     training_finished,
 )
-from examples.policy import MultiViewVLAPolicy
+from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
 from geometry.io.atomic import read_json
 
 __all__ = ["CONFIGS", "GRID", "LADDER", "STUDIES", "build_parser", "main", "summarize"]
@@ -110,6 +110,13 @@ CONFIGS: dict[str, dict[str, Any]] = {
         "prediction": "action",
         "prepare": {"brightness_levels": [0.5, 0.75, 1.25, 1.5]},
         "train": {"prior_brightness": True},
+    },
+    # the full model with an auxiliary loss beyond the paper: it learns to predict the object's
+    # and the goal's positions from its fused context (training only; PolicyConfig.aux_state_dims)
+    "full_aux": {
+        "geometry": "g3t",
+        "prediction": "action",
+        "aux_state_dims": list(OBJECT_GOAL_DIMS),
     },
 }
 LADDER = ("baseline", "tokens", "g3t_velocity", "full")
@@ -408,7 +415,8 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
     pairs = [(b, a) for a, b in itertools.pairwise(LADDER)]
     pairs += [("full", "baseline")]
     extras = ("oracle", *FUSER_ROWS)
-    pairs += [(x, "full") for x in (*extras, "full_brightness", "full_prior_brightness")]
+    variants = ("full_brightness", "full_prior_brightness", "full_aux")
+    pairs += [(x, "full") for x in (*extras, *variants)]
     comparisons = [_compare(a, b, rows[a], rows[b]) for a, b in pairs if a in rows and b in rows]
     out: dict[str, Any] = {"rows": rows, "comparisons": comparisons}
     cells: dict[str, Any] = {}

@@ -105,8 +105,10 @@ def _summary(x: np.ndarray) -> dict[str, list[float]]:
 def compute_stats(
     manifest_dir: str | os.PathLike, *, episodes: Sequence[int] | None = None
 ) -> dict[str, Any]:
-    """Per-dimension statistics of ``action [A]`` and proprio ``state[:, :P]`` over all steps
-    (Meta-World: ``A = P = 4``; ``P`` is :func:`proprio_width`).
+    """Per-dimension statistics of ``action [A]``, proprio ``state[:, :P]`` and the whole
+    privileged ``state [S]`` over all steps (Meta-World: ``A = P = 4``, ``S = 39``; ``P`` is
+    :func:`proprio_width`). The ``state`` entry standardises the targets of
+    :attr:`examples.policy.PolicyConfig.aux_state_dims`.
 
     Args:
         manifest_dir: the collection folder.
@@ -114,21 +116,22 @@ def compute_stats(
 
     Returns:
         ``{"action": {"q01", "q99", "mean", "std", "min", "max": [A] lists}, "proprio": {...},
-        "num_steps", "num_episodes", "format_version"}`` (JSON-able).
+        "state": {...}, "num_steps", "num_episodes", "format_version"}`` (JSON-able).
     """
     root = Path(manifest_dir)
     manifest = load_manifest(root)
-    actions, props = [], []
+    actions, states = [], []
     width = proprio_width(manifest)
     for i in _episode_ids(manifest, episodes):
         with safe_open(str(root / manifest["episodes"][i]["file"]), framework="np") as f:
             actions.append(f.get_tensor("action"))
-            props.append(f.get_tensor("state")[:, :width])
-    action, prop = np.concatenate(actions), np.concatenate(props)
+            states.append(f.get_tensor("state"))
+    action, state = np.concatenate(actions), np.concatenate(states)
     return {
         "format_version": STATS_VERSION,
         "action": _summary(action),
-        "proprio": _summary(prop),
+        "proprio": _summary(state[:, :width]),
+        "state": _summary(state),
         "num_steps": len(action),
         "num_episodes": len(actions),
     }

@@ -1,0 +1,171 @@
+"""The auxiliary privileged-state loss (PolicyConfig.aux_state_dims): off by default, its
+loss term exactly weighted, its targets standardised and restored, carried by the training set,
+and refused with a clear error where its inputs are missing."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from examples.features import TrainingSet
+from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
+from examples.run_inputs import load_training_set, save_training_set
+from examples.train import TrainConfig, Trainer
+
+from ._tiny import tiny_batch, tiny_policy, tiny_training_set
+
+S = 39  # Meta-World's state width
+STATS = {"state": {"mean": [0.1 * i for i in range(S)], "std": [1.0 + 0.05 * i for i in range(S)]}}
+
+
+def _aux_policy(**kw) -> MultiViewVLAPolicy:
+    return tiny_policy(aux_state_dims=OBJECT_GOAL_DIMS, stats=STATS, **kw)
+
+
+def _batch(policy, b=3, seed=0):
+    batch = tiny_batch(policy, b, seed=seed)
+    batch["state"] = torch.randn(b, S, generator=torch.Generator().manual_seed(seed + 7))
+    return batch
+
+
+def test_off_by_default_no_probe_and_the_head_loss_unchanged():
+    plain = tiny_policy()
+    assert plain.aux_head is None and plain.cfg.aux_state_dims == ()
+    assert not any(k.startswith("aux_head") for k in plain.state_dict())
+    batch = _batch(plain)
+    batch["generator"] = torch.Generator().manual_seed(3)
+    loss, info = plain(batch)  # a state in the batch is ignored without the option
+    assert "aux_state_mse" not in info and info["loss"] == pytest.approx(float(loss.detach()))
+
+
+def test_the_total_loss_is_the_head_loss_plus_the_weighted_state_error():
+    losses, infos = [], []
+    for weight in (0.25, 1.0):  # same seed: the same parameters; only the weight differs
+        policy = _aux_policy(aux_weight=weight)
+        batch = _batch(policy)
+        batch["generator"] = torch.Generator().manual_seed(3)
+        loss, info = policy(batch)
+        losses.append(float(loss.detach()))
+        infos.append(info)
+    mse = infos[0]["aux_state_mse"]
+    assert mse == pytest.approx(infos[1]["aux_state_mse"]) and mse > 0
+    assert losses[1] - losses[0] == pytest.approx(0.75 * mse, rel=1e-5)
+    assert infos[0]["action_mse"] == pytest.approx(infos[1]["action_mse"])
+    assert infos[0]["loss"] == pytest.approx(losses[0])
+
+
+def test_the_state_error_is_measured_on_standardised_dims():
+    policy = _aux_policy()
+    batch = _batch(policy)
+    state = batch["state"]
+    with torch.no_grad():
+        context, mask = policy._context(batch)
+        pred = policy.aux_head(context, mask)
+    dims = list(OBJECT_GOAL_DIMS)
+    mean = torch.tensor(STATS["state"]["mean"])[dims]
+    std = torch.tensor(STATS["state"]["std"])[dims]
+    expected = ((pred - (state[:, dims] - mean) / std) ** 2).mean()
+    batch["generator"] = torch.Generator().manual_seed(3)
+    _, info = policy(batch)
+    assert info["aux_state_mse"] == pytest.approx(float(expected), rel=1e-5)
+
+
+def test_predict_state_returns_the_state_units():
+    policy = _aux_policy()
+    last = policy.aux_head.mlp[-1]
+    with torch.no_grad():  # a probe that outputs 0 and then 1 standard deviation
+        last.weight.zero_()
+        last.bias.zero_()
+    batch = _batch(policy)
+    dims = list(OBJECT_GOAL_DIMS)
+    mean = torch.tensor(STATS["state"]["mean"])[dims]
+    std = torch.tensor(STATS["state"]["std"])[dims]
+    torch.testing.assert_close(policy.predict_state(batch), mean.expand(3, -1))
+    with torch.no_grad():
+        last.bias.fill_(1.0)
+    torch.testing.assert_close(policy.predict_state(batch), (mean + std).expand(3, -1))
+    with pytest.raises(ValueError, match="aux_state_dims"):
+        tiny_policy().predict_state(batch)
+
+
+def test_the_state_loss_trains_the_probe_and_the_shared_encoder():
+    policy = _aux_policy()
+    batch = _batch(policy)
+    context, mask = policy._context(batch)
+    target = policy._standardise_state(batch["state"], 3)
+    torch.nn.functional.mse_loss(policy.aux_head(context, mask), target).backward()
+    for name in ("aux_head", "semantic", "fusion", "g3t"):
+        grads = [p.grad for p in getattr(policy, name).parameters() if p.requires_grad]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads), name
+    assert all(p.grad is None for p in policy.head.parameters())
+
+
+def test_a_saved_policy_keeps_its_probe(tmp_path):
+    policy = _aux_policy(aux_weight=0.5)
+    policy.save_pretrained(tmp_path / "p")
+    back = MultiViewVLAPolicy.from_pretrained(tmp_path / "p")
+    assert back.cfg.aux_state_dims == OBJECT_GOAL_DIMS and back.cfg.aux_weight == 0.5
+    batch = _batch(policy)
+    torch.testing.assert_close(back.predict_state(batch), policy.predict_state(batch))
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"aux_state_dims": (4, 4)}, "distinct"),
+        ({"aux_state_dims": (-1,)}, "non-negative"),
+        ({"aux_state_dims": (1.5,)}, "non-negative"),
+        ({"aux_state_dims": (39,)}, "39-d state"),
+        ({"aux_state_dims": (4,), "aux_weight": 0.0}, "aux_weight must be > 0"),
+        ({"aux_state_dims": (4,), "stats": {}}, r"needs stats\['state'\]"),
+    ],
+)
+def test_bad_options_are_refused(kw, match):
+    with pytest.raises(ValueError, match=match):
+        tiny_policy(**{"stats": STATS, **kw})
+
+
+def test_a_batch_without_or_with_a_wrong_state_is_refused():
+    policy = _aux_policy()
+    batch = tiny_batch(policy)
+    with pytest.raises(ValueError, match="needs 'state'"):
+        policy(batch)
+    batch["state"] = torch.zeros(3, 4)
+    with pytest.raises(ValueError, match=r"batch\['state'\]"):
+        policy(batch)
+    batch["state"] = torch.zeros(2, S)
+    with pytest.raises(ValueError, match=r"batch\['state'\]"):
+        policy(batch)
+
+
+def _with_state(policy, frames=24):
+    ts = tiny_training_set(policy, frames)
+    g = torch.Generator().manual_seed(5)
+    ts.state = torch.randn(frames, S, generator=g)
+    return ts
+
+
+def test_the_training_set_carries_the_state_through_a_batch_and_a_file(tmp_path):
+    policy = _aux_policy()
+    ts = _with_state(policy)
+    idx = torch.tensor([3, 0, 7])
+    batch = ts.batch(idx, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(batch["state"], ts.state[idx])
+    save_training_set(tmp_path / "t.safetensors", ts)
+    back = load_training_set(tmp_path / "t.safetensors")
+    assert torch.equal(back.state, ts.state)
+    plain = tiny_training_set(policy)
+    assert plain.state is None and "state" not in plain.batch(idx, torch.Generator())
+    with pytest.raises(ValueError, match="state: expected"):
+        TrainingSet(**{**vars(plain), "state": torch.zeros(5, S)})
+
+
+def test_a_trainer_logs_the_state_error_and_lowers_it(tmp_path):
+    policy = _aux_policy()
+    cfg = TrainConfig(
+        steps=60, batch_size=8, lr=2e-3, semantic_lr=2e-3, warmup_steps=2, log_every=20
+    )
+    t = Trainer(policy, _with_state(policy), cfg, tmp_path)
+    t.fit(progress=False)
+    errors = [r["aux_state_mse"] for r in t.history]
+    assert len(errors) == 3 and errors[-1] < errors[0], errors
