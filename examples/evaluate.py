@@ -345,7 +345,12 @@ def heldout_action_error(
 
     Returns:
         ``{"mse": mean squared error per action entry, "first_action_mse": the same on the
-        chunk's first action only, "frames": frames}``.
+        chunk's first action only, "frames": frames}``; for a policy trained with
+        ``aux_state_dims`` also ``"state"``: its probe's estimate against the simulator's
+        state, ``{"dims", "abs_error": [K] mean absolute errors (the state's units),
+        "distance": mean Euclidean error of each consecutive (x, y, z) triple of dims}`` (on
+        Meta-World's :data:`~examples.policy.OBJECT_GOAL_DIMS`: the object's and the goal's
+        position error in metres).
     """
     from examples.features import build_training_set
     from examples.metaworld.dataset import ChunkDataset
@@ -363,6 +368,8 @@ def heldout_action_error(
     ts = build_training_set(ds, policy, tokenizer, cache_dir=cache_dir, log=log)
     g = torch.Generator().manual_seed(seed)
     sq = first = count = first_count = 0.0
+    probe = policy.aux_head is not None and ts.state is not None
+    state_err = []
     for start in range(0, len(ts), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(ts)))
         batch = ts.batch(idx, torch.Generator().manual_seed(0), shift=0)
@@ -379,7 +386,20 @@ def heldout_action_error(
         count += float(valid.sum()) * cfg.action_dim
         first += float(err[:, 0].sum())
         first_count += float(valid[:, 0].sum()) * cfg.action_dim
-    return {"mse": sq / count, "first_action_mse": first / first_count, "frames": len(ts)}
+        if probe:
+            truth = batch["state"][:, list(cfg.aux_state_dims)]
+            state_err.append(policy.predict_state(batch) - truth)
+    out = {"mse": sq / count, "first_action_mse": first / first_count, "frames": len(ts)}
+    if probe:
+        err = torch.cat(state_err).double()
+        k = err.shape[1]
+        triples = err[:, : k - k % 3].reshape(len(err), -1, 3)
+        out["state"] = {
+            "dims": list(cfg.aux_state_dims),
+            "abs_error": err.abs().mean(0).tolist(),
+            "distance": triples.norm(dim=-1).mean(0).tolist(),
+        }
+    return out
 
 
 def format_table(report: dict[str, Any]) -> str:

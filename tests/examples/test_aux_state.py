@@ -19,7 +19,7 @@ STATS = {"state": {"mean": [0.1 * i for i in range(S)], "std": [1.0 + 0.05 * i f
 
 
 def _aux_policy(**kw) -> MultiViewVLAPolicy:
-    return tiny_policy(aux_state_dims=OBJECT_GOAL_DIMS, stats=STATS, **kw)
+    return tiny_policy(**{"aux_state_dims": OBJECT_GOAL_DIMS, "stats": STATS, **kw})
 
 
 def _batch(policy, b=3, seed=0):
@@ -169,3 +169,73 @@ def test_a_trainer_logs_the_state_error_and_lowers_it(tmp_path):
     t.fit(progress=False)
     errors = [r["aux_state_mse"] for r in t.history]
     assert len(errors) == 3 and errors[-1] < errors[0], errors
+
+
+def _tiny_collection(root, frames=6, size=32):
+    from safetensors.torch import save_file
+
+    from geometry.io.atomic import write_json
+
+    g = torch.Generator().manual_seed(11)
+    steps = 2 * frames
+    episode = {
+        "frame_index": torch.arange(0, steps, 2),
+        "action": torch.rand(steps, 4, generator=g) * 2 - 1,
+        "state": torch.rand(steps, S, generator=g),
+        "success": torch.zeros(steps, dtype=torch.bool),
+        **{
+            f"rgb_{v}": torch.randint(0, 256, (frames, 3, size, size), generator=g).to(torch.uint8)
+            for v in ("main", "left", "right", "wrist")
+        },
+    }
+    (root / "episodes").mkdir(parents=True)
+    save_file(episode, str(root / "episodes" / "reach_0000.safetensors"))
+    entry = {"file": "episodes/reach_0000.safetensors", "task": "reach", "task_index": 0}
+    write_json(
+        root / "manifest.json",
+        {
+            "episodes": [{**entry, "success": True, "length": steps, "num_frames": frames}],
+            "rig": {"image_size": size},
+            "tasks": ["reach"],
+            "views": ["main", "left", "right", "wrist"],
+        },
+    )
+    return episode
+
+
+def test_the_heldout_error_reports_the_probe_in_metres(tmp_path):
+    from examples.evaluate import heldout_action_error
+    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+
+    episode = _tiny_collection(tmp_path / "data")
+    tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
+    data = {
+        "stats": {
+            "state": STATS["state"],
+            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
+            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
+        },
+        "tokenizer": tokenizer.to_config(),
+        "vocab_size": tokenizer.vocab_size,
+    }
+    policy = _aux_policy(**data)
+    last = policy.aux_head.mlp[-1]
+    with torch.no_grad():  # the probe answers the stats' mean whatever it sees
+        last.weight.zero_()
+        last.bias.zero_()
+    out = heldout_action_error(
+        policy, tmp_path / "data", cache_dir=tmp_path / "cache", log=lambda m: None
+    )
+    dims = list(OBJECT_GOAL_DIMS)
+    truth = episode["state"][episode["frame_index"]][:, dims].double()
+    err = torch.tensor(STATS["state"]["mean"], dtype=torch.float64)[dims] - truth
+    assert out["frames"] == 6 and out["state"]["dims"] == dims
+    assert out["state"]["abs_error"] == pytest.approx(err.abs().mean(0).tolist(), rel=1e-5)
+    dist = err.reshape(6, 2, 3).norm(dim=-1).mean(0)
+    assert out["state"]["distance"] == pytest.approx(dist.tolist(), rel=1e-5)
+    assert "state" not in heldout_action_error(
+        tiny_policy(**data),
+        tmp_path / "data",
+        cache_dir=tmp_path / "cache2",
+        log=lambda m: None,
+    )
