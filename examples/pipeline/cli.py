@@ -23,7 +23,7 @@ from examples.pipeline.stages import (
     report_stage,
     train_stage,
 )
-from examples.policy import FUSERS
+from examples.policy import FUSERS, OBJECT_GOAL_DIMS
 from geometry.io.atomic import read_json
 
 __all__ = ["STAGES", "build_parser", "main"]
@@ -73,6 +73,13 @@ def build_parser() -> argparse.ArgumentParser:
         "only) or from rendered side cameras (an oracle)",
     )
     add("--fuser", default="g3t", choices=FUSERS, help="G3T or an ablation fuser (g3t.BASELINES)")
+    add(
+        "--aux-state",
+        action="store_true",
+        help="beyond the paper: also learn to predict the object's and the goal's positions "
+        "from the fused context (an auxiliary training loss, PolicyConfig.aux_state_dims; "
+        "acting reads the same inputs)",
+    )
     add("--seed", type=int, default=0, help="seed of the policy's initialisation and training")
     add_pretrain_arguments(ap)
     add(
@@ -198,6 +205,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         seconds = pretrain_budgets(args)
         overrides = {**options, "view_source": args.view_source, "fuser": args.fuser}
         overrides["seed"] = args.seed
+        if args.aux_state:
+            overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS)
         seconds["frozen_from"] = args.frozen_from
         seconds["brightness_levels"] = tuple(args.brightness_levels or ())
         with cpu_threads():  # one process: every core, whatever OMP_NUM_THREADS says

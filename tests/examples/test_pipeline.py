@@ -15,7 +15,7 @@ import torch
 
 from examples.checkpoint import latest_checkpoint
 from examples.pipeline.stages import evaluate_stage, export_stage, train_stage
-from examples.policy import MultiViewVLAPolicy
+from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
 from examples.train import main as train_main
 from geometry.io.atomic import load_tensors, write_json
 from geometry.io.digest import module_digest
@@ -235,8 +235,16 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
 
     monkeypatch.setattr(cli, "collect_stage", no_collection)
     other = ["--data", str(data), "--run", str(tmp_path / "run2"), "--frozen-from", str(run)]
-    main(["prepare", "--collected", *other, "--device", "cpu"])
+    main(["prepare", "--collected", *other, "--device", "cpu", "--aux-state"])
     assert (tmp_path / "run2" / "prepared.json").exists()
+    # --aux-state: the policy learns the object and goal positions; the set carries the state
+    from examples.run_inputs import load_run_inputs
+
+    aux, ts = load_run_inputs(tmp_path / "run2")
+    assert aux.cfg.aux_state_dims == OBJECT_GOAL_DIMS and aux.aux_head is not None
+    assert ts.state is not None and ts.state.shape == (len(ts), 39)
+    loss, info = aux(ts.batch(torch.arange(2), torch.Generator().manual_seed(0)))
+    assert info["aux_state_mse"] > 0
     with pytest.raises(FileNotFoundError, match=r"--collected: no manifest\.json"):
         main(["prepare", "--collected", "--data", str(tmp_path), "--run", str(tmp_path / "r3")])
     with pytest.raises(ValueError, match="--collected and --lerobot"):
