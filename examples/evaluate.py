@@ -350,7 +350,10 @@ def heldout_action_error(
         state, ``{"dims", "abs_error": [K] mean absolute errors (the state's units),
         "distance": mean Euclidean error of each consecutive (x, y, z) triple of dims}`` (on
         Meta-World's :data:`~examples.policy.OBJECT_GOAL_DIMS`: the object's and the goal's
-        position error in metres).
+        position error in metres), and ``"per_task"``: for each task, its frames, the same
+        ``distance`` and ``blind_distance``, the error of the best constant guess for that
+        task (the mean of its held-out truth), so a task the probe cannot see shows up even
+        when the mean over all tasks is small).
     """
     from examples.features import build_training_set
     from examples.metaworld.dataset import ChunkDataset
@@ -369,7 +372,7 @@ def heldout_action_error(
     g = torch.Generator().manual_seed(seed)
     sq = first = count = first_count = 0.0
     probe = policy.aux_head is not None and ts.state is not None
-    state_err = []
+    state_err, state_truth = [], []
     for start in range(0, len(ts), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(ts)))
         batch = ts.batch(idx, torch.Generator().manual_seed(0), shift=0)
@@ -389,15 +392,43 @@ def heldout_action_error(
         if probe:
             truth = batch["state"][:, list(cfg.aux_state_dims)]
             state_err.append(policy.predict_state(batch) - truth)
+            state_truth.append(truth)
     out = {"mse": sq / count, "first_action_mse": first / first_count, "frames": len(ts)}
     if probe:
         err = torch.cat(state_err).double()
-        k = err.shape[1]
-        triples = err[:, : k - k % 3].reshape(len(err), -1, 3)
+        truth = torch.cat(state_truth).double()
         out["state"] = {
             "dims": list(cfg.aux_state_dims),
             "abs_error": err.abs().mean(0).tolist(),
-            "distance": triples.norm(dim=-1).mean(0).tolist(),
+            "distance": _triple_distance(err).tolist(),
+            "per_task": _probe_per_task(err, truth, ts.task_index, ds.tasks),
+        }
+    return out
+
+
+def _triple_distance(err: torch.Tensor) -> torch.Tensor:
+    """Mean Euclidean norm of each consecutive (x, y, z) triple of the columns of ``err``."""
+    k = err.shape[1]
+    return err[:, : k - k % 3].reshape(len(err), -1, 3).norm(dim=-1).mean(0)
+
+
+def _probe_per_task(
+    err: torch.Tensor, truth: torch.Tensor, task_index: torch.Tensor, tasks: list[str]
+) -> dict[str, dict[str, Any]]:
+    """The probe's error split by task, beside a blind reference.
+
+    ``blind_distance`` is the error of the best constant guess for the task (the mean of its
+    held-out truth): a probe whose ``distance`` is near it does not read the position from
+    what it sees, however small the mean over all tasks is.
+    """
+    out = {}
+    for t in sorted(set(task_index.tolist())):
+        rows = task_index == t
+        tr = truth[rows]
+        out[tasks[t]] = {
+            "frames": int(rows.sum()),
+            "distance": _triple_distance(err[rows]).tolist(),
+            "blind_distance": _triple_distance(tr - tr.mean(0)).tolist(),
         }
     return out
 
@@ -523,6 +554,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--workers", type=int, default=1, help="evaluation processes (one torch thread each)"
     )
+    ap.add_argument(
+        "--heldout",
+        type=Path,
+        default=None,
+        help="a collection of demonstrations: report the policy's action-chunk error on it "
+        "(and its state probe's error per task) instead of rolling out; writes heldout.json",
+    )
     return ap
 
 
@@ -532,6 +570,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         _imageio_ffmpeg()  # fail before any rollout when the plugin is missing
     policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval().to(args.device)
     cfg = policy.cfg
+    out = args.out or args.policy.parent / "eval"
+    if args.heldout is not None:
+        if not (Path(args.heldout) / "manifest.json").exists():
+            raise FileNotFoundError(f"--heldout: no manifest.json in {args.heldout}")
+        error = heldout_action_error(policy, args.heldout, cache_dir=out / "heldout_cache")
+        error = {"policy": str(args.policy), "data": str(args.heldout), **error}
+        write_json(out / "heldout.json", error)
+        print(json.dumps({k: error[k] for k in ("mse", "first_action_mse", "frames")}))
+        return error
     tasks = tuple(args.tasks or cfg.tasks)
     unknown = [t for t in tasks if t not in INSTRUCTIONS]
     if unknown:
@@ -546,7 +593,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         seed_offset=args.seed_offset,
         max_steps=args.max_steps,
-        out=args.out or args.policy.parent / "eval",
+        out=out,
         gifs=not args.no_gif,
         videos=args.mp4,
         workers=args.workers,

@@ -171,36 +171,44 @@ def test_a_trainer_logs_the_state_error_and_lowers_it(tmp_path):
     assert len(errors) == 3 and errors[-1] < errors[0], errors
 
 
-def _tiny_collection(root, frames=6, size=32):
+def _tiny_collection(root, frames=6, size=32, tasks=("reach",)):
+    """A collection of one episode per task of ``tasks``; returns the episodes in order."""
     from safetensors.torch import save_file
 
     from geometry.io.atomic import write_json
 
     g = torch.Generator().manual_seed(11)
     steps = 2 * frames
-    episode = {
-        "frame_index": torch.arange(0, steps, 2),
-        "action": torch.rand(steps, 4, generator=g) * 2 - 1,
-        "state": torch.rand(steps, S, generator=g),
-        "success": torch.zeros(steps, dtype=torch.bool),
-        **{
-            f"rgb_{v}": torch.randint(0, 256, (frames, 3, size, size), generator=g).to(torch.uint8)
-            for v in ("main", "left", "right", "wrist")
-        },
-    }
     (root / "episodes").mkdir(parents=True)
-    save_file(episode, str(root / "episodes" / "reach_0000.safetensors"))
-    entry = {"file": "episodes/reach_0000.safetensors", "task": "reach", "task_index": 0}
+    episodes, entries = [], []
+    for i, task in enumerate(tasks):
+        episode = {
+            "frame_index": torch.arange(0, steps, 2),
+            "action": torch.rand(steps, 4, generator=g) * 2 - 1,
+            "state": torch.rand(steps, S, generator=g) + i,  # each task its own region
+            "success": torch.zeros(steps, dtype=torch.bool),
+            **{
+                f"rgb_{v}": torch.randint(0, 256, (frames, 3, size, size), generator=g).to(
+                    torch.uint8
+                )
+                for v in ("main", "left", "right", "wrist")
+            },
+        }
+        name = f"episodes/{task}_0000.safetensors"
+        save_file(episode, str(root / name))
+        entry = {"file": name, "task": task, "task_index": i}
+        entries.append({**entry, "success": True, "length": steps, "num_frames": frames})
+        episodes.append(episode)
     write_json(
         root / "manifest.json",
         {
-            "episodes": [{**entry, "success": True, "length": steps, "num_frames": frames}],
+            "episodes": entries,
             "rig": {"image_size": size},
-            "tasks": ["reach"],
+            "tasks": list(tasks),
             "views": ["main", "left", "right", "wrist"],
         },
     )
-    return episode
+    return episodes[0] if len(tasks) == 1 else episodes
 
 
 def test_the_heldout_error_reports_the_probe_in_metres(tmp_path):
@@ -233,9 +241,91 @@ def test_the_heldout_error_reports_the_probe_in_metres(tmp_path):
     assert out["state"]["abs_error"] == pytest.approx(err.abs().mean(0).tolist(), rel=1e-5)
     dist = err.reshape(6, 2, 3).norm(dim=-1).mean(0)
     assert out["state"]["distance"] == pytest.approx(dist.tolist(), rel=1e-5)
+    # one task: its split equals the total; the blind reference is the spread about its mean
+    reach = out["state"]["per_task"]["reach"]
+    assert list(out["state"]["per_task"]) == ["reach"] and reach["frames"] == 6
+    assert reach["distance"] == pytest.approx(dist.tolist(), rel=1e-5)
+    spread = (truth - truth.mean(0)).reshape(6, 2, 3).norm(dim=-1).mean(0)
+    assert reach["blind_distance"] == pytest.approx(spread.tolist(), rel=1e-5)
     assert "state" not in heldout_action_error(
         tiny_policy(**data),
         tmp_path / "data",
         cache_dir=tmp_path / "cache2",
         log=lambda m: None,
     )
+
+
+def test_the_probe_error_is_split_by_task_beside_a_blind_guess(tmp_path):
+    """Two tasks whose states lie in different regions: the split must use each task's own
+    frames (a mix-up of the task index would average the two), and a probe that answers one
+    constant has an error at or above each task's blind reference."""
+    from examples.evaluate import heldout_action_error
+    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+
+    episodes = _tiny_collection(tmp_path / "data", tasks=("reach", "push"))
+    tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
+    policy = _aux_policy(
+        stats={
+            "state": STATS["state"],
+            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
+            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
+        },
+        tokenizer=tokenizer.to_config(),
+        vocab_size=tokenizer.vocab_size,
+    )
+    last = policy.aux_head.mlp[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+    out = heldout_action_error(
+        policy, tmp_path / "data", cache_dir=tmp_path / "cache", log=lambda m: None
+    )
+    dims = list(OBJECT_GOAL_DIMS)
+    guess = torch.tensor(STATS["state"]["mean"], dtype=torch.float64)[dims]
+    per_task = out["state"]["per_task"]
+    assert sorted(per_task) == ["push", "reach"]
+    for task, episode in zip(("reach", "push"), episodes):
+        truth = episode["state"][episode["frame_index"]][:, dims].double()
+        dist = (guess - truth).reshape(6, 2, 3).norm(dim=-1).mean(0)
+        blind = (truth - truth.mean(0)).reshape(6, 2, 3).norm(dim=-1).mean(0)
+        assert per_task[task]["frames"] == 6
+        assert per_task[task]["distance"] == pytest.approx(dist.tolist(), rel=1e-5)
+        assert per_task[task]["blind_distance"] == pytest.approx(blind.tolist(), rel=1e-5)
+        assert all(d >= b for d, b in zip(per_task[task]["distance"], blind.tolist()))
+    # the pooled distance is the frame-weighted mean of the two tasks' distances
+    pooled = [
+        (a + b) / 2 for a, b in zip(per_task["reach"]["distance"], per_task["push"]["distance"])
+    ]
+    assert out["state"]["distance"] == pytest.approx(pooled, rel=1e-5)
+
+
+def test_the_evaluate_command_reports_the_heldout_error(tmp_path):
+    """``python -m examples.evaluate --heldout DATA`` writes what heldout_action_error returns."""
+    import json
+
+    from examples import evaluate
+    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+
+    _tiny_collection(tmp_path / "data")
+    tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
+    policy = _aux_policy(
+        stats={
+            "state": STATS["state"],
+            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
+            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
+        },
+        tokenizer=tokenizer.to_config(),
+        vocab_size=tokenizer.vocab_size,
+    )
+    policy.save_pretrained(tmp_path / "policy")
+    argv = ["--policy", str(tmp_path / "policy"), "--heldout", str(tmp_path / "data")]
+    out = evaluate.main([*argv, "--out", str(tmp_path / "report")])
+    saved = json.loads((tmp_path / "report" / "heldout.json").read_text())
+    assert saved == json.loads(json.dumps(out))
+    direct = evaluate.heldout_action_error(
+        policy, tmp_path / "data", cache_dir=tmp_path / "cache", log=lambda m: None
+    )
+    assert saved["mse"] == pytest.approx(direct["mse"], rel=1e-6)
+    assert saved["state"]["per_task"]["reach"]["frames"] == 6
+    with pytest.raises(FileNotFoundError, match=r"--heldout: no manifest\.json"):
+        evaluate.main([*argv[:2], "--heldout", str(tmp_path), "--out", str(tmp_path / "r2")])
