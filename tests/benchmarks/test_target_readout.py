@@ -1,0 +1,52 @@
+"""The target readout: its error measures, its data loading, and a quick run."""
+
+import numpy as np
+import pytest
+import torch
+
+from examples.benchmarks import target_readout as tr
+from tests.benchmarks._schema import check_document
+
+pytest.importorskip("metaworld")
+
+
+def test_errors_exact_cases():
+    g = torch.Generator().manual_seed(0)
+    truth = torch.rand(8, 6, generator=g, dtype=torch.float64)
+    exact = tr._errors(truth.clone(), truth)
+    assert exact["object"] == 0.0 and exact["goal"] == 0.0
+    blind = tr._errors(truth.mean(0).expand_as(truth), truth)
+    assert blind["object"] == pytest.approx(blind["object_blind"])
+    assert blind["goal"] == pytest.approx(blind["goal_blind"])
+    # a 3 cm offset of the goal alone, in metres in, centimetres out
+    off = truth.clone()
+    off[:, 3] += 0.03
+    moved = tr._errors(off, truth)
+    assert moved["goal"] == pytest.approx(3.0) and moved["object"] == 0.0
+
+
+def test_quick_run_and_its_frames(tmp_path):
+    argv = ["--quick", "--out", str(tmp_path)]
+    results = check_document(tr.main(argv), tmp_path, "target_readout", argv)
+    (u,) = results["units"].values()
+    p = u["result"]["per_task"]["reach"]
+    assert p["train_layouts"] == 2 and p["unseen_layouts"] == 2
+    assert p["unseen_first"]["goal_blind"] > 0
+    frames = tr.load_frames(tmp_path / "data", ["reach"])
+    # one first frame per episode, targets are the state's object and goal at the kept rows
+    assert int(frames["first"].sum()) == 2
+    assert frames["targets"].shape == (len(frames["images"]), 6)
+    first = frames["targets"][frames["first"]]
+    assert not torch.allclose(first[0, 3:], first[1, 3:])  # two layouts, two goals
+    # the goal does not move within an episode
+    ep0 = frames["episode"] == frames["episode"][0]
+    np.testing.assert_allclose(
+        frames["targets"][ep0][:, 3:], first[0, 3:].expand(int(ep0.sum()), 3)
+    )
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="must be a multiple of 16 and divide"):
+        tr.main(["--image-size", "96", "--patch-size", "10", "--out", str(tmp_path)])
+    with pytest.raises(FileNotFoundError, match="no manifest"):
+        tr.main(["--data", str(tmp_path), "--out", str(tmp_path)])
