@@ -194,6 +194,12 @@ def train_readout(
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+        if (step + 1) % 250 == 0:
+            print(
+                f"[target_readout] {image_size} px, patch {patch_size}: step {step + 1}/{steps}, "
+                f"loss {np.mean(losses[-250:]):.4f}, {time.perf_counter() - t0:.0f} s",
+                flush=True,
+            )
     seconds = time.perf_counter() - t0
     model.eval()
 
