@@ -342,15 +342,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 result = unit(args.out, key, config, compute)
                 units[key] = {"image_size": s, "patch_size": p, "seed": seed, "result": result}
     results = {"units": units}
-    return finish(
-        "target_readout",
-        args,
-        argv,
-        results,
-        table=format_table(results),
-        started=started,
-        plot=plot,
-    )
+    table = format_table(results)
+    return finish("target_readout", args, argv, results, table=table, started=started, plot=plot)
 
 
 if __name__ == "__main__":

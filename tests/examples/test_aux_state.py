@@ -211,6 +211,22 @@ def _tiny_collection(root, frames=6, size=32, tasks=("reach",)):
     return episodes[0] if len(tasks) == 1 else episodes
 
 
+def _collection_policy(data) -> MultiViewVLAPolicy:
+    """A tiny probe policy with unit action statistics and the collection's tokenizer."""
+    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+
+    tokenizer = InstructionTokenizer.for_collection(load_manifest(data))
+    return _aux_policy(
+        stats={
+            "state": STATS["state"],
+            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
+            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
+        },
+        tokenizer=tokenizer.to_config(),
+        vocab_size=tokenizer.vocab_size,
+    )
+
+
 def test_the_heldout_error_reports_the_probe_in_metres(tmp_path):
     from examples.evaluate import heldout_action_error
     from examples.metaworld.dataset import InstructionTokenizer, load_manifest
@@ -260,19 +276,9 @@ def test_the_probe_error_is_split_by_task_beside_a_blind_guess(tmp_path):
     frames (a mix-up of the task index would average the two), and a probe that answers one
     constant has an error at or above each task's blind reference."""
     from examples.evaluate import heldout_action_error
-    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
 
     episodes = _tiny_collection(tmp_path / "data", tasks=("reach", "push"))
-    tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
-    policy = _aux_policy(
-        stats={
-            "state": STATS["state"],
-            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
-            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
-        },
-        tokenizer=tokenizer.to_config(),
-        vocab_size=tokenizer.vocab_size,
-    )
+    policy = _collection_policy(tmp_path / "data")
     last = policy.aux_head.mlp[-1]
     with torch.no_grad():
         last.weight.zero_()
@@ -304,19 +310,9 @@ def test_the_evaluate_command_reports_the_heldout_error(tmp_path):
     import json
 
     from examples import evaluate
-    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
 
     _tiny_collection(tmp_path / "data")
-    tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
-    policy = _aux_policy(
-        stats={
-            "state": STATS["state"],
-            "action": {"q01": [-1.0] * 4, "q99": [1.0] * 4},
-            "proprio": {"q01": [0.0] * 4, "q99": [1.0] * 4},
-        },
-        tokenizer=tokenizer.to_config(),
-        vocab_size=tokenizer.vocab_size,
-    )
+    policy = _collection_policy(tmp_path / "data")
     policy.save_pretrained(tmp_path / "policy")
     argv = ["--policy", str(tmp_path / "policy"), "--heldout", str(tmp_path / "data")]
     out = evaluate.main([*argv, "--out", str(tmp_path / "report")])
