@@ -45,6 +45,7 @@ from examples.metaworld.env import (
     make_env,
     proprio,
 )
+from examples.policy import OBJECT_GOAL_DIMS
 
 __all__ = ["action_measures", "action_r2", "build_parser", "first_looks", "main", "summarise"]
 
@@ -107,7 +108,7 @@ def first_looks(policy, task: str, seeds: list[int]) -> dict[str, Any]:
     tokenizer = InstructionTokenizer.from_config(cfg.tokenizer)
     phrase = INSTRUCTIONS[task][0]
     ids, mask = tokenizer.encode([phrase], cfg.max_text_len)
-    probe = policy.aux_head is not None and tuple(cfg.aux_state_dims) == (4, 5, 6, 36, 37, 38)
+    probe = policy.aux_head is not None and tuple(cfg.aux_state_dims) == OBJECT_GOAL_DIMS
     expert = expert_for(task)
     acts, experts, est, truth = [], [], [], []
     with make_env(task, rig=MetaWorldCameras.from_dict(cfg.rig)) as env:
@@ -226,7 +227,7 @@ def plot(doc: dict[str, Any], path: Path) -> None:
 def _quick_policy(out: Path) -> Path:
     """A random tiny policy with statistics and a rig, saved under ``out``."""
     from examples.metaworld.dataset import InstructionTokenizer
-    from examples.policy import OBJECT_GOAL_DIMS, TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
+    from examples.policy import TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
 
     tok = InstructionTokenizer()
     state = {"mean": [0.0] * 39, "std": [1.0] * 39, "q01": [-1.0] * 39, "q99": [1.0] * 39}

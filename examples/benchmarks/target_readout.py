@@ -35,7 +35,7 @@ import torch
 
 from examples.benchmarks.common import finish, parser, start, unit
 from examples.features import random_shift
-from examples.policy import PolicyConfig, StateProbe, resize_images
+from examples.policy import OBJECT_GOAL_DIMS, PolicyConfig, StateProbe, resize_images
 from examples.semantic import SemanticEncoder
 
 # the policy's modules are imported before any simulator renders: importing torch's
@@ -44,7 +44,7 @@ from examples.semantic import SemanticEncoder
 __all__ = ["build_parser", "load_frames", "main", "train_readout"]
 
 GOAL_TASKS = ("reach", "push", "pick-place", "peg-insert-side")
-DIMS = (4, 5, 6, 36, 37, 38)  # obs[4:7] object xyz, obs[36:39] goal xyz
+DIMS = OBJECT_GOAL_DIMS  # obs[4:7] object xyz, obs[36:39] goal xyz
 UNSEEN_OFFSET = 100_000
 
 
