@@ -55,7 +55,12 @@ from aml import AMLHead
 from aml.flow import time_sampler_from_config
 from examples.encoders import DepthViT, ImageAutoencoder
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-from examples.semantic import SEMANTIC_ENCODERS, SemanticEncoder, build_semantic_encoder
+from examples.semantic import (
+    SEMANTIC_ENCODERS,
+    SEMANTIC_STEMS,
+    SemanticEncoder,
+    build_semantic_encoder,
+)
 from examples.synthesizer import LatentViewSynthesizer, encode_side_views
 from fusion import CrossAttentionFusion
 from g3t import BASELINES, G3T
@@ -173,6 +178,9 @@ class PolicyConfig:
     semantic_depth: int = 4
     semantic_heads: int = 4
     patch_size: int = 16
+    # how the small encoder embeds its patches: "patch" (one linear projection of each patch,
+    # the default) or "conv" (examples.semantic.ConvStem: stride-2 3x3 convolutions, same grid)
+    semantic_stem: str = "patch"
     # geometry branch
     geometry: str = "g3t"
     g3t_dim: int = 128
@@ -213,6 +221,14 @@ class PolicyConfig:
             )
         if self.semantic_encoder == "qwen_vl" and not self.semantic_path:
             raise ValueError("semantic_encoder='qwen_vl' needs semantic_path (a local folder)")
+        if self.semantic_stem not in SEMANTIC_STEMS:
+            raise ValueError(
+                f"semantic_stem must be one of {SEMANTIC_STEMS}; got {self.semantic_stem!r}"
+            )
+        if self.semantic_stem == "conv" and self.patch_size & (self.patch_size - 1):
+            raise ValueError(
+                f"semantic_stem='conv' needs a power-of-2 patch_size; got {self.patch_size}"
+            )
         if self.geometry not in GEOMETRY_MODES:
             raise ValueError(f"geometry must be one of {GEOMETRY_MODES}; got {self.geometry!r}")
         if self.fuser not in FUSERS:
@@ -380,6 +396,7 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
                 num_images=len(IMAGE_VIEWS),
                 vocab_size=cfg.vocab_size,
                 max_text_len=cfg.max_text_len,
+                stem=cfg.semantic_stem,
             )
         names = _FEATURES[cfg.geometry]
         needs_tokens, needs_views = "vggt_tokens" in names, "view_latents" in names

@@ -21,9 +21,59 @@ from examples.encoders import to_float_image
 from examples.semantic_hf import QwenVLSemanticEncoder
 from geometry.layers.shapes import check_shape
 
-__all__ = ["SEMANTIC_ENCODERS", "SemanticEncoder", "build_semantic_encoder"]
+__all__ = [
+    "SEMANTIC_ENCODERS",
+    "SEMANTIC_STEMS",
+    "ConvStem",
+    "SemanticEncoder",
+    "build_semantic_encoder",
+]
 
 SEMANTIC_ENCODERS = ("small", "qwen_vl")
+SEMANTIC_STEMS = ("patch", "conv")
+
+
+class ConvStem(nn.Module):
+    """A convolutional patch embedding: ``log2(patch_size)`` stride-2 3x3 convolutions (each
+    with GroupNorm and GELU) and a 1x1 projection, in place of one ``patch_size`` x
+    ``patch_size`` linear projection (early convolutions in a ViT, Xiao et al. 2021).
+
+    It gives the same token grid as :class:`timm.layers.PatchEmbed` (``image_size //
+    patch_size`` per side, row-major), so it is a drop-in replacement, but each token sees its
+    patch through a local, translation-equivariant filter bank first: a target of a few pixels
+    that a linear patch projection mixes with the rest of its patch is found by the first 3x3
+    filters wherever it lies. Channels double from ``dim / 2**(n-1)`` (at least 16) to ``dim``.
+
+    ``images [N, 3, S, S]`` float -> ``tokens [N, (S / patch_size)**2, dim]``.
+    """
+
+    def __init__(self, image_size: int, patch_size: int, dim: int) -> None:
+        super().__init__()
+        n = patch_size.bit_length() - 1
+        if patch_size < 2 or 2**n != patch_size:
+            raise ValueError(
+                f"patch_size must be a power of 2 >= 2 for the conv stem; got {patch_size}"
+            )
+        if image_size % patch_size:
+            raise ValueError(f"image_size ({image_size}) must divide by patch_size ({patch_size})")
+        self.image_size, self.num_patches = image_size, (image_size // patch_size) ** 2
+        widths = [max(16, dim // 2 ** (n - 1 - i)) for i in range(n)]
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in widths:
+            layers += [
+                nn.Conv2d(c_in, c, 3, stride=2, padding=1, bias=False),
+                nn.GroupNorm(1, c),
+                nn.GELU(),
+            ]
+            c_in = c
+        layers.append(nn.Conv2d(c_in, dim, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, images: Tensor) -> Tensor:
+        s = self.image_size
+        check_shape("images", images, ("N", 3, s, s))
+        return self.net(images).flatten(2).transpose(1, 2)
 
 
 class SemanticEncoder(nn.Module):
@@ -32,6 +82,9 @@ class SemanticEncoder(nn.Module):
 
     ``images [B, I, 3, S, S]`` uint8, ``ids [B, T]``, ``mask [B, T]`` ->
     ``(tokens [B, T + I*P, C], mask [B, T + I*P])``.
+
+    ``stem`` embeds the patches: ``"patch"`` (the default, one linear projection of each
+    ``patch_size`` patch, timm's ``PatchEmbed``) or ``"conv"`` (:class:`ConvStem`, the same grid).
     """
 
     def __init__(
@@ -45,11 +98,17 @@ class SemanticEncoder(nn.Module):
         num_images: int,
         vocab_size: int,
         max_text_len: int,
+        stem: str = "patch",
     ) -> None:
         super().__init__()
+        if stem not in SEMANTIC_STEMS:
+            raise ValueError(f"stem must be one of {SEMANTIC_STEMS}; got {stem!r}")
         self.num_images, self.max_text_len, self.out_dim = num_images, max_text_len, dim
         self.image_size = image_size
-        self.patch_embed = PatchEmbed(image_size, patch_size, 3, dim)
+        if stem == "patch":
+            self.patch_embed = PatchEmbed(image_size, patch_size, 3, dim)
+        else:
+            self.patch_embed = ConvStem(image_size, patch_size, dim)
         p = self.patch_embed.num_patches
         self.image_pos = nn.Parameter(torch.randn(1, 1, p, dim) * 0.02)
         self.camera_embed = nn.Parameter(torch.randn(1, num_images, 1, dim) * 0.02)

@@ -8,7 +8,9 @@ a ViT trained from scratch, the policy's default width and depth) over the main 
 instruction, with a :class:`examples.policy.StateProbe` on its tokens, trained *only* to
 regress the object and goal positions (``obs[4:7]``, ``obs[36:39]``, standardised) on every
 frame of the collection's demonstrations of ``--tasks``, with the policy's image shift
-augmentation, AdamW and learning rate. One unit per (``--image-size``, ``--patch-size``).
+augmentation, AdamW and learning rate. One unit per (``--image-size``, ``--patch-size``,
+``--stem``): ``patch`` is the policy's default linear patch embedding, ``conv``
+:class:`examples.semantic.ConvStem` (``PolicyConfig.semantic_stem``).
 
 Reported per task, in centimetres (mean Euclidean error), against the blind guess (the best
 constant, the mean of the truth over the same layouts):
@@ -26,6 +28,7 @@ Run: ``python -m examples.benchmarks.target_readout --data outputs/ablation_prio
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 from pathlib import Path
 from typing import Any
@@ -37,6 +40,7 @@ from examples.benchmarks.common import finish, parser, start, unit
 from examples.features import random_shift
 from examples.policy import OBJECT_GOAL_DIMS, PolicyConfig, StateProbe, resize_images
 from examples.semantic import SemanticEncoder
+from geometry.io.atomic import read_json
 
 # the policy's modules are imported before any simulator renders: importing torch's
 # compiler stack (through timm / torchvision) after an EGL context exists can crash
@@ -56,7 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--image-size", type=int, nargs="+", default=[96], help="encoder input sides to try"
     )
     ap.add_argument("--patch-size", type=int, nargs="+", default=[16, 8], help="ViT patches")
+    ap.add_argument(
+        "--stem",
+        nargs="+",
+        default=["patch"],
+        choices=["patch", "conv"],
+        help="patch embeddings to try (PolicyConfig.semantic_stem)",
+    )
     ap.add_argument("--steps", type=int, default=2000, help="training steps per unit")
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="tabulate every unit stored under --out/units; compute nothing",
+    )
     ap.add_argument("--layouts", type=int, default=20, help="unseen layouts per task")
     return ap
 
@@ -128,7 +144,15 @@ def _errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
 class Readout(torch.nn.Module):
     """SemanticEncoder (main image + instruction) -> StateProbe -> 6 standardised targets."""
 
-    def __init__(self, *, image_size: int, patch_size: int, vocab_size: int, max_text_len: int):
+    def __init__(
+        self,
+        *,
+        image_size: int,
+        patch_size: int,
+        vocab_size: int,
+        max_text_len: int,
+        stem: str = "patch",
+    ):
         super().__init__()
         cfg = PolicyConfig()
         self.encoder = SemanticEncoder(
@@ -140,6 +164,7 @@ class Readout(torch.nn.Module):
             num_images=1,
             vocab_size=vocab_size,
             max_text_len=max_text_len,
+            stem=stem,
         )
         self.probe = StateProbe(cfg.semantic_dim, len(DIMS), num_heads=cfg.head_heads)
 
@@ -158,6 +183,7 @@ def train_readout(
     steps: int,
     batch_size: int,
     seed: int,
+    stem: str = "patch",
 ) -> dict[str, Any]:
     """Train one readout and report its errors (see the module docstring)."""
     from examples.metaworld.dataset import InstructionTokenizer
@@ -176,6 +202,7 @@ def train_readout(
         patch_size=patch_size,
         vocab_size=tok.vocab_size,
         max_text_len=max_len,
+        stem=stem,
     )
     opt = torch.optim.AdamW(model.parameters(), lr=3e-4, weight_decay=1e-4)
     g = torch.Generator().manual_seed(seed)
@@ -196,8 +223,9 @@ def train_readout(
         losses.append(float(loss.detach()))
         if (step + 1) % 250 == 0:
             print(
-                f"[target_readout] {image_size} px, patch {patch_size}: step {step + 1}/{steps}, "
-                f"loss {np.mean(losses[-250:]):.4f}, {time.perf_counter() - t0:.0f} s",
+                f"[target_readout] {image_size} px, patch {patch_size} ({stem}): "
+                f"step {step + 1}/{steps}, loss {np.mean(losses[-250:]):.4f}, "
+                f"{time.perf_counter() - t0:.0f} s",
                 flush=True,
             )
     seconds = time.perf_counter() - t0
@@ -234,15 +262,17 @@ def train_readout(
 
 def format_table(results: dict[str, Any]) -> str:
     lines = [
-        "| image | patch | tokens | task | fit: object / goal | train first: object / goal | "
-        "unseen first: object / goal | blind (unseen): object / goal |",
-        "|---|---|---|---|---|---|---|---|",
+        "| image | patch | stem | tokens | task | fit: object / goal | "
+        "train first: object / goal | unseen first: object / goal | "
+        "blind (unseen): object / goal |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results["units"].values():
         for task, p in r["result"]["per_task"].items():
             f, tf, uf = p["fit"], p["train_first"], p["unseen_first"]
             lines.append(
-                f"| {r['image_size']} | {r['patch_size']} | {r['result']['tokens_per_image']} | "
+                f"| {r['image_size']} | {r['patch_size']} | {r.get('stem', 'patch')} | "
+                f"{r['result']['tokens_per_image']} | "
                 f"{task} | {f['object']:.1f} / {f['goal']:.1f} | "
                 f"{tf['object']:.1f} / {tf['goal']:.1f} | {uf['object']:.1f} / {uf['goal']:.1f} | "
                 f"{uf['object_blind']:.1f} / {uf['goal_blind']:.1f} |"
@@ -268,7 +298,8 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     ax.bar(x, blind, width, color="0.7", label="blind guess")
     for i, u in enumerate(units, start=1):
         vals = [u["result"]["per_task"][t]["unseen_first"]["goal"] for t in tasks]
-        ax.bar(x + i * width, vals, width, label=f"{u['image_size']} px, patch {u['patch_size']}")
+        label = f"{u['image_size']} px, patch {u['patch_size']}, {u.get('stem', 'patch')}"
+        ax.bar(x + i * width, vals, width, label=label)
     ax.set_xticks(x + width * len(units) / 2, tasks, fontsize=8)
     ax.set_ylabel("goal error, unseen first frame (cm)")
     ax.legend(fontsize=7)
@@ -290,6 +321,8 @@ def _quick_collection(out: Path) -> Path:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = build_parser().parse_args(argv)
     started = start(args)
+    if args.report_only:
+        return finish_report(args, argv, stored_units(Path(args.out)), started)
     if args.quick:
         args.tasks, args.layouts, args.steps, args.batch_size = ["reach"], 2, 3, 4
         args.image_size, args.patch_size = [32], [16]
@@ -308,39 +341,71 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     frames = load_frames(Path(args.data), list(args.tasks))
     unseen = None
     units = {}
-    for s in args.image_size:
-        for p in args.patch_size:
-            for seed in range(args.seeds):
-                config = {
-                    "data": str(args.data),
-                    "frames": len(frames["images"]),
-                    "tasks": list(args.tasks),
-                    "image_size": s,
-                    "patch_size": p,
-                    "steps": args.steps,
-                    "batch_size": args.batch_size,
-                    "layouts": args.layouts,
-                    "seed": seed,
-                }
+    for s, p, stem in itertools.product(args.image_size, args.patch_size, args.stem):
+        if stem == "conv" and p & (p - 1):
+            raise ValueError(f"--stem conv needs power-of-2 --patch-size; got {p}")
+        for seed in range(args.seeds):
+            config = {
+                "data": str(args.data),
+                "frames": len(frames["images"]),
+                "tasks": list(args.tasks),
+                "image_size": s,
+                "patch_size": p,
+                "steps": args.steps,
+                "batch_size": args.batch_size,
+                "layouts": args.layouts,
+                "seed": seed,
+                # the linear stem's units predate the option: their configs stay as stored
+                **({} if stem == "patch" else {"stem": stem}),
+            }
 
-                def compute(s=s, p=p, seed=seed):
-                    nonlocal unseen
-                    if unseen is None:
-                        unseen = unseen_first_frames(list(args.tasks), frames["rig"], args.layouts)
-                    return train_readout(
-                        frames,
-                        unseen,
-                        list(args.tasks),
-                        image_size=s,
-                        patch_size=p,
-                        steps=args.steps,
-                        batch_size=args.batch_size,
-                        seed=seed,
-                    )
+            def compute(s=s, p=p, seed=seed, stem=stem):
+                nonlocal unseen
+                if unseen is None:
+                    unseen = unseen_first_frames(list(args.tasks), frames["rig"], args.layouts)
+                return train_readout(
+                    frames,
+                    unseen,
+                    list(args.tasks),
+                    image_size=s,
+                    patch_size=p,
+                    steps=args.steps,
+                    batch_size=args.batch_size,
+                    seed=seed,
+                    stem=stem,
+                )
 
-                key = f"s{s}_p{p}_seed{seed}"
-                result = unit(args.out, key, config, compute)
-                units[key] = {"image_size": s, "patch_size": p, "seed": seed, "result": result}
+            key = f"s{s}_p{p}_seed{seed}" if stem == "patch" else f"s{s}_p{p}_{stem}_seed{seed}"
+            result = unit(args.out, key, config, compute)
+            units[key] = {
+                "image_size": s,
+                "patch_size": p,
+                "stem": stem,
+                "seed": seed,
+                "result": result,
+            }
+    return finish_report(args, argv, units, started)
+
+
+def stored_units(out: Path) -> dict[str, Any]:
+    """Every unit under ``out/units``, keyed and described as :func:`main` makes them."""
+    units = {}
+    for path in sorted((out / "units").glob("*.json")):
+        stored = read_json(path)
+        c = stored["config"]
+        units[path.stem] = {
+            "image_size": c["image_size"],
+            "patch_size": c["patch_size"],
+            "stem": c.get("stem", "patch"),
+            "seed": c["seed"],
+            "result": stored["result"],
+        }
+    if not units:
+        raise FileNotFoundError(f"--report-only: no units under {out / 'units'}")
+    return units
+
+
+def finish_report(args, argv, units: dict[str, Any], started: float) -> dict[str, Any]:
     results = {"units": units}
     table = format_table(results)
     return finish("target_readout", args, argv, results, table=table, started=started, plot=plot)

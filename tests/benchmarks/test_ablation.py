@@ -215,3 +215,24 @@ def test_every_ablation_fuser_has_a_row_that_builds_it():
         assert config["fuser"] == name and config["prediction"] == "action", name
         fuser = MultiViewVLAPolicy(fuser=config["fuser"]).g3t
         assert type(fuser) is g3t.BASELINES[name]
+
+
+def test_every_rows_policy_options_make_a_valid_policy_config():
+    """The options a row passes to prepare are PolicyConfig fields with valid values (a row
+    with the auxiliary targets needs the data's state statistics: fields only)."""
+    import dataclasses
+
+    from examples.policy import PolicyConfig
+
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    for name in ablation.CONFIGS:
+        options = ablation.overrides(name, 0)
+        for key in ("train", "prepare"):
+            options.pop(key, None)
+        assert set(options) <= fields, name
+        if "aux_state_dims" in options:
+            continue
+        cfg = PolicyConfig(**options)
+        for key, value in options.items():
+            assert getattr(cfg, key) == value, name
+    assert PolicyConfig(**ablation.overrides("full_conv", 0)).semantic_stem == "conv"

@@ -599,3 +599,21 @@ def test_a_policy_from_an_offline_hub_repo_id_acts_from_raw_observations(tmp_pat
     assert actions[0].shape == (3, 4)
     # environment units: the normalised action is a different number
     assert not torch.allclose(actions[0], policy.normalizer.normalize_action(actions[0]))
+
+
+def test_conv_stem_policy_round_trips_and_bad_stems_raise(tmp_path):
+    policy = tiny_policy(semantic_stem="conv").eval()
+    assert type(policy.semantic.patch_embed).__name__ == "ConvStem"
+    policy.save_pretrained(tmp_path)
+    loaded = MultiViewVLAPolicy.from_pretrained(tmp_path).eval()
+    assert loaded.config["semantic_stem"] == "conv"
+    batch = tiny_batch(policy)
+    noise = torch.randn(3, policy.cfg.horizon, policy.cfg.action_dim)
+    assert torch.equal(
+        policy.predict_action_chunk(batch, noise=noise),
+        loaded.predict_action_chunk(batch, noise=noise),
+    )
+    with pytest.raises(ValueError, match="semantic_stem must be one of"):
+        PolicyConfig(semantic_stem="resnet")
+    with pytest.raises(ValueError, match="power-of-2 patch_size"):
+        PolicyConfig(semantic_stem="conv", image_size=96, patch_size=12)

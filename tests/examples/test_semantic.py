@@ -59,3 +59,53 @@ def test_builder_makes_the_small_encoder_and_refuses_unknown_kinds():
         build_semantic_encoder("clip")
     with pytest.raises(ValueError, match="max_text_len"):
         built(images, torch.zeros(2, 5, dtype=torch.long), torch.ones(2, 5, dtype=torch.bool))
+
+
+@pytest.mark.parametrize("patch", [4, 8, 16])
+def test_conv_stem_gives_patch_embeds_grid_in_row_major_order(patch):
+    from timm.layers import PatchEmbed
+
+    from examples.semantic import ConvStem
+
+    torch.manual_seed(0)
+    stem = ConvStem(64, patch, 32).eval()
+    grid = 64 // patch
+    x = torch.zeros(1, 3, 64, 64)
+    assert stem(x).shape == PatchEmbed(64, patch, 3, 32)(x).shape == (1, grid * grid, 32)
+    # A blob on a plain background, moved by one patch down (then right): the tokens at its
+    # place move one row (then one column) of the row-major grid, exactly. The background and
+    # the borders are the same in both images, so GroupNorm's statistics are too.
+    r, c = grid // 2 - 1, grid // 2 - 1
+    blob = torch.zeros(1, 3, 64, 64)
+    y0, x0 = r * patch + patch // 4, c * patch + patch // 4
+    blob[..., y0 : y0 + patch // 2, x0 : x0 + patch // 2] = torch.tensor([0.9, -0.4, 0.3])[
+        :, None, None
+    ]
+    down, right = torch.roll(blob, patch, dims=2), torch.roll(blob, patch, dims=3)
+    with torch.no_grad():
+        t0, td, tr = (stem(im).reshape(grid, grid, 32) for im in (blob, down, right))
+    torch.testing.assert_close(td[r + 1, c], t0[r, c], rtol=0, atol=1e-5)
+    torch.testing.assert_close(tr[r, c + 1], t0[r, c], rtol=0, atol=1e-5)
+    assert (t0[r, c] - t0[r + 1, c]).abs().max() > 1e-3  # the blob is seen: tokens differ
+
+
+def test_conv_stem_in_the_encoder_and_its_errors():
+    from examples.semantic import ConvStem
+
+    torch.manual_seed(0)
+    enc = SemanticEncoder(**SMALL, stem="conv").eval()
+    assert isinstance(enc.patch_embed, ConvStem)
+    images = torch.randint(0, 256, (2, 2, 3, 32, 32), dtype=torch.uint8)
+    ids, mask = torch.zeros(2, 3, dtype=torch.long), torch.ones(2, 3, dtype=torch.bool)
+    tokens, _ = enc(images, ids, mask)
+    assert tokens.shape == (2, 3 + 2 * 4, 16)
+    tokens.sum().backward()
+    assert all(p.grad is not None for p in enc.patch_embed.parameters())
+    with pytest.raises(ValueError, match="stem must be one of"):
+        SemanticEncoder(**SMALL, stem="resnet")
+    with pytest.raises(ValueError, match="power of 2"):
+        ConvStem(36, 12, 16)
+    with pytest.raises(ValueError, match="must divide"):
+        ConvStem(40, 16, 16)
+    with pytest.raises(ValueError, match="images"):
+        ConvStem(32, 16, 16)(torch.zeros(1, 3, 32, 48))
