@@ -291,19 +291,22 @@ def plot(doc: dict[str, Any], path: Path) -> None:
 
     units = list(doc["results"]["units"].values())
     tasks = list(units[0]["result"]["per_task"])
-    fig, ax = plt.subplots(figsize=(6.5, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
     width = 0.8 / (len(units) + 1)
     x = np.arange(len(tasks))
-    blind = [units[0]["result"]["per_task"][t]["unseen_first"]["goal_blind"] for t in tasks]
-    ax.bar(x, blind, width, color="0.7", label="blind guess")
-    for i, u in enumerate(units, start=1):
-        vals = [u["result"]["per_task"][t]["unseen_first"]["goal"] for t in tasks]
-        label = f"{u['image_size']} px, patch {u['patch_size']}, {u.get('stem', 'patch')}"
-        ax.bar(x + i * width, vals, width, label=label)
-    ax.set_xticks(x + width * len(units) / 2, tasks, fontsize=8)
-    ax.set_ylabel("goal error, unseen first frame (cm)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    for ax, what in zip(axes, ("object", "goal"), strict=True):
+        first = units[0]["result"]["per_task"]
+        blind = [first[t]["unseen_first"][f"{what}_blind"] for t in tasks]
+        ax.bar(x, blind, width, color="0.7", label="blind guess")
+        for i, u in enumerate(units, start=1):
+            vals = [u["result"]["per_task"][t]["unseen_first"][what] for t in tasks]
+            label = f"{u['image_size']} px, patch {u['patch_size']}, {u.get('stem', 'patch')}"
+            ax.bar(x + i * width, vals, width, label=label)
+        ax.set_xticks(x + width * len(units) / 2, tasks, fontsize=8)
+        ax.set_title(f"{what} error, unseen first frame (cm)", fontsize=9)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=7)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
@@ -390,19 +393,27 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 def stored_units(out: Path) -> dict[str, Any]:
     """Every unit under ``out/units``, keyed and described as :func:`main` makes them."""
     units = {}
-    for path in sorted((out / "units").glob("*.json")):
+    for path in (out / "units").glob("*.json"):
         stored = read_json(path)
-        c = stored["config"]
+        c, result = stored["config"], stored["result"]
+        # the tasks in the order they were asked for (the stored JSON sorts its keys)
+        result["per_task"] = {t: result["per_task"][t] for t in c["tasks"]}
         units[path.stem] = {
             "image_size": c["image_size"],
             "patch_size": c["patch_size"],
             "stem": c.get("stem", "patch"),
             "seed": c["seed"],
-            "result": stored["result"],
+            "result": result,
         }
     if not units:
         raise FileNotFoundError(f"--report-only: no units under {out / 'units'}")
-    return units
+    order = lambda k: (
+        units[k]["image_size"],
+        -units[k]["patch_size"],
+        units[k]["stem"] != "patch",
+        units[k]["seed"],
+    )
+    return {k: units[k] for k in sorted(units, key=order)}
 
 
 def finish_report(args, argv, units: dict[str, Any], started: float) -> dict[str, Any]:
