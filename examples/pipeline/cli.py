@@ -80,6 +80,13 @@ def build_parser() -> argparse.ArgumentParser:
         "from the fused context (an auxiliary training loss, PolicyConfig.aux_state_dims; "
         "acting reads the same inputs)",
     )
+    add(
+        "--semantic-stem",
+        default="patch",
+        choices=("patch", "conv"),
+        help="beyond the paper: how the semantic encoder embeds its image patches, one linear "
+        "projection each (the default) or a convolutional stem (PolicyConfig.semantic_stem)",
+    )
     add("--seed", type=int, default=0, help="seed of the policy's initialisation and training")
     add_pretrain_arguments(ap)
     add(
@@ -205,6 +212,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         seconds = pretrain_budgets(args)
         overrides = {**options, "view_source": args.view_source, "fuser": args.fuser}
         overrides["seed"] = args.seed
+        overrides["semantic_stem"] = args.semantic_stem
         if args.aux_state:
             overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS)
         seconds["frozen_from"] = args.frozen_from

@@ -245,6 +245,12 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
     assert ts.state is not None and ts.state.shape == (len(ts), 39)
     loss, info = aux(ts.batch(torch.arange(2), torch.Generator().manual_seed(0)))
     assert info["aux_state_mse"] > 0
+    assert aux.cfg.semantic_stem == "patch"  # the default
+    conv = ["--data", str(data), "--run", str(tmp_path / "run4"), "--frozen-from", str(run)]
+    main(["prepare", "--collected", *conv, "--device", "cpu", "--semantic-stem", "conv"])
+    stem, _ = load_run_inputs(tmp_path / "run4")
+    assert stem.cfg.semantic_stem == "conv"
+    assert type(stem.semantic.patch_embed).__name__ == "ConvStem"
     with pytest.raises(FileNotFoundError, match=r"--collected: no manifest\.json"):
         main(["prepare", "--collected", "--data", str(tmp_path), "--run", str(tmp_path / "r3")])
     with pytest.raises(ValueError, match="--collected and --lerobot"):
