@@ -121,6 +121,13 @@ CONFIGS: dict[str, dict[str, Any]] = {
     # the full model with a convolutional patch embedding in its semantic encoder, beyond the
     # paper (PolicyConfig.semantic_stem; examples.semantic.ConvStem)
     "full_conv": {"geometry": "g3t", "prediction": "action", "semantic_stem": "conv"},
+    # both: the stem that can locate the small targets and the loss that asks it to
+    "full_aux_conv": {
+        "geometry": "g3t",
+        "prediction": "action",
+        "aux_state_dims": list(OBJECT_GOAL_DIMS),
+        "semantic_stem": "conv",
+    },
 }
 LADDER = ("baseline", "tokens", "g3t_velocity", "full")
 #: The rows with G3T replaced by an ablation fuser, one per entry of g3t.BASELINES.
@@ -420,6 +427,7 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
     extras = ("oracle", *FUSER_ROWS)
     variants = ("full_brightness", "full_prior_brightness", "full_aux", "full_conv")
     pairs += [(x, "full") for x in (*extras, *variants)]
+    pairs += [("full_aux_conv", "full_aux"), ("full_aux_conv", "full_conv")]
     comparisons = [_compare(a, b, rows[a], rows[b]) for a, b in pairs if a in rows and b in rows]
     out: dict[str, Any] = {"rows": rows, "comparisons": comparisons}
     cells: dict[str, Any] = {}
