@@ -339,14 +339,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 raise ValueError(
                     f"--image-size {s} must be a multiple of 16 and divide by --patch-size {p}"
                 )
+    if "conv" in args.stem:
+        for p in args.patch_size:
+            if p & (p - 1):
+                raise ValueError(f"--stem conv needs power-of-2 --patch-size; got {p}")
     if not (Path(args.data) / "manifest.json").exists():
         raise FileNotFoundError(f"--data: no manifest.json in {args.data} (collect first)")
     frames = load_frames(Path(args.data), list(args.tasks))
     unseen = None
     units = {}
     for s, p, stem in itertools.product(args.image_size, args.patch_size, args.stem):
-        if stem == "conv" and p & (p - 1):
-            raise ValueError(f"--stem conv needs power-of-2 --patch-size; got {p}")
         for seed in range(args.seeds):
             config = {
                 "data": str(args.data),
