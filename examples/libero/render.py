@@ -176,7 +176,10 @@ class LiberoRenderer:
         return cams
 
     def sync(self) -> None:
-        """Copy the simulator's joint positions into the render copy; forward kinematics."""
+        """Copy the simulator's joint positions and body placements (LIBERO moves its fixtures
+        at every reset) into the render copy; forward kinematics."""
+        self.model.body_pos[:] = self.env.model.body_pos
+        self.model.body_quat[:] = self.env.model.body_quat
         self.data.qpos[:] = self.env.data.qpos
         self.data.mocap_pos[:] = self.env.data.mocap_pos
         self.data.mocap_quat[:] = self.env.data.mocap_quat

@@ -1,5 +1,6 @@
 """A short end-to-end check of the LIBERO example in its own environment: one expert episode,
-rendered by the fast renderer; prints a JSON report and exits 1 when the expert fails.
+rendered by the fast renderer, then the episode's first steps replayed after a second reset;
+prints a JSON report and exits 1 when the expert fails.
 
     .venv-libero/bin/python -m examples.libero.smoke --suite libero_object --task 0 --init 0
 
@@ -22,6 +23,7 @@ from examples.libero.expert import run_expert
 from examples.libero.render import LiberoCameras, LiberoRenderer
 
 VIEWS = ("main", "wrist", "left", "right", "depth")
+REPLAY_STEPS = 30  # steps replayed after a second reset to the same init state
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -41,8 +43,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     built = time.perf_counter() - t0
     shapes: dict[str, list[int]] = {}
     render_s: list[float] = []
+    replay: dict[str, list[np.ndarray]] = {"qpos": [], "action": [], "body_pos": []}
 
     def on_step(t: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None:
+        if t < REPLAY_STEPS:
+            if t == 0:
+                replay["body_pos"].append(env.model.body_pos.copy())
+            replay["qpos"].append(env.data.qpos.copy())
+            replay["action"].append(np.array(action))
         if t % args.frame_stride == 0:
             r0 = time.perf_counter()
             images = renderer.render(VIEWS)
@@ -52,6 +60,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = run_expert(env, args.init, on_step=on_step)
     episode = time.perf_counter() - t0
+    # the same init state again, on the env that just ran an episode: the same scene and, under
+    # the same actions, the same states (a soft reset must not carry anything over)
+    env.reset(args.init)
+    same = bool(np.array_equal(env.model.body_pos, replay["body_pos"][0]))
+    for qpos, action in zip(replay["qpos"], replay["action"], strict=True):
+        same &= bool(np.array_equal(env.data.qpos, qpos))
+        env.step(action)
     report = {
         "suite": args.suite,
         "task": env.instruction,
@@ -65,6 +80,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "step_ms": round(1e3 * (episode - sum(render_s)) / result["length"], 2),
         "render_ms": round(1e3 * float(np.mean(render_s)), 2),
         "image_shapes": shapes,
+        "reset_reproducible": same,
     }
     renderer.close()
     env.close()

@@ -18,16 +18,26 @@ PYTHON = ROOT / os.environ.get("LIBERO_VENV", ".venv-libero") / "bin" / "python"
 
 
 @pytest.mark.skipif(not PYTHON.exists(), reason="no LIBERO environment (scripts/setup_libero.sh)")
-def test_the_expert_places_an_object_in_the_basket_and_the_views_render(tmp_path):
+@pytest.mark.parametrize(
+    ("suite", "task", "init", "instruction"),
+    [
+        # the milk carton (task 7): the tallest object, grasped near its top
+        ("libero_object", 7, 3, "pick up the milk"),
+        # a bowl beside the cabinet and the stove: fixtures, which LIBERO moves at every reset
+        ("libero_spatial", 0, 1, "pick up the black bowl between the plate and the ramekin"),
+    ],
+)
+def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task, init, instruction):
     out = tmp_path / "smoke.json"
-    # the milk carton (task 7): the tallest object, grasped near its top
-    cmd = [str(PYTHON), "-m", "examples.libero.smoke", "--task", "7", "--init", "3"]
+    cmd = [str(PYTHON), "-m", "examples.libero.smoke", "--suite", suite]
+    cmd += ["--task", str(task), "--init", str(init), "--frame-stride", "20"]
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
     (tmp_path / "cfg").mkdir()
     done = subprocess.run([*cmd, "--out", str(out)], cwd=ROOT, env=env, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()[-3000:] + done.stdout.decode()[-2000:]
     report = json.loads(out.read_text())
-    assert report["success"] and report["task"].startswith("pick up the milk")
+    assert report["success"] and report["task"].startswith(instruction)
+    assert report["reset_reproducible"]
     phases = [p.split(":")[0] for p in report["phases"]]
     assert phases[:8] == [
         "settle",
