@@ -200,14 +200,15 @@ class LiberoEnv:
         # from numpy's global generator; seeded by (seed, init_index), the scene is a function
         # of the episode's index, the same in every process and whatever ran before (LIBERO
         # reads the legacy global generator, so only it can be seeded).
-        saved = np.random.get_state()  # noqa: NPY002
-        if self.seed is not None:
-            seed = np.random.SeedSequence([self.seed, init_index]).generate_state(1)[0]
-            np.random.seed(seed)  # noqa: NPY002
-        try:
+        if self.seed is None:
             self._env.reset()
-        finally:
-            if self.seed is not None:
+        else:
+            saved = np.random.get_state()  # noqa: NPY002
+            episode_seed = np.random.SeedSequence([self.seed, init_index]).generate_state(1)[0]
+            np.random.seed(episode_seed)  # noqa: NPY002
+            try:
+                self._env.reset()
+            finally:
                 np.random.set_state(saved)  # noqa: NPY002
         # A reused env must start each episode exactly as a fresh one does: robosuite's soft
         # reset (hard_reset=False) keeps the gripper's accumulated command (open after the last

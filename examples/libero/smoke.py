@@ -43,12 +43,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     built = time.perf_counter() - t0
     shapes: dict[str, list[int]] = {}
     render_s: list[float] = []
-    replay: dict[str, list[np.ndarray]] = {"qpos": [], "action": [], "body_pos": []}
+    replay: dict[str, list[np.ndarray]] = {"qpos": [], "action": []}
 
     def on_step(t: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None:
         if t < REPLAY_STEPS:
-            if t == 0:
-                replay["body_pos"].append(env.model.body_pos.copy())
             replay["qpos"].append(env.data.qpos.copy())
             replay["action"].append(np.array(action))
         if t % args.frame_stride == 0:
@@ -60,10 +58,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = run_expert(env, args.init, on_step=on_step)
     episode = time.perf_counter() - t0
+    body_pos = env.model.body_pos.copy()  # where the episode's reset put the fixtures
     # the same init state again, on the env that just ran an episode: the same scene and, under
     # the same actions, the same states (a soft reset must not carry anything over)
     env.reset(args.init)
-    same = bool(np.array_equal(env.model.body_pos, replay["body_pos"][0]))
+    same = bool(np.array_equal(env.model.body_pos, body_pos))
     for qpos, action in zip(replay["qpos"], replay["action"], strict=True):
         same &= bool(np.array_equal(env.data.qpos, qpos))
         env.step(action)
