@@ -19,17 +19,24 @@ The manifest holds what :class:`examples.metaworld.dataset.ChunkDataset` reads (
 ``tasks``, ``instructions`` from the BDDL files, ``proprio_dim``, ``views``, one entry per
 episode), so the same data set class trains on both simulators. Episodes already on disk are
 skipped: a killed collection continues where it stopped. Images come from the fast renderer
-(:mod:`examples.libero.render`); evaluate with the same one.
+(:mod:`examples.libero.render`); evaluate with the same one. ``--no-images`` records the
+episodes without any (about a third faster, a few hundred kB an episode): a measurement of the
+expert, which cannot train a policy. ``--rim-opening`` sets
+:attr:`examples.libero.expert.ExpertConfig.rim_opening`; the expert's settings are stored in
+the manifest, and a collection resumes only with the same ones.
 
 CLI (in the LIBERO environment, ``.venv-libero``)::
 
     python -m examples.libero.collect --suite libero_object --episodes 50 \\
         --out outputs/libero/object --workers 2
+    python -m examples.libero.collect --suite libero_spatial --tasks 4 --no-images \
+        --rim-opening 0.065 --out outputs/libero/spatial_rim --summary DIR
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -38,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from examples.libero.env import LiberoEnv, proprio, suite_tasks
-from examples.libero.expert import run_expert
+from examples.libero.expert import ExpertConfig, run_expert
 from examples.libero.render import LiberoCameras, LiberoRenderer
 from examples.metaworld.collect import (
     EPISODE_DIR,
@@ -52,11 +59,31 @@ from examples.metaworld.collect import (
 from examples.metaworld.dataset import MANIFEST_NAME
 from geometry.io.atomic import read_json, write_json
 
-__all__ = ["VIEWS", "collect", "expert_table", "main", "record_episode", "write_summary"]
+__all__ = [
+    "VIEWS",
+    "collect",
+    "expert_overrides",
+    "expert_table",
+    "main",
+    "record_episode",
+    "write_summary",
+]
 
 FORMAT_VERSION = 1
 VIEWS = ("main", "left", "right", "wrist")
-_SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success")
+_SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success", "images", "expert")
+# what a manifest written before a setting existed was collected with
+_SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}}
+
+
+def expert_overrides(cfg: ExpertConfig) -> dict[str, Any]:
+    """The fields of ``cfg`` that differ from :class:`ExpertConfig`'s defaults."""
+    default = ExpertConfig()
+    return {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+        if getattr(cfg, f.name) != getattr(default, f.name)
+    }
 
 
 def record_episode(
@@ -66,6 +93,7 @@ def record_episode(
     *,
     frame_stride: int = 1,
     steps_after_success: int = 10,
+    cfg: ExpertConfig | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Roll the expert out from ``init_index``, recording the module table's arrays (images
     only with a ``renderer``); ``(arrays, info)`` with ``info`` from :func:`run_expert` plus
@@ -88,7 +116,9 @@ def record_episode(
             frames["depth_main"].append(views["depth"].astype(np.float16))
             frame_index.append(t)
 
-    info = run_expert(env, init_index, steps_after_success=steps_after_success, on_step=on_step)
+    info = run_expert(
+        env, init_index, steps_after_success=steps_after_success, cfg=cfg, on_step=on_step
+    )
     arrays = {
         "state": np.stack(states),
         "sim_state": np.stack(sims),
@@ -105,17 +135,21 @@ def record_episode(
 _WORKER: dict[str, Any] = {}
 
 
-def _worker(suite: str, task: int, rig: LiberoCameras) -> tuple[LiberoEnv, LiberoRenderer]:
-    if _WORKER.get("key") != (suite, task, rig):
+def _worker(
+    suite: str, task: int, rig: LiberoCameras, images: bool = True
+) -> tuple[LiberoEnv, LiberoRenderer | None]:
+    if _WORKER.get("key") != (suite, task, rig, images):
         _close_worker()
         env = LiberoEnv(suite, task)
-        _WORKER.update(key=(suite, task, rig), env=env, renderer=LiberoRenderer(env, rig))
+        renderer = LiberoRenderer(env, rig) if images else None
+        _WORKER.update(key=(suite, task, rig, images), env=env, renderer=renderer)
     return _WORKER["env"], _WORKER["renderer"]
 
 
 def _close_worker() -> None:
     if "env" in _WORKER:
-        _WORKER["renderer"].close()
+        if _WORKER["renderer"] is not None:
+            _WORKER["renderer"].close()
         _WORKER["env"].close()
     _WORKER.clear()
 
@@ -123,13 +157,14 @@ def _close_worker() -> None:
 def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     rig = LiberoCameras.from_dict(job["rig"])
-    env, renderer = _worker(job["suite"], job["task_index"], rig)
+    env, renderer = _worker(job["suite"], job["task_index"], rig, job["images"])
     arrays, info = record_episode(
         env,
         renderer,
         job["init_index"],
         frame_stride=job["frame_stride"],
         steps_after_success=job["steps_after_success"],
+        cfg=ExpertConfig(**job["expert"]),
     )
     entry = {
         "task": job["task"],
@@ -137,7 +172,7 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
         "init_index": job["init_index"],
         "layout_seed": job["init_index"],
         "length": info["length"],
-        "num_frames": len(arrays["frame_index"]),
+        "num_frames": len(arrays.get("frame_index", ())),
         "success": info["success"],
         "first_success": info["first_success"],
         "phases": info["phases"],
@@ -160,9 +195,13 @@ def collect(
     workers: int = 1,
     progress: bool = True,
     steps_after_success: int = 10,
+    images: bool = True,
+    expert: ExpertConfig | None = None,
 ) -> dict[str, Any]:
     """Collect the expert's episodes from init states ``0 .. episodes_per_task - 1`` of each
-    task (indices into the suite; default all) into ``out_dir``; resumable.
+    task (indices into the suite; default all) into ``out_dir``; resumable. ``images=False``
+    records no images (the expert's success and actions only; the manifest lists no views, so
+    training refuses it); ``expert`` configures the expert (default :class:`ExpertConfig`).
 
     Returns:
         The manifest (``suite``, ``rig``, ``frame_stride``, ``tasks``, ``instructions``,
@@ -187,15 +226,18 @@ def collect(
         "rig": rig.to_dict(),
         "frame_stride": frame_stride,
         "steps_after_success": steps_after_success,
+        "images": bool(images),
+        "expert": expert_overrides(expert or ExpertConfig()),
     }
     path = out / MANIFEST_NAME
     names = [listing[t].name for t in tasks]
     if path.exists():
         manifest = read_json(path)
         for key in _SETTINGS:
-            if manifest.get(key) != settings[key]:
+            stored = manifest.get(key, _SETTING_DEFAULTS.get(key))
+            if stored != settings[key]:
                 raise ValueError(
-                    f"{path} was collected with {key}={manifest.get(key)!r}, not "
+                    f"{path} was collected with {key}={stored!r}, not "
                     f"{settings[key]!r}; resume with the same settings or use a new out_dir"
                 )
         if manifest["tasks"] != [t.name for t in listing]:
@@ -208,7 +250,8 @@ def collect(
             "tasks": [t.name for t in listing],
             "instructions": {t.name: [t.instruction] for t in listing},
             "proprio_dim": 9,
-            "views": list(VIEWS),
+            "views": list(VIEWS) if images else [],
+            "depth": bool(images),
             "episodes": [],
         }
     done = {e["file"]: e for e in manifest["episodes"] if (out / e["file"]).exists()}
@@ -254,6 +297,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--quiet", action="store_true")
     p.add_argument(
+        "--no-images",
+        action="store_true",
+        help="record no images: measures the expert, cannot train a policy",
+    )
+    p.add_argument(
+        "--rim-opening",
+        type=float,
+        default=None,
+        help="the fingers' opening (m) for a rim grasp (default: fully open)",
+    )
+    p.add_argument(
         "--summary",
         default=None,
         help="also write the expert's table (expert.json, table.md) into this folder",
@@ -269,6 +323,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         frame_stride=args.frame_stride,
         workers=args.workers,
         progress=not args.quiet,
+        images=not args.no_images,
+        expert=ExpertConfig(rim_opening=args.rim_opening),
     )
     print(format_table(summarize(manifest)))
     print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")
@@ -303,6 +359,8 @@ def expert_table(manifest: dict[str, Any]) -> dict[str, Any]:
     return {
         "suite": manifest["suite"],
         "rig": manifest["rig"],
+        "images": manifest.get("images", True),
+        "expert": manifest.get("expert", {}),
         "rows": rows,
         "successes": k,
         "episodes": n,

@@ -51,6 +51,10 @@ class ExpertConfig:
     hand_length: float = 0.21  # the hand's footprint along the closing axis
     hand_width: float = 0.064  # ... and across it
     rim_inset: float = 0.015
+    # the fingers' opening (metres) for a rim grasp; None opens the hand fully (8 cm). The
+    # gripper is an integrator (each step of open or close moves its command by a quarter of
+    # its range), so the expert holds a narrower opening by sending 0 once there
+    rim_opening: float | None = None
     approach_height: float = 0.08
     lift_clearance: float = 0.03
     min_lift: float = 0.08
@@ -62,6 +66,13 @@ class ExpertConfig:
     close_steps: int = 12
     release_steps: int = 10
     phase_limit: int = 80  # steps before a phase gives up and the next begins
+
+    def __post_init__(self) -> None:
+        if self.rim_opening is not None and not 0.0 < self.rim_opening <= 0.08:
+            raise ValueError(
+                f"rim_opening must be None or in (0, 0.08] m (the hand opens to 8 cm); "
+                f"got {self.rim_opening}"
+            )
 
 
 def _yaw(v: np.ndarray) -> float:
@@ -207,6 +218,20 @@ class PickPlaceExpert:
         reached = np.linalg.norm(err) < cfg.tolerance and abs(yaw_err) < cfg.yaw_tolerance
         return action, reached
 
+    def _approach_grip(self) -> float:
+        """The gripper command on the way to the grasp: open, or for a rim grasp with
+        :attr:`ExpertConfig.rim_opening`, towards that opening and then held (0)."""
+        want = self.cfg.rim_opening
+        if want is None or self.plan["kind"] != "rim":
+            return -1.0
+        fingers = self.env.obs["robot0_gripper_qpos"]
+        opening = float(fingers[0] - fingers[1])
+        if opening > want + 0.005:
+            return 1.0
+        if opening < want - 0.005:
+            return -1.0
+        return 0.0
+
     def _next(self, phase: str) -> None:
         self.trace.append(f"{self.phase}:{self.phase_steps}")
         self.phase, self.phase_steps = phase, 0
@@ -226,12 +251,12 @@ class PickPlaceExpert:
             return np.array([0, 0, 0, 0, 0, 0, open_], dtype=np.float32)
         if self.phase == "above":
             target = p["grasp"] + np.array([0, 0, cfg.approach_height])
-            action, done = self._move(target, open_)
+            action, done = self._move(target, self._approach_grip())
             if done or timed_out:
                 self._next("descend")
             return action.astype(np.float32)
         if self.phase == "descend":
-            action, done = self._move(p["grasp"], open_)
+            action, done = self._move(p["grasp"], self._approach_grip())
             if done or timed_out:
                 self._next("close")
             return action.astype(np.float32)

@@ -382,7 +382,8 @@ def summarize(manifest: dict[str, Any]) -> list[dict[str, Any]]:
                 "success_rate": float(np.mean([e["success"] for e in eps])),
                 "mean_length": float(np.mean([e["length"] for e in eps])),
                 "seconds": float(sum(e["seconds"] for e in eps)),
-                "render_ms_per_frame": 1e3 * sum(e["render_seconds"] for e in eps) / frames,
+                # a collection without images rendered nothing
+                "render_ms_per_frame": 1e3 * sum(e["render_seconds"] for e in eps) / max(frames, 1),
             }
         )
     return rows

@@ -84,12 +84,18 @@ class KinematicEnv:
         self.fixtures = []
 
     def reset(self, init_index=0):
+        self.openness = 0.0  # robosuite's gripper: an integrator, half open at the start
+        self.obs = self._obs()
         self.eef = np.array([-0.2, 0.0, 1.2])
         self.rot = np.diag([1.0, -1.0, -1.0])  # pointing down, fingers along -y
         self.obj = np.array([0.05, 0.02, 0.9 + self.obj_size[2] / 2])
         self.held, self.closed_steps = False, 0
         self.target = {"centre": np.array([0.0, 0.25, 0.93]), "size": np.array([0.16, 0.16, 0.06])}
-        return {}
+        return self.obs
+
+    def _obs(self):
+        opening = 0.04 * (1.0 + self.openness)  # 0 closed ... 8 cm open
+        return {"robot0_gripper_qpos": np.array([opening / 2, -opening / 2])}
 
     def collision_points(self, name):
         if name == "thing_1" and self.round:  # a 24-gon prism: a bowl's outline
@@ -112,6 +118,9 @@ class KinematicEnv:
 
     def step(self, action):
         action = np.clip(np.asarray(action, float), -1, 1)
+        # each step of open (-1) or close (+1) moves the command a quarter of its range
+        self.openness = float(np.clip(self.openness - 0.25 * np.sign(action[6]), -1, 1))
+        self.obs = self._obs()
         self.eef = self.eef + action[:3] * 0.05
         self.rot = _rotation(action[3:6] * 0.5) @ self.rot
         lo, hi = self.collision_points("thing_1").min(0), self.collision_points("thing_1").max(0)
@@ -134,7 +143,7 @@ class KinematicEnv:
                 self.obj[2] = floor + self.obj_size[2] / 2
         if self.held:
             self.obj = self.eef + self.grip_offset
-        return {}, self.success()
+        return self.obs, self.success()
 
     def _rest_height(self):
         """Where a dropped object's bottom comes to rest: in a basket, on a plate."""
@@ -208,6 +217,32 @@ def test_the_expert_completes_the_task_on_a_kinematic_stand_in(size, yaw, target
     # the object and the target come from the goal, the target without its region suffix
     ex = E.PickPlaceExpert(env)
     assert ex.obj == "thing_1" and ex.target == target
+
+
+@pytest.mark.parametrize("opening", [0.05, 0.065])
+def test_a_rim_grasp_approaches_with_the_hand_opened_to_rim_opening(opening):
+    env = KinematicEnv(obj_size=(0.13, 0.13, 0.05), target="plate_1", round=True)
+    cfg = E.ExpertConfig(rim_opening=opening)
+    ex_phases = []
+    obs = env.reset(0)
+    ex = E.PickPlaceExpert(env, cfg)
+    for _ in range(env.max_steps):
+        action = ex.act(obs)
+        ex_phases.append((ex.phase, float(action[6])))
+        obs, _ = env.step(action)
+        if ex.phase == "close":
+            break
+    assert ex.plan["kind"] == "rim"
+    grips = {g for ph, g in ex_phases if ph in ("above", "descend")}
+    assert grips <= {-1.0, 0.0, 1.0} and 0.0 in grips  # reaches the opening, then holds it
+    fingers = env.obs["robot0_gripper_qpos"]
+    assert abs(fingers[0] - fingers[1] - opening) <= 0.005 + 1e-9
+    result = E.run_expert(env, 0, steps_after_success=3, cfg=cfg)
+    assert result["success"], result["phases"]
+    # without the option, the hand opens fully on the way (the collected default)
+    ex = E.PickPlaceExpert(env)
+    ex.plan["kind"] = "rim"
+    assert ex._approach_grip() == -1.0
 
 
 def test_the_expert_refuses_a_goal_it_cannot_do():

@@ -56,3 +56,33 @@ def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task,
     d = report["decimation"]
     assert d["meshes_simplified"] > 0 and d["faces_after"] < d["faces_before"] / 3
     print(json.dumps(report), file=sys.stderr)
+
+
+@pytest.mark.skipif(not PYTHON.exists(), reason="no LIBERO environment (scripts/setup_libero.sh)")
+def test_a_narrower_rim_opening_clears_the_drawer_wall_and_settings_must_match_to_resume(tmp_path):
+    # LIBERO-Spatial task 4, init 0: the bowl nearly fills the drawer. With the hand fully
+    # open the outer finger lands on the drawer's wall and the expert fails; opened to 6.5 cm
+    # it reaches the rim. Recorded without images: a measurement of the expert.
+    cmd = [str(PYTHON), "-m", "examples.libero.collect", "--suite", "libero_spatial", "--quiet"]
+    cmd += ["--tasks", "4", "--episodes", "1", "--no-images", "--out"]
+    out = tmp_path / "rim"
+    env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
+    (tmp_path / "cfg").mkdir()
+    rim = ["--rim-opening", "0.065", "--summary", str(tmp_path / "summary")]
+    done = subprocess.run([*cmd, str(out), *rim], cwd=ROOT, env=env, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()[-3000:]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["views"] == [] and manifest["depth"] is False
+    assert manifest["expert"] == {"rim_opening": 0.065} and manifest["images"] is False
+    (episode,) = manifest["episodes"]
+    assert episode["success"] and episode["num_frames"] == 0, episode["phases"]
+    summary = json.loads((tmp_path / "summary" / "expert.json").read_text())
+    assert summary["successes"] == 1 and summary["expert"] == {"rim_opening": 0.065}
+    # the same init state with the hand fully open fails (a fresh folder) ...
+    done = subprocess.run([*cmd, str(tmp_path / "open")], cwd=ROOT, env=env, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()[-3000:]
+    (episode,) = json.loads((tmp_path / "open" / "manifest.json").read_text())["episodes"]
+    assert not episode["success"] and "descend:81" in episode["phases"]
+    # ... and a collection resumes only with the expert it was made with
+    done = subprocess.run([*cmd, str(out)], cwd=ROOT, env=env, capture_output=True)
+    assert done.returncode != 0 and b"collected with expert={'rim_opening': 0.065}" in done.stderr
