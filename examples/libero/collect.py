@@ -21,16 +21,16 @@ episode), so the same data set class trains on both simulators. Episodes already
 skipped: a killed collection continues where it stopped. Images come from the fast renderer
 (:mod:`examples.libero.render`); evaluate with the same one. ``--no-images`` records the
 episodes without any (about a third faster, a few hundred kB an episode): a measurement of the
-expert, which cannot train a policy. ``--rim-opening`` sets
-:attr:`examples.libero.expert.ExpertConfig.rim_opening`; the expert's settings are stored in
-the manifest, and a collection resumes only with the same ones.
+expert, which cannot train a policy. ``--expert FIELD=VALUE ...`` sets fields of
+:class:`examples.libero.expert.ExpertConfig`; the expert's settings are stored in the
+manifest, and a collection resumes only with the same ones.
 
 CLI (in the LIBERO environment, ``.venv-libero``)::
 
     python -m examples.libero.collect --suite libero_object --episodes 50 \\
         --out outputs/libero/object --workers 2
     python -m examples.libero.collect --suite libero_spatial --tasks 4 --no-images \
-        --rim-opening 0.065 --out outputs/libero/spatial_rim --summary DIR
+        --expert rim_opening=0.065 --out outputs/libero/spatial_rim --summary DIR
 """
 
 from __future__ import annotations
@@ -65,6 +65,7 @@ __all__ = [
     "expert_overrides",
     "expert_table",
     "main",
+    "parse_expert",
     "record_episode",
     "write_summary",
 ]
@@ -74,6 +75,31 @@ VIEWS = ("main", "left", "right", "wrist")
 _SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success", "images", "expert")
 # what a manifest written before a setting existed was collected with
 _SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}}
+
+
+def parse_expert(items: Sequence[str]) -> ExpertConfig:
+    """An :class:`ExpertConfig` from ``FIELD=VALUE`` strings (``none`` for ``None``).
+
+    Raises:
+        ValueError: for an unknown field, a repeated one or a value of the wrong type.
+    """
+    fields = {f.name: f for f in dataclasses.fields(ExpertConfig)}
+    kwargs: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep or name not in fields or name in kwargs:
+            raise ValueError(
+                f"--expert takes distinct FIELD=VALUE with FIELD one of {sorted(fields)}; "
+                f"got {item!r}"
+            )
+        kind = int if fields[name].type in (int, "int") else float
+        try:
+            kwargs[name] = None if text.lower() == "none" else kind(text)
+        except ValueError:
+            raise ValueError(
+                f"--expert {name} takes {'an int' if kind is int else 'a number'}; got {text!r}"
+            ) from None
+    return ExpertConfig(**kwargs)
 
 
 def expert_overrides(cfg: ExpertConfig) -> dict[str, Any]:
@@ -302,10 +328,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         help="record no images: measures the expert, cannot train a policy",
     )
     p.add_argument(
-        "--rim-opening",
-        type=float,
-        default=None,
-        help="the fingers' opening (m) for a rim grasp (default: fully open)",
+        "--expert",
+        nargs="+",
+        default=(),
+        metavar="FIELD=VALUE",
+        help="ExpertConfig fields, e.g. rim_opening=0.065 integral_gain=1.0",
     )
     p.add_argument(
         "--summary",
@@ -324,7 +351,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         workers=args.workers,
         progress=not args.quiet,
         images=not args.no_images,
-        expert=ExpertConfig(rim_opening=args.rim_opening),
+        expert=parse_expert(args.expert),
     )
     print(format_table(summarize(manifest)))
     print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")

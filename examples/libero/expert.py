@@ -60,6 +60,12 @@ class ExpertConfig:
     min_lift: float = 0.08
     place_height: float = 0.01
     position_gain: float = 10.0  # action per metre of error (1.0 = 5 cm a step at most)
+    # action per metre of error summed over a phase's steps, on the moves through free space
+    # (above, carry): the arm's controller leaves a steady error of up to 2 cm near the edge of
+    # its workspace, which the proportional term alone never closes. 0 = proportional only
+    integral_gain: float = 0.0
+    integral_limit: float = 0.3  # the integral term's largest action
+    lower_step: float = 0.05  # the most the lower phase's target lies below the hand (m)
     rotation_gain: float = 2.0  # action per radian of error
     tolerance: float = 0.01
     yaw_tolerance: float = 0.08
@@ -68,6 +74,11 @@ class ExpertConfig:
     phase_limit: int = 80  # steps before a phase gives up and the next begins
 
     def __post_init__(self) -> None:
+        if self.integral_gain < 0 or self.integral_limit < 0 or self.lower_step <= 0:
+            raise ValueError(
+                "integral_gain and integral_limit must be >= 0 and lower_step > 0; got "
+                f"{self.integral_gain}, {self.integral_limit}, {self.lower_step}"
+            )
         if self.rim_opening is not None and not 0.0 < self.rim_opening <= 0.08:
             raise ValueError(
                 f"rim_opening must be None or in (0, 0.08] m (the hand opens to 8 cm); "
@@ -201,12 +212,19 @@ class PickPlaceExpert:
         self.plan.update(grasp=grasp, yaw=yaw, kind=kind, obj_bottom=lo[2])
 
     # -- control --------------------------------------------------------------------------
-    def _move(self, target: np.ndarray, gripper: float) -> tuple[np.ndarray, bool]:
+    def _move(
+        self, target: np.ndarray, gripper: float, integrate: bool = False
+    ) -> tuple[np.ndarray, bool]:
         cfg = self.cfg
         pos, rot = self.env.eef_pose()
         err = target - pos
         action = np.zeros(7)
-        action[:3] = np.clip(err * cfg.position_gain, -1.0, 1.0)
+        push = err * cfg.position_gain
+        if integrate and cfg.integral_gain > 0:
+            self.plan["err_sum"] = self.plan.get("err_sum", np.zeros(3)) + err
+            lim = cfg.integral_limit
+            push = push + np.clip(self.plan["err_sum"] * cfg.integral_gain, -lim, lim)
+        action[:3] = np.clip(push, -1.0, 1.0)
         # the hand pointing down as it started, turned about z to the planned closing axis
         if "orientation" not in self.plan:
             turn = _wrap_half_turn(self.plan["yaw"] - self.plan["start_yaw"])
@@ -235,6 +253,7 @@ class PickPlaceExpert:
     def _next(self, phase: str) -> None:
         self.trace.append(f"{self.phase}:{self.phase_steps}")
         self.phase, self.phase_steps = phase, 0
+        self.plan.pop("err_sum", None)  # each phase integrates its own error
 
     def act(self, obs: dict[str, np.ndarray] | None = None) -> np.ndarray:
         """The next action ``float32 [7]`` (the observation is read from the env)."""
@@ -251,7 +270,7 @@ class PickPlaceExpert:
             return np.array([0, 0, 0, 0, 0, 0, open_], dtype=np.float32)
         if self.phase == "above":
             target = p["grasp"] + np.array([0, 0, cfg.approach_height])
-            action, done = self._move(target, self._approach_grip())
+            action, done = self._move(target, self._approach_grip(), integrate=True)
             if done or timed_out:
                 self._next("descend")
             return action.astype(np.float32)
@@ -282,14 +301,14 @@ class PickPlaceExpert:
             return action.astype(np.float32)
         if self.phase == "carry":
             target = np.array([*(p["target_xy"] - offset), p["carry_z"]])
-            action, done = self._move(target, closed)
+            action, done = self._move(target, closed, integrate=True)
             if done or timed_out:
                 self._next("lower")
             return action.astype(np.float32)
         if self.phase == "lower":
             drop = lo[2] - (p["target_top"] + cfg.place_height)
             # aim 1 cm past the release height: a proportional step never quite arrives
-            down = float(np.clip(drop + 0.01, 0.0, 0.05))
+            down = float(np.clip(drop + 0.01, 0.0, cfg.lower_step))
             target = np.array([*(p["target_xy"] - offset), eef[2] - down])
             action, _ = self._move(target, closed)
             if drop <= 0.003 or timed_out:

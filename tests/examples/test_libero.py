@@ -74,8 +74,11 @@ class KinematicEnv:
 
     max_steps = 300
 
-    def __init__(self, obj_size, obj_yaw=0.0, target="basket_1", neighbours=(), round=False):
+    def __init__(
+        self, obj_size, obj_yaw=0.0, target="basket_1", neighbours=(), round=False, sag=0.0
+    ):
         self.obj_size, self.obj_yaw = np.asarray(obj_size, float), obj_yaw
+        self.sag = sag  # a steady pull down, in action units, as an arm's controller leaves
         self.round = round
         self.target_name = target
         self.neighbours = dict(neighbours)
@@ -121,7 +124,7 @@ class KinematicEnv:
         # each step of open (-1) or close (+1) moves the command a quarter of its range
         self.openness = float(np.clip(self.openness - 0.25 * np.sign(action[6]), -1, 1))
         self.obs = self._obs()
-        self.eef = self.eef + action[:3] * 0.05
+        self.eef = self.eef + (action[:3] - np.array([0.0, 0.0, self.sag])) * 0.05
         self.rot = _rotation(action[3:6] * 0.5) @ self.rot
         lo, hi = self.collision_points("thing_1").min(0), self.collision_points("thing_1").max(0)
         if action[6] > 0:
@@ -243,6 +246,40 @@ def test_a_rim_grasp_approaches_with_the_hand_opened_to_rim_opening(opening):
     ex = E.PickPlaceExpert(env)
     ex.plan["kind"] = "rim"
     assert ex._approach_grip() == -1.0
+
+
+def test_the_integral_term_closes_a_steady_error_the_proportional_one_leaves():
+    # a 0.15 pull: the proportional step balances it 1.5 cm short, outside the 1 cm tolerance
+    env = KinematicEnv(obj_size=(0.05, 0.05, 0.08), sag=0.15)
+    plain = E.run_expert(env, 0, steps_after_success=3)
+    assert "above:81" in plain["phases"]  # never arrives; gives up at the phase limit
+    cfg = E.ExpertConfig(integral_gain=1.0)
+    result = E.run_expert(env, 0, steps_after_success=3, cfg=cfg)
+    above = int(next(p for p in result["phases"] if p.startswith("above")).split(":")[1])
+    assert result["success"] and above < 40, result["phases"]
+
+
+def test_expert_settings_parse_and_round_trip_through_the_manifest():
+    from examples.libero.collect import expert_overrides, parse_expert
+
+    cfg = parse_expert(["rim_opening=0.065", "close_steps=14", "integral_gain=1"])
+    assert cfg == E.ExpertConfig(rim_opening=0.065, close_steps=14, integral_gain=1.0)
+    assert expert_overrides(cfg) == {"rim_opening": 0.065, "integral_gain": 1.0, "close_steps": 14}
+    assert (
+        E.ExpertConfig(**expert_overrides(cfg)) == cfg and expert_overrides(E.ExpertConfig()) == {}
+    )
+    assert parse_expert(["rim_opening=none"]).rim_opening is None
+    for bad, match in [
+        (["speed=1"], "FIELD one of"),
+        (["rim_opening"], "FIELD one of"),
+        (["close_steps=1", "close_steps=2"], "distinct"),
+        (["close_steps=1.5"], "close_steps takes an int"),
+        (["lower_step=fast"], "lower_step takes a number"),
+        (["rim_opening=0.2"], "rim_opening must be"),
+        (["integral_gain=-1"], "integral_gain"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            parse_expert(bad)
 
 
 def test_the_expert_refuses_a_goal_it_cannot_do():

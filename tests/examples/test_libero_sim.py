@@ -68,7 +68,7 @@ def test_a_narrower_rim_opening_clears_the_drawer_wall_and_settings_must_match_t
     out = tmp_path / "rim"
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
     (tmp_path / "cfg").mkdir()
-    rim = ["--rim-opening", "0.065", "--summary", str(tmp_path / "summary")]
+    rim = ["--expert", "rim_opening=0.065", "--summary", str(tmp_path / "summary")]
     done = subprocess.run([*cmd, str(out), *rim], cwd=ROOT, env=env, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()[-3000:]
     manifest = json.loads((out / "manifest.json").read_text())
