@@ -65,6 +65,7 @@ class ExpertConfig:
     # its workspace, which the proportional term alone never closes. 0 = proportional only
     integral_gain: float = 0.0
     integral_limit: float = 0.3  # the integral term's largest action
+    integral_zone: float = 0.03  # errors are summed only this close to the target (no wind-up)
     lower_step: float = 0.05  # the most the lower phase's target lies below the hand (m)
     rotation_gain: float = 2.0  # action per radian of error
     tolerance: float = 0.01
@@ -221,7 +222,8 @@ class PickPlaceExpert:
         action = np.zeros(7)
         push = err * cfg.position_gain
         if integrate and cfg.integral_gain > 0:
-            self.plan["err_sum"] = self.plan.get("err_sum", np.zeros(3)) + err
+            near = np.linalg.norm(err) < cfg.integral_zone
+            self.plan["err_sum"] = self.plan.get("err_sum", np.zeros(3)) + (err if near else 0.0)
             lim = cfg.integral_limit
             push = push + np.clip(self.plan["err_sum"] * cfg.integral_gain, -lim, lim)
         action[:3] = np.clip(push, -1.0, 1.0)
