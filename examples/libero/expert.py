@@ -25,6 +25,13 @@ The plan, each phase a proportional controller on the OSC_POSE deltas with a ste
    the object's bottom is :attr:`ExpertConfig.place_height` above the target's top (the rim
    of a basket, the top of a plate); ``release``; ``retreat``.
 
+Options, off by default (the collections in the docs used none): :attr:`ExpertConfig.rim_opening`
+approaches a rim with the hand part open, so the outer finger clears a wall close to the
+bowl; :attr:`ExpertConfig.integral_gain` adds an integral term near the target of the moves
+through free space (``above``, ``carry``), which closes the steady error the arm's controller
+leaves at the edge of its workspace; :attr:`ExpertConfig.lower_step` lets ``lower`` descend
+faster from high up.
+
 :func:`run_expert` rolls one episode out and reports success by the environment's own check.
 """
 
