@@ -63,6 +63,8 @@ def test_a_narrower_rim_opening_clears_the_drawer_wall_and_settings_must_match_t
     # LIBERO-Spatial task 4, init 0: the bowl nearly fills the drawer. With the hand fully
     # open the outer finger lands on the drawer's wall and the expert fails; opened to 6.5 cm
     # it reaches the rim. Recorded without images: a measurement of the expert.
+    if subprocess.run([str(PYTHON), "-c", "import torch"], capture_output=True).returncode:
+        pytest.skip("collect needs the full LIBERO environment (torch); this one is --sim-only")
     cmd = [str(PYTHON), "-m", "examples.libero.collect", "--suite", "libero_spatial", "--quiet"]
     cmd += ["--tasks", "4", "--episodes", "1", "--no-images", "--out"]
     out = tmp_path / "rim"
