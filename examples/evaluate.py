@@ -38,6 +38,7 @@ from examples.metaworld.env import (
 )
 from examples.metaworld.perturb import Perturbation
 from examples.policy import MultiViewVLAPolicy
+from examples.workers import spawn_executor
 from geometry.io.atomic import write_json
 from geometry.io.digest import module_digest
 
@@ -272,14 +273,10 @@ def evaluate(
     if workers == 1:
         results = _run_episodes(policy, jobs, **kwargs)
     else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
         device = str(next(policy.parameters()).device)
         state = {k: v.detach().cpu() for k, v in policy.state_dict().items()}
         shares = [jobs[i::workers] for i in range(workers)]  # interleaved: balanced by task
-        ctx = mp.get_context("spawn")  # no inherited GL context or thread pool
-        with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        with spawn_executor(workers) as pool:  # spawn: no inherited GL context or thread pool
             futures = [
                 pool.submit(_worker_episodes, policy.config, state, device, share, kwargs)
                 for share in shares

@@ -78,10 +78,12 @@ _SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}}
 
 
 def parse_expert(items: Sequence[str]) -> ExpertConfig:
-    """An :class:`ExpertConfig` from ``FIELD=VALUE`` strings (``none`` for ``None``).
+    """An :class:`ExpertConfig` from ``FIELD=VALUE`` strings (``none`` for ``None``, only for
+    the fields that take it, such as ``rim_opening``).
 
     Raises:
-        ValueError: for an unknown field, a repeated one or a value of the wrong type.
+        ValueError: for an unknown field, a repeated one, a value of the wrong type, ``none``
+            for a field that needs a number, or a value :class:`ExpertConfig` refuses.
     """
     fields = {f.name: f for f in dataclasses.fields(ExpertConfig)}
     kwargs: dict[str, Any] = {}
@@ -92,9 +94,15 @@ def parse_expert(items: Sequence[str]) -> ExpertConfig:
                 f"--expert takes distinct FIELD=VALUE with FIELD one of {sorted(fields)}; "
                 f"got {item!r}"
             )
-        kind = int if fields[name].type in (int, "int") else float
+        annotation = str(fields[name].type)
+        kind = int if annotation == "int" else float
+        if text.lower() == "none":
+            if "None" not in annotation:
+                raise ValueError(f"--expert {name} needs a number ({annotation}); got {text!r}")
+            kwargs[name] = None
+            continue
         try:
-            kwargs[name] = None if text.lower() == "none" else kind(text)
+            kwargs[name] = kind(text)
         except ValueError:
             raise ValueError(
                 f"--expert {name} takes {'an int' if kind is int else 'a number'}; got {text!r}"

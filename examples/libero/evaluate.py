@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from examples.workers import spawn_pool
 
 WAIT_STEPS = 10
 
@@ -243,7 +244,7 @@ def evaluate(
     if workers == 1:
         rows = [evaluate_task(j) for j in jobs]
     else:
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        with spawn_pool(min(workers, len(jobs))) as pool:
             rows = pool.map(evaluate_task, jobs, chunksize=1)
     report = {
         "suite": suite,

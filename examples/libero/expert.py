@@ -82,11 +82,11 @@ class ExpertConfig:
     phase_limit: int = 80  # steps before a phase gives up and the next begins
 
     def __post_init__(self) -> None:
-        if self.integral_gain < 0 or self.integral_limit < 0 or self.lower_step <= 0:
-            raise ValueError(
-                "integral_gain and integral_limit must be >= 0 and lower_step > 0; got "
-                f"{self.integral_gain}, {self.integral_limit}, {self.lower_step}"
-            )
+        for name in ("integral_gain", "integral_limit", "integral_zone"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0; got {getattr(self, name)}")
+        if not self.lower_step > 0:
+            raise ValueError(f"lower_step must be > 0; got {self.lower_step}")
         if self.rim_opening is not None and not 0.0 < self.rim_opening <= 0.08:
             raise ValueError(
                 f"rim_opening must be None or in (0, 0.08] m (the hand opens to 8 cm); "

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import sys
 import time
 import warnings
@@ -50,6 +49,7 @@ from examples.metaworld.env import (
     check_task,
     expert_for,
 )
+from examples.workers import spawn_pool
 from geometry.io.atomic import read_json, save_tensors, write_json
 
 __all__ = [
@@ -361,8 +361,7 @@ def run_jobs(
         finally:
             close()
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(jobs))) as pool:
+    with spawn_pool(min(workers, len(jobs))) as pool:
         for i, entry in enumerate(pool.imap_unordered(work, jobs, chunksize=1)):
             record(i, entry)
 

@@ -276,7 +276,12 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
         (["close_steps=1.5"], "close_steps takes an int"),
         (["lower_step=fast"], "lower_step takes a number"),
         (["rim_opening=0.2"], "rim_opening must be"),
-        (["integral_gain=-1"], "integral_gain"),
+        (["integral_gain=-1"], "integral_gain must be >= 0"),
+        (["integral_zone=-0.01"], "integral_zone must be >= 0"),
+        (["integral_limit=nan"], "integral_limit must be >= 0"),
+        (["lower_step=0"], "lower_step must be > 0"),
+        (["close_steps=none"], "close_steps needs a number"),
+        (["lower_step=None"], "lower_step needs a number"),
     ]:
         with pytest.raises(ValueError, match=match):
             parse_expert(bad)
