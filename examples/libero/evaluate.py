@@ -10,8 +10,10 @@ task's instruction, through its LeRobot-batch interface, so its actions come bac
 environment's units.
 
 Writes ``<out>/eval.json`` (per task: successes, steps, seconds; the mean), ``table.md`` and a
-GIF of each task's first trial. Runs in the LIBERO environment with torch (``bash
-scripts/setup_libero.sh``)::
+GIF of each task's first trial. Each task's trials are also kept, as they finish, in
+``<out>/tasks/``: a run that was stopped resumes from the tasks it finished when started again
+with the same policy (its weights, by digest) and settings, and refuses other ones. Runs in the
+LIBERO environment with torch (``bash scripts/setup_libero.sh``)::
 
     .venv-libero/bin/python -m examples.libero.evaluate --policy RUN/policy \\
         --suite libero_object --trials 50 --out RUN/eval_libero --workers 2
@@ -88,8 +90,65 @@ def _episode(
     return {"success": False, "steps": env.max_steps}
 
 
+def _task_file(out: str | Path, task: int) -> Path:
+    return Path(out) / "tasks" / f"task{task:02d}.json"
+
+
+def policy_digest(policy: str | Path) -> str:
+    """The SHA-256 of an exported policy folder's files (names and contents)."""
+    import hashlib
+
+    from geometry.io.atomic import sha256_file
+
+    folder = Path(policy)
+    files = sorted(f for f in folder.rglob("*") if f.is_file())
+    if not files:
+        raise FileNotFoundError(f"policy: no files in {folder}")
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f"{f.relative_to(folder)}\0{sha256_file(f)}\n".encode())
+    return h.hexdigest()
+
+
+def _settings(job: dict[str, Any]) -> dict[str, Any]:
+    """What a finished task's trials depend on (the job less where it is written)."""
+    return {k: v for k, v in job.items() if k not in ("policy", "out")}
+
+
+def _finished(job: dict[str, Any]) -> dict[str, Any] | None:
+    """The stored report of ``job``'s task, None if it has not finished.
+
+    Raises:
+        ValueError: when the stored task was evaluated with other settings or weights.
+    """
+    from geometry.io.atomic import read_json
+
+    path = _task_file(job["out"], job["task"])
+    if not path.exists():
+        return None
+    stored = read_json(path)
+    if stored["settings"] != _settings(job):
+        raise ValueError(
+            f"{path} holds task {job['task']} evaluated with other settings "
+            f"({stored['settings']}, not {_settings(job)}); evaluate into a new --out"
+        )
+    return stored["row"]
+
+
 def evaluate_task(job: dict[str, Any]) -> dict[str, Any]:
-    """All trials of one task (runs in a worker); its report."""
+    """All trials of one task (runs in a worker); its report, also written to
+    ``<out>/tasks/taskNN.json`` with the settings it was evaluated with."""
+    from geometry.io.atomic import write_json
+
+    row = run_task(job)
+    path = _task_file(job["out"], job["task"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_json(path, {"settings": _settings(job), "row": row})
+    return row
+
+
+def run_task(job: dict[str, Any]) -> dict[str, Any]:
+    """The trials of one task in the simulator; their report."""
     import torch
 
     torch.set_num_threads(1)
@@ -227,8 +286,13 @@ def evaluate(
     trial_seed(seed, 0, 0)  # validates seed before any worker starts
     listing = suite_tasks(suite)
     tasks = list(range(len(listing))) if tasks is None else [int(t) for t in tasks]
+    if len(set(tasks)) != len(tasks) or not all(0 <= t < len(listing) for t in tasks):
+        raise ValueError(
+            f"tasks must be distinct indices in [0, {len(listing)}) of {suite}; got {tasks}"
+        )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    digest = policy_digest(policy)
     jobs = [
         {
             "policy": str(policy),
@@ -238,14 +302,21 @@ def evaluate(
             "out": str(out),
             "instruction": instruction,
             "seed": seed,
+            "policy_digest": digest,
         }
         for t in tasks
     ]
-    if workers == 1:
-        rows = [evaluate_task(j) for j in jobs]
+    done = {j["task"]: row for j in jobs if (row := _finished(j)) is not None}
+    todo = [j for j in jobs if j["task"] not in done]
+    if done:
+        print(f"evaluate: tasks {sorted(done)} already in {out}; {len(todo)} to go", flush=True)
+    if workers == 1 or len(todo) <= 1:
+        fresh = [evaluate_task(j) for j in todo]
     else:
-        with spawn_pool(min(workers, len(jobs))) as pool:
-            rows = pool.map(evaluate_task, jobs, chunksize=1)
+        with spawn_pool(min(workers, len(todo))) as pool:
+            fresh = pool.map(evaluate_task, todo, chunksize=1)
+    done |= {row["task"]: row for row in fresh}
+    rows = [done[t] for t in tasks]
     report = {
         "suite": suite,
         "policy": str(policy),

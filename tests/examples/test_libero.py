@@ -452,6 +452,49 @@ def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, tria
         evaluate(tmp_path, "libero_object", out=tmp_path, trials=trials, first_init=first)
 
 
+def test_a_stopped_evaluation_resumes_from_its_finished_tasks_and_only_with_its_settings(
+    tmp_path, monkeypatch
+):
+    import examples.libero.env as env
+    import examples.libero.evaluate as ev
+
+    monkeypatch.setattr(env, "suite_tasks", lambda suite: [None] * 3)
+    ran, stop = [], {"at": 2}
+
+    def fake_run_task(job):
+        ran.append(job["task"])
+        if job["task"] == stop.get("at"):
+            del stop["at"]
+            raise KeyboardInterrupt  # the first run is stopped during its second task
+        ok = [(i + job["task"] + job["seed"]) % 2 == 0 for i in job["inits"]]
+        row = {"task": job["task"], "instruction": "x", "inits": job["inits"], "successes": ok}
+        return row | {"steps": [1] * len(ok), "success_rate": float(np.mean(ok)), "seconds": 1}
+
+    monkeypatch.setattr(ev, "run_task", fake_run_task)
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "model.safetensors").write_bytes(b"weights")
+    out = tmp_path / "eval"
+    with pytest.raises(KeyboardInterrupt):
+        ev.evaluate(policy, "libero_object", out=out, tasks=[0, 2, 1], trials=4)
+    assert ran == [0, 2] and sorted(p.name for p in (out / "tasks").iterdir()) == ["task00.json"]
+    ran.clear()
+    report = ev.evaluate(policy, "libero_object", out=out, tasks=[0, 2, 1], trials=4)
+    assert ran == [2, 1]  # task 0 was not run again
+    fresh = ev.evaluate(policy, "libero_object", out=tmp_path / "fresh", tasks=[0, 2, 1], trials=4)
+    assert report["tasks"] == fresh["tasks"] and [r["task"] for r in report["tasks"]] == [0, 2, 1]
+    for kwargs in ({"seed": 1}, {"trials": 5}, {"first_init": 1, "trials": 4}):
+        with pytest.raises(ValueError, match="other settings"):
+            ev.evaluate(policy, "libero_object", out=out, tasks=[0], **({"trials": 4} | kwargs))
+    (policy / "model.safetensors").write_bytes(b"other weights")
+    with pytest.raises(ValueError, match="policy_digest"):
+        ev.evaluate(policy, "libero_object", out=out, tasks=[0], trials=4)
+    with pytest.raises(ValueError, match="distinct indices in \\[0, 3\\)"):
+        ev.evaluate(policy, "libero_object", out=out, tasks=[0, 0], trials=4)
+    with pytest.raises(ValueError, match="distinct indices"):
+        ev.evaluate(policy, "libero_object", out=out, tasks=[3], trials=4)
+
+
 def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
     from examples.libero.evaluate import pool
 
