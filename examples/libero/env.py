@@ -289,6 +289,15 @@ class LiberoEnv:
             pts.append(local @ rot.T + pos)
         return np.concatenate(pts)
 
+    def object_centres(self) -> dict[str, np.ndarray]:
+        """Each movable object's centre (the midpoint of its collision geoms' bounding box,
+        world frame, ``float64 [3]``)."""
+        out = {}
+        for name in self.objects:
+            pts = self.collision_points(name)
+            out[name] = (pts.min(0) + pts.max(0)) / 2
+        return out
+
     def site_position(self, name: str) -> np.ndarray:
         return np.array(self.data.site_xpos[self._site(name)])
 

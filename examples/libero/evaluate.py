@@ -33,6 +33,7 @@ import numpy as np
 from examples.workers import spawn_pool
 
 WAIT_STEPS = 10
+MOVED = 0.03  # an object whose centre ends this far (m) from where it settled counts as moved
 
 
 def trial_seed(seed: int, task: int, init: int) -> int:
@@ -67,6 +68,17 @@ def _episode(
     from examples.libero.env import proprio
 
     history = proprio(obs)
+    settled = env.object_centres() if hasattr(env, "object_centres") else None
+
+    def outcome(success: bool, steps: int) -> dict[str, Any]:
+        result: dict[str, Any] = {"success": success, "steps": steps}
+        if settled is not None:
+            now = env.object_centres()
+            result["moved"] = sorted(
+                n for n, c in now.items() if np.linalg.norm(c - settled[n]) > MOVED
+            )
+        return result
+
     for t in range(env.max_steps):
         images = renderer.render(("main", "wrist"))
         if frames is not None and t % 4 == 0:
@@ -86,8 +98,8 @@ def _episode(
         history = state
         obs, success = env.step(np.clip(action, -1.0, 1.0))
         if success:
-            return {"success": True, "steps": t + 1}
-    return {"success": False, "steps": env.max_steps}
+            return outcome(True, t + 1)
+    return outcome(False, env.max_steps)
 
 
 def _task_file(out: str | Path, task: int) -> Path:
@@ -184,20 +196,49 @@ def run_task(job: dict[str, Any]) -> dict[str, Any]:
         "steps": [r["steps"] for r in results],
         "success_rate": float(np.mean([r["success"] for r in results])),
         "seconds": time.perf_counter() - t0,
+        "goal": env.goal,
+        "moved": [r["moved"] for r in results],
     }
 
 
+def failure_kinds(row: dict[str, Any]) -> dict[str, int] | None:
+    """A task's failed trials by what they left moved (more than :data:`MOVED` from where the
+    objects settled): ``target`` (the goal's object moved but the goal does not hold),
+    ``other`` (another object moved and the goal's did not: e.g. the wrong bowl), ``none``
+    (nothing moved: a missed grasp). None for a report without the objects' movements or a
+    goal other than one ``(pred OBJECT TARGET)``."""
+    goal = row.get("goal")
+    if "moved" not in row or not goal or len(goal) != 1 or len(goal[0]) != 3:
+        return None
+    target = goal[0][1]
+    kinds = {"target": 0, "other": 0, "none": 0}
+    for ok, moved in zip(row["successes"], row["moved"], strict=True):
+        if not ok:
+            kinds["target" if target in moved else "other" if moved else "none"] += 1
+    return kinds
+
+
 def format_table(report: dict[str, Any]) -> str:
-    lines = ["| task | instruction | trials | success |", "|---|---|---|---|"]
-    for r in report["tasks"]:
-        lines.append(
+    kinds = [failure_kinds(r) for r in report["tasks"]]
+    detail = all(k is not None for k in kinds)
+    head = "| task | instruction | trials | success |"
+    lines = [head + (" failed: target moved / other moved / nothing moved |" if detail else "")]
+    lines.append("|---|---|---|---|" + ("---|" if detail else ""))
+    for r, k in zip(report["tasks"], kinds, strict=True):
+        line = (
             f"| {r['task']} | {r['instruction']} | {len(r['successes'])} | "
             f"{100 * r['success_rate']:.0f}% |"
         )
+        lines.append(line + (f" {k['target']} / {k['other']} / {k['none']} |" if detail else ""))
     lo, hi = report["ci95"]
+    total = (
+        " " + " / ".join(str(sum(k[c] for k in kinds)) for c in ("target", "other", "none")) + " |"
+        if detail
+        else ""
+    )
     lines.append(
         f"| mean | | {report['trials']} | **{100 * report['mean_success_rate']:.1f}%** "
-        f"[{100 * lo:.1f}, {100 * hi:.1f}] |"
+        f"[{100 * lo:.1f}, {100 * hi:.1f}] |" + total
     )
     return "\n".join(lines) + "\n"
 
@@ -233,13 +274,19 @@ def pool(reports: Sequence[dict[str, Any]], out: str | Path) -> dict[str, Any]:
     tasks: dict[int, dict[str, Any]] = {}
     for r in reports:
         for row in r["tasks"]:
-            t = tasks.setdefault(row["task"], {**row, "inits": [], "successes": [], "steps": []})
+            empty = {"inits": [], "successes": [], "steps": []} | (
+                {"moved": []} if "moved" in row else {}
+            )
+            t = tasks.setdefault(row["task"], {**row, **empty})
             if t is not row and set(t["inits"]) & set(row["inits"]):
                 raise ValueError(f"pool: task {row['task']} has init states in two reports")
             if t["inits"]:
                 t["seconds"] += row["seconds"]
-            for key in ("inits", "successes", "steps"):
-                t[key] = t[key] + list(row[key])
+            for key in ("inits", "successes", "steps", "moved"):
+                if key in t and key in row:
+                    t[key] = t[key] + list(row[key])
+                else:  # a report without the objects' movements: the pool has none either
+                    t.pop(key, None)
     rows = [tasks[k] for k in sorted(tasks)]
     for row in rows:
         row["success_rate"] = float(np.mean(row["successes"]))

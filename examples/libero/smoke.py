@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from examples.libero.env import LiberoEnv
+from examples.libero.evaluate import MOVED, WAIT_STEPS
 from examples.libero.expert import run_expert
 from examples.libero.render import LiberoCameras, LiberoRenderer
 
@@ -45,7 +46,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     render_s: list[float] = []
     replay: dict[str, list[np.ndarray]] = {"qpos": [], "action": []}
 
+    settled: dict[str, np.ndarray] = {}
+
     def on_step(t: int, obs: dict[str, np.ndarray], action: np.ndarray) -> None:
+        if t == WAIT_STEPS:  # the objects start a few cm up and drop in the first steps
+            settled.update(env.object_centres())
         if t < REPLAY_STEPS:
             replay["qpos"].append(env.data.qpos.copy())
             replay["action"].append(np.array(action))
@@ -58,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = run_expert(env, args.init, on_step=on_step)
     episode = time.perf_counter() - t0
+    moved = [n for n, c in env.object_centres().items() if np.linalg.norm(c - settled[n]) > MOVED]
     body_pos = env.model.body_pos.copy()  # where the episode's reset put the fixtures
     # the same init state again, on the env that just ran an episode: the same scene and, under
     # the same actions, the same states (a soft reset must not carry anything over)
@@ -73,6 +79,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "success": result["success"],
         "length": result["length"],
         "phases": result["phases"],
+        "goal": env.goal,
+        "objects": env.objects,
+        "moved": sorted(moved),
         "make_env_s": round(made, 2),
         "build_renderer_s": round(built, 2),
         "decimation": renderer.decimation,

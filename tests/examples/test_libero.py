@@ -518,6 +518,27 @@ def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
         pool([a, b | {"suite": "libero_spatial"}], tmp_path)
 
 
+def test_failures_are_told_apart_by_what_they_moved_and_pool_keeps_the_movements(tmp_path):
+    from examples.libero.evaluate import failure_kinds, format_table, pool
+
+    goal = [["on", "bowl_1", "plate_1"]]
+    row = {"task": 0, "instruction": "x", "inits": [0, 1, 2, 3, 4], "goal": goal}
+    row |= {"successes": [True, False, False, False, False], "steps": [9] * 5, "seconds": 1.0}
+    row["moved"] = [["bowl_1"], ["bowl_1", "plate_1"], ["bowl_2"], [], ["bowl_2", "plate_1"]]
+    assert failure_kinds(row) == {"target": 1, "other": 2, "none": 1}  # a success never counts
+    assert failure_kinds({**row, "goal": [["open", "drawer_1"]]}) is None
+    assert failure_kinds({k: v for k, v in row.items() if k != "moved"}) is None
+    keys = {"policy": "p", "suite": "libero_spatial", "instruction": "benchmark"}
+    report = keys | {"inputs": "i", "wait_steps": 10, "tasks": [row | {"success_rate": 0.2}]}
+    other = {**row, "inits": [5], "successes": [False], "steps": [9], "moved": [[]]}
+    pooled = pool([report, report | {"tasks": [other]}], tmp_path)
+    assert pooled["tasks"][0]["moved"] == row["moved"] + [[]]
+    assert "| 6 | 17% | 1 / 2 / 2 |" in format_table(pooled)
+    old = {k: v for k, v in other.items() if k != "moved"}  # written before the movements
+    mixed = pool([report, report | {"tasks": [old]}], tmp_path / "mixed")
+    assert "moved" not in mixed["tasks"][0] and "nothing moved" not in format_table(mixed)
+
+
 def test_trial_seeds_are_distinct_and_validated():
     from examples.libero.evaluate import trial_seed
 

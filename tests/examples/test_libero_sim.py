@@ -38,6 +38,9 @@ def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task,
     report = json.loads(out.read_text())
     assert report["success"] and report["task"].startswith(instruction)
     assert report["reset_reproducible"]
+    # the placed object moved, and not every other object with it (evaluate's failure kinds)
+    assert report["goal"][0][1] in report["moved"], report["moved"]
+    assert len(report["moved"]) < len(report["objects"]) / 2, report["moved"]
     phases = [p.split(":")[0] for p in report["phases"]]
     assert phases[:8] == [
         "settle",
