@@ -48,6 +48,12 @@ def trial_seed(seed: int, task: int, init: int) -> int:
     return seed * 1_000_000 + task * 1000 + init
 
 
+def moved_objects(settled: dict[str, np.ndarray], now: dict[str, np.ndarray]) -> list[str]:
+    """The objects whose centre in ``now`` lies more than :data:`MOVED` from ``settled``
+    (both from :meth:`examples.libero.env.LiberoEnv.object_centres`), sorted."""
+    return sorted(n for n, c in now.items() if np.linalg.norm(c - settled[n]) > MOVED)
+
+
 def _episode(
     policy: Any,
     env: Any,
@@ -73,10 +79,7 @@ def _episode(
     def outcome(success: bool, steps: int) -> dict[str, Any]:
         result: dict[str, Any] = {"success": success, "steps": steps}
         if settled is not None:
-            now = env.object_centres()
-            result["moved"] = sorted(
-                n for n, c in now.items() if np.linalg.norm(c - settled[n]) > MOVED
-            )
+            result["moved"] = moved_objects(settled, env.object_centres())
         return result
 
     for t in range(env.max_steps):
@@ -108,18 +111,16 @@ def _task_file(out: str | Path, task: int) -> Path:
 
 def policy_digest(policy: str | Path) -> str:
     """The SHA-256 of an exported policy folder's files (names and contents)."""
-    import hashlib
-
     from geometry.io.atomic import sha256_file
+    from geometry.io.digest import fingerprint_digest
 
     folder = Path(policy)
-    files = sorted(f for f in folder.rglob("*") if f.is_file())
+    files = {
+        f.relative_to(folder).as_posix(): sha256_file(f) for f in folder.rglob("*") if f.is_file()
+    }
     if not files:
         raise FileNotFoundError(f"policy: no files in {folder}")
-    h = hashlib.sha256()
-    for f in files:
-        h.update(f"{f.relative_to(folder)}\0{sha256_file(f)}\n".encode())
-    return h.hexdigest()
+    return fingerprint_digest(files)
 
 
 def _settings(job: dict[str, Any]) -> dict[str, Any]:

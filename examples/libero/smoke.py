@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from examples.libero.env import LiberoEnv
-from examples.libero.evaluate import MOVED, WAIT_STEPS
+from examples.libero.evaluate import WAIT_STEPS, moved_objects
 from examples.libero.expert import run_expert
 from examples.libero.render import LiberoCameras, LiberoRenderer
 
@@ -63,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     result = run_expert(env, args.init, on_step=on_step)
     episode = time.perf_counter() - t0
-    moved = [n for n, c in env.object_centres().items() if np.linalg.norm(c - settled[n]) > MOVED]
+    moved = moved_objects(settled, env.object_centres())
     body_pos = env.model.body_pos.copy()  # where the episode's reset put the fixtures
     # the same init state again, on the env that just ran an episode: the same scene and, under
     # the same actions, the same states (a soft reset must not carry anything over)
@@ -81,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "phases": result["phases"],
         "goal": env.goal,
         "objects": env.objects,
-        "moved": sorted(moved),
+        "moved": moved,
         "make_env_s": round(made, 2),
         "build_renderer_s": round(built, 2),
         "decimation": renderer.decimation,
