@@ -79,7 +79,7 @@ _SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}}
 
 def parse_expert(items: Sequence[str]) -> ExpertConfig:
     """An :class:`ExpertConfig` from ``FIELD=VALUE`` strings (``none`` for ``None``, only for
-    the fields that take it, such as ``rim_opening``).
+    the fields that take it, such as ``rim_opening``; ``true`` or ``false`` for a flag).
 
     Raises:
         ValueError: for an unknown field, a repeated one, a value of the wrong type, ``none``
@@ -95,6 +95,11 @@ def parse_expert(items: Sequence[str]) -> ExpertConfig:
                 f"got {item!r}"
             )
         annotation = str(fields[name].type)
+        if annotation == "bool":
+            if text.lower() not in ("true", "false"):
+                raise ValueError(f"--expert {name} takes true or false; got {text!r}")
+            kwargs[name] = text.lower() == "true"
+            continue
         kind = int if annotation == "int" else float
         if text.lower() == "none":
             if "None" not in annotation:

@@ -27,10 +27,11 @@ The plan, each phase a proportional controller on the OSC_POSE deltas with a ste
 
 Options, off by default (the collections in the docs used none): :attr:`ExpertConfig.rim_opening`
 approaches a rim with the hand part open, so the outer finger clears a wall close to the
-bowl; :attr:`ExpertConfig.integral_gain` adds an integral term near the target of the moves
-through free space (``above``, ``carry``), which closes the steady error the arm's controller
-leaves at the edge of its workspace; :attr:`ExpertConfig.lower_step` lets ``lower`` descend
-faster from high up.
+bowl, and :attr:`ExpertConfig.rim_reopen_steps` opens it fully if the descent then stalls;
+:attr:`ExpertConfig.integral_gain` adds an integral term near the target of the moves through
+free space (``above``, ``carry``), which closes the steady error the arm's controller leaves
+at the edge of its workspace, and :attr:`ExpertConfig.integral_descend` adds it to
+``descend``; :attr:`ExpertConfig.lower_step` lets ``lower`` descend faster from high up.
 
 :func:`run_expert` rolls one episode out and reports success by the environment's own check.
 """
@@ -62,6 +63,9 @@ class ExpertConfig:
     # gripper is an integrator (each step of open or close moves its command by a quarter of
     # its range), so the expert holds a narrower opening by sending 0 once there
     rim_opening: float | None = None
+    # with rim_opening: a descent that has gained less than 2 mm over this many steps (a
+    # finger resting on the rim) opens the hand fully for the rest of the descent. 0 = never
+    rim_reopen_steps: int = 0
     approach_height: float = 0.08
     lift_clearance: float = 0.03
     min_lift: float = 0.08
@@ -73,6 +77,9 @@ class ExpertConfig:
     integral_gain: float = 0.0
     integral_limit: float = 0.3  # the integral term's largest action
     integral_zone: float = 0.03  # errors are summed only this close to the target (no wind-up)
+    # the integral term on descend too: the steady error there leaves the hand a centimetre
+    # above a rim grasp, whose fingers then close over the rim
+    integral_descend: bool = False
     lower_step: float = 0.05  # the most the lower phase's target lies below the hand (m)
     rotation_gain: float = 2.0  # action per radian of error
     tolerance: float = 0.01
@@ -85,6 +92,8 @@ class ExpertConfig:
         for name in ("integral_gain", "integral_limit", "integral_zone"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be >= 0; got {getattr(self, name)}")
+        if not self.rim_reopen_steps >= 0:
+            raise ValueError(f"rim_reopen_steps must be >= 0; got {self.rim_reopen_steps}")
         if not self.lower_step > 0:
             raise ValueError(f"lower_step must be > 0; got {self.lower_step}")
         if self.rim_opening is not None and not 0.0 < self.rim_opening <= 0.08:
@@ -249,7 +258,7 @@ class PickPlaceExpert:
         """The gripper command on the way to the grasp: open, or for a rim grasp with
         :attr:`ExpertConfig.rim_opening`, towards that opening and then held (0)."""
         want = self.cfg.rim_opening
-        if want is None or self.plan["kind"] != "rim":
+        if want is None or self.plan["kind"] != "rim" or self.plan.get("reopened", False):
             return -1.0
         fingers = self.env.obs["robot0_gripper_qpos"]
         opening = float(fingers[0] - fingers[1])
@@ -258,6 +267,19 @@ class PickPlaceExpert:
         if opening < want - 0.005:
             return -1.0
         return 0.0
+
+    def _watch_descent(self) -> None:
+        """With :attr:`ExpertConfig.rim_reopen_steps`, open the hand fully once the descent
+        stalls short of the grasp height (a finger resting on the rim)."""
+        n = self.cfg.rim_reopen_steps
+        if n == 0 or self.cfg.rim_opening is None or self.plan["kind"] != "rim":
+            return
+        z = float(self.env.eef_pose()[0][2])
+        heights = self.plan.setdefault("descent_z", [])
+        heights.append(z)
+        short = z - self.plan["grasp"][2] > self.cfg.tolerance
+        if short and len(heights) > n and heights[-1 - n] - z < 0.002:
+            self.plan["reopened"] = True
 
     def _next(self, phase: str) -> None:
         self.trace.append(f"{self.phase}:{self.phase_steps}")
@@ -284,7 +306,9 @@ class PickPlaceExpert:
                 self._next("descend")
             return action.astype(np.float32)
         if self.phase == "descend":
-            action, done = self._move(p["grasp"], self._approach_grip())
+            self._watch_descent()
+            integrate = cfg.integral_descend
+            action, done = self._move(p["grasp"], self._approach_grip(), integrate=integrate)
             if done or timed_out:
                 self._next("close")
             return action.astype(np.float32)

@@ -5,6 +5,8 @@ The simulator itself lives in its own environment (``scripts/setup_libero.sh``);
 test is ``tests/examples/test_libero_sim.py``, skipped where LIBERO is not installed.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -259,6 +261,38 @@ def test_the_integral_term_closes_a_steady_error_the_proportional_one_leaves():
     assert result["success"] and above < 40, result["phases"]
 
 
+def test_a_stalled_rim_descent_reopens_the_hand_and_the_descend_integral_arrives():
+    # a 0.15 push up (a finger on the rim) stops the proportional descent 1.5 cm short
+    env = KinematicEnv(obj_size=(0.13, 0.13, 0.05), target="plate_1", round=True, sag=-0.15)
+
+    def descend(cfg):
+        obs = env.reset(0)
+        ex = E.PickPlaceExpert(env, cfg)
+        grips = []
+        while ex.phase != "close":
+            action = ex.act(obs)
+            if ex.phase == "descend":
+                grips.append(float(action[6]))
+            obs, _ = env.step(action)
+        return ex, grips
+
+    held = E.ExpertConfig(integral_gain=1.0, rim_opening=0.065)
+    ex, grips = descend(held)
+    assert "descend:81" in ex.trace and not ex.plan.get("reopened")
+    assert 0.0 in grips[-10:]  # holds the part opening to the end
+    ex, grips = descend(dataclasses.replace(held, rim_reopen_steps=8))
+    assert "descend:81" in ex.trace and ex.plan["reopened"]
+    assert grips[-10:] == [-1.0] * 10  # the stall opened the hand fully
+    assert env.obs["robot0_gripper_qpos"][0] == pytest.approx(0.04)
+    ex, _ = descend(dataclasses.replace(held, integral_descend=True))
+    steps = int(next(p for p in ex.trace if p.startswith("descend")).split(":")[1])
+    assert steps < 60 and env.eef[2] - ex.plan["grasp"][2] < 0.01, ex.trace
+    result = E.run_expert(
+        env, 0, steps_after_success=3, cfg=dataclasses.replace(held, integral_descend=True)
+    )
+    assert result["success"], result["phases"]
+
+
 def test_expert_settings_parse_and_round_trip_through_the_manifest():
     from examples.libero.collect import expert_overrides, parse_expert
 
@@ -269,6 +303,8 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
         E.ExpertConfig(**expert_overrides(cfg)) == cfg and expert_overrides(E.ExpertConfig()) == {}
     )
     assert parse_expert(["rim_opening=none"]).rim_opening is None
+    assert parse_expert(["integral_descend=True"]).integral_descend is True
+    assert parse_expert(["integral_descend=false"]) == E.ExpertConfig()
     for bad, match in [
         (["speed=1"], "FIELD one of"),
         (["rim_opening"], "FIELD one of"),
@@ -282,6 +318,8 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
         (["lower_step=0"], "lower_step must be > 0"),
         (["close_steps=none"], "close_steps needs a number"),
         (["lower_step=None"], "lower_step needs a number"),
+        (["integral_descend=1"], "integral_descend takes true or false"),
+        (["rim_reopen_steps=-1"], "rim_reopen_steps must be >= 0"),
     ]:
         with pytest.raises(ValueError, match=match):
             parse_expert(bad)
