@@ -307,8 +307,8 @@ class PickPlaceExpert:
             return action.astype(np.float32)
         if self.phase == "descend":
             self._watch_descent()
-            integrate = cfg.integral_descend
-            action, done = self._move(p["grasp"], self._approach_grip(), integrate=integrate)
+            grip = self._approach_grip()
+            action, done = self._move(p["grasp"], grip, integrate=cfg.integral_descend)
             if done or timed_out:
                 self._next("close")
             return action.astype(np.float32)
