@@ -30,8 +30,9 @@ approaches a rim with the hand part open, so the outer finger clears a wall clos
 bowl, and :attr:`ExpertConfig.rim_reopen_steps` opens it fully if the descent then stalls;
 :attr:`ExpertConfig.integral_gain` adds an integral term near the target of the moves through
 free space (``above``, ``carry``), which closes the steady error the arm's controller leaves
-at the edge of its workspace, and :attr:`ExpertConfig.integral_descend` adds it to
-``descend``; :attr:`ExpertConfig.lower_step` lets ``lower`` descend faster from high up.
+at the edge of its workspace, and :attr:`ExpertConfig.integral_descend` and
+:attr:`ExpertConfig.integral_lower` add it to ``descend`` and ``lower``;
+:attr:`ExpertConfig.lower_step` lets ``lower`` descend faster from high up.
 
 :func:`run_expert` rolls one episode out and reports success by the environment's own check.
 """
@@ -80,6 +81,9 @@ class ExpertConfig:
     # the integral term on descend too: the steady error there leaves the hand a centimetre
     # above a rim grasp, whose fingers then close over the rim
     integral_descend: bool = False
+    # ... and on lower: the hand drifts up to 2 cm sideways as it lowers at the edge of its
+    # workspace, which leaves a bowl on a plate's rim
+    integral_lower: bool = False
     lower_step: float = 0.05  # the most the lower phase's target lies below the hand (m)
     rotation_gain: float = 2.0  # action per radian of error
     tolerance: float = 0.01
@@ -343,7 +347,7 @@ class PickPlaceExpert:
             # aim 1 cm past the release height: a proportional step never quite arrives
             down = float(np.clip(drop + 0.01, 0.0, cfg.lower_step))
             target = np.array([*(p["target_xy"] - offset), eef[2] - down])
-            action, _ = self._move(target, closed)
+            action, _ = self._move(target, closed, integrate=cfg.integral_lower)
             if drop <= 0.003 or timed_out:
                 self._next("release")
             return action.astype(np.float32)

@@ -77,10 +77,18 @@ class KinematicEnv:
     max_steps = 300
 
     def __init__(
-        self, obj_size, obj_yaw=0.0, target="basket_1", neighbours=(), round=False, sag=0.0
+        self,
+        obj_size,
+        obj_yaw=0.0,
+        target="basket_1",
+        neighbours=(),
+        round=False,
+        sag=0.0,
+        drift=0.0,
     ):
         self.obj_size, self.obj_yaw = np.asarray(obj_size, float), obj_yaw
         self.sag = sag  # a steady pull down, in action units, as an arm's controller leaves
+        self.drift = drift  # ... and a steady push along +x whenever the hand moves down
         self.round = round
         self.target_name = target
         self.neighbours = dict(neighbours)
@@ -126,7 +134,8 @@ class KinematicEnv:
         # each step of open (-1) or close (+1) moves the command a quarter of its range
         self.openness = float(np.clip(self.openness - 0.25 * np.sign(action[6]), -1, 1))
         self.obs = self._obs()
-        self.eef = self.eef + (action[:3] - np.array([0.0, 0.0, self.sag])) * 0.05
+        push = np.array([self.drift if action[2] < 0 else 0.0, 0.0, -self.sag])
+        self.eef = self.eef + (action[:3] + push) * 0.05
         self.rot = _rotation(action[3:6] * 0.5) @ self.rot
         lo, hi = self.collision_points("thing_1").min(0), self.collision_points("thing_1").max(0)
         if action[6] > 0:
@@ -293,6 +302,32 @@ def test_a_stalled_rim_descent_reopens_the_hand_and_the_descend_integral_arrives
     assert result["success"], result["phases"]
 
 
+def test_the_lower_integral_centres_what_a_drifting_lowering_hand_places_off_centre():
+    # a 0.15 push along x while the hand moves down: the proportional lower balances it 1.5 cm
+    # past the target's centre
+    env = KinematicEnv(obj_size=(0.05, 0.05, 0.08), target="plate_1", drift=0.15)
+
+    def placed(cfg):  # where the held object is, from the target's centre, as release begins
+        obs = env.reset(0)
+        ex = E.PickPlaceExpert(env, cfg)
+        while ex.phase != "release":
+            obs, _ = env.step(ex.act(obs))
+        return env.obj[:2] - env.target["centre"][:2], ex.trace
+
+    # a lower of about 20 steps from 10 cm up, as slow as the real arm's (20-40 steps there)
+    carried = E.ExpertConfig(
+        integral_gain=1.0, integral_descend=True, lift_clearance=0.1, lower_step=0.01
+    )
+    off, trace = placed(carried)
+    assert 0.014 < off[0] < 0.016 and abs(off[1]) < 1e-3 and "lower:19" in trace, (off, trace)
+    off, trace = placed(dataclasses.replace(carried, integral_lower=True))
+    assert np.abs(off).max() < 5e-3, (off, trace)
+    result = E.run_expert(
+        env, 0, steps_after_success=3, cfg=dataclasses.replace(carried, integral_lower=True)
+    )
+    assert result["success"], result["phases"]
+
+
 def test_expert_settings_parse_and_round_trip_through_the_manifest():
     from examples.libero.collect import expert_overrides, parse_expert
 
@@ -305,6 +340,7 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
     assert parse_expert(["rim_opening=none"]).rim_opening is None
     assert parse_expert(["integral_descend=True"]).integral_descend is True
     assert parse_expert(["integral_descend=false"]) == E.ExpertConfig()
+    assert parse_expert(["integral_lower=true"]).integral_lower is True
     for bad, match in [
         (["speed=1"], "FIELD one of"),
         (["rim_opening"], "FIELD one of"),
