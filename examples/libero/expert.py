@@ -84,6 +84,10 @@ class ExpertConfig:
     # ... and on lower: the hand drifts up to 2 cm sideways as it lowers at the edge of its
     # workspace, which leaves a bowl on a plate's rim
     integral_lower: bool = False
+    # lower holds at the release height, moving the object sideways, until its centre lies
+    # this close (m, in xy) to the target's centre: a bowl released off centre slides further
+    # as it levels on a plate. None = release at the height alone
+    place_tolerance: float | None = None
     lower_step: float = 0.05  # the most the lower phase's target lies below the hand (m)
     rotation_gain: float = 2.0  # action per radian of error
     tolerance: float = 0.01
@@ -100,6 +104,8 @@ class ExpertConfig:
             raise ValueError(f"rim_reopen_steps must be >= 0; got {self.rim_reopen_steps}")
         if not self.lower_step > 0:
             raise ValueError(f"lower_step must be > 0; got {self.lower_step}")
+        if self.place_tolerance is not None and not self.place_tolerance > 0:
+            raise ValueError(f"place_tolerance must be None or > 0 (m); got {self.place_tolerance}")
         if self.rim_opening is not None and not 0.0 < self.rim_opening <= 0.08:
             raise ValueError(
                 f"rim_opening must be None or in (0, 0.08] m (the hand opens to 8 cm); "
@@ -346,9 +352,13 @@ class PickPlaceExpert:
             drop = lo[2] - (p["target_top"] + cfg.place_height)
             # aim 1 cm past the release height: a proportional step never quite arrives
             down = float(np.clip(drop + 0.01, 0.0, cfg.lower_step))
+            placed = drop <= 0.003
+            if placed and cfg.place_tolerance is not None:  # hold the height, centre sideways
+                off_centre = float(np.linalg.norm((lo[:2] + hi[:2]) / 2 - p["target_xy"]))
+                placed, down = off_centre <= cfg.place_tolerance, 0.0
             target = np.array([*(p["target_xy"] - offset), eef[2] - down])
             action, _ = self._move(target, closed, integrate=cfg.integral_lower)
-            if drop <= 0.003 or timed_out:
+            if placed or timed_out:
                 self._next("release")
             return action.astype(np.float32)
         if self.phase == "release":

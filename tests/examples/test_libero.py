@@ -328,6 +328,36 @@ def test_the_lower_integral_centres_what_a_drifting_lowering_hand_places_off_cen
     assert result["success"], result["phases"]
 
 
+def test_the_place_tolerance_holds_the_release_until_the_object_is_over_the_centre():
+    env = KinematicEnv(obj_size=(0.05, 0.05, 0.08), target="plate_1", drift=0.15)
+    carried = E.ExpertConfig(
+        integral_gain=1.0, integral_descend=True, lift_clearance=0.1, lower_step=0.01
+    )
+
+    def placed(cfg):  # (xy offset from the target's centre, height above its top) at release
+        obs = env.reset(0)
+        ex = E.PickPlaceExpert(env, cfg)
+        while ex.phase != "release":
+            obs, _ = env.step(ex.act(obs))
+        lo, _ = ex._box(ex.obj)
+        return env.obj[:2] - env.target["centre"][:2], lo[2] - ex.plan["target_top"], ex.trace
+
+    off, _, trace = placed(carried)  # released 1.5 cm past the centre (as above)
+    assert off[0] > 0.014 and "lower:19" in trace, (off, trace)
+    for tol in (0.008, 0.002):
+        off, held, trace = placed(dataclasses.replace(carried, place_tolerance=tol))
+        # the release height reached first (within the 3 mm the lower allows), then held
+        # while the hand moves sideways, without the drift of a hand moving down
+        assert np.linalg.norm(off) <= tol, (tol, off)
+        assert carried.place_height <= held <= carried.place_height + 3e-3, (tol, held)
+        lower = int(next(t for t in trace if t.startswith("lower:")).split(":")[1])
+        assert lower > 19, trace
+    result = E.run_expert(
+        env, 0, steps_after_success=3, cfg=dataclasses.replace(carried, place_tolerance=0.002)
+    )
+    assert result["success"], result["phases"]
+
+
 def test_expert_settings_parse_and_round_trip_through_the_manifest():
     from examples.libero.collect import expert_overrides, parse_expert
 
@@ -341,6 +371,8 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
     assert parse_expert(["integral_descend=True"]).integral_descend is True
     assert parse_expert(["integral_descend=false"]) == E.ExpertConfig()
     assert parse_expert(["integral_lower=true"]).integral_lower is True
+    assert parse_expert(["place_tolerance=0.005"]).place_tolerance == 0.005
+    assert parse_expert(["place_tolerance=none"]) == E.ExpertConfig()
     for bad, match in [
         (["speed=1"], "FIELD one of"),
         (["rim_opening"], "FIELD one of"),
@@ -356,6 +388,7 @@ def test_expert_settings_parse_and_round_trip_through_the_manifest():
         (["lower_step=None"], "lower_step needs a number"),
         (["integral_descend=1"], "integral_descend takes true or false"),
         (["rim_reopen_steps=-1"], "rim_reopen_steps must be >= 0"),
+        (["place_tolerance=0"], "place_tolerance must be None or > 0"),
     ]:
         with pytest.raises(ValueError, match=match):
             parse_expert(bad)
