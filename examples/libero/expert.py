@@ -331,7 +331,8 @@ class PickPlaceExpert:
             return action.astype(np.float32)
         lo, hi = self._box(self.obj)
         eef, _ = self.env.eef_pose()
-        offset = (lo[:2] + hi[:2]) / 2 - eef[:2]  # where the object hangs relative to the hand
+        obj_xy = (lo[:2] + hi[:2]) / 2
+        offset = obj_xy - eef[:2]  # where the object hangs relative to the hand
         if self.phase == "lift":
             # clear the target's top, and lift at least min_lift (out of a drawer, off a box)
             floor = max(p["target_top"] + cfg.lift_clearance, p["obj_bottom"] + cfg.min_lift)
@@ -354,7 +355,7 @@ class PickPlaceExpert:
             down = float(np.clip(drop + 0.01, 0.0, cfg.lower_step))
             placed = drop <= 0.003
             if placed and cfg.place_tolerance is not None:  # hold the height, centre sideways
-                off_centre = float(np.linalg.norm((lo[:2] + hi[:2]) / 2 - p["target_xy"]))
+                off_centre = float(np.linalg.norm(obj_xy - p["target_xy"]))
                 placed, down = off_centre <= cfg.place_tolerance, 0.0
             target = np.array([*(p["target_xy"] - offset), eef[2] - down])
             action, _ = self._move(target, closed, integrate=cfg.integral_lower)

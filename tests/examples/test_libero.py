@@ -302,25 +302,34 @@ def test_a_stalled_rim_descent_reopens_the_hand_and_the_descend_integral_arrives
     assert result["success"], result["phases"]
 
 
-def test_the_lower_integral_centres_what_a_drifting_lowering_hand_places_off_centre():
+# a lower of about 20 steps from 10 cm up, as slow as the real arm's (20-40 steps there)
+_SLOW_LOWER = E.ExpertConfig(
+    integral_gain=1.0, integral_descend=True, lift_clearance=0.1, lower_step=0.01
+)
+
+
+def _drifting_env():
     # a 0.15 push along x while the hand moves down: the proportional lower balances it 1.5 cm
     # past the target's centre
-    env = KinematicEnv(obj_size=(0.05, 0.05, 0.08), target="plate_1", drift=0.15)
+    return KinematicEnv(obj_size=(0.05, 0.05, 0.08), target="plate_1", drift=0.15)
 
-    def placed(cfg):  # where the held object is, from the target's centre, as release begins
-        obs = env.reset(0)
-        ex = E.PickPlaceExpert(env, cfg)
-        while ex.phase != "release":
-            obs, _ = env.step(ex.act(obs))
-        return env.obj[:2] - env.target["centre"][:2], ex.trace
 
-    # a lower of about 20 steps from 10 cm up, as slow as the real arm's (20-40 steps there)
-    carried = E.ExpertConfig(
-        integral_gain=1.0, integral_descend=True, lift_clearance=0.1, lower_step=0.01
-    )
-    off, trace = placed(carried)
+def _at_release(env, cfg):
+    """(the held object's xy offset from the target's centre, its bottom's height above the
+    target's top, the phase trace) as release begins."""
+    obs = env.reset(0)
+    ex = E.PickPlaceExpert(env, cfg)
+    while ex.phase != "release":
+        obs, _ = env.step(ex.act(obs))
+    lo, _ = ex._box(ex.obj)
+    return env.obj[:2] - env.target["centre"][:2], lo[2] - ex.plan["target_top"], ex.trace
+
+
+def test_the_lower_integral_centres_what_a_drifting_lowering_hand_places_off_centre():
+    env, carried = _drifting_env(), _SLOW_LOWER
+    off, _, trace = _at_release(env, carried)
     assert 0.014 < off[0] < 0.016 and abs(off[1]) < 1e-3 and "lower:19" in trace, (off, trace)
-    off, trace = placed(dataclasses.replace(carried, integral_lower=True))
+    off, _, trace = _at_release(env, dataclasses.replace(carried, integral_lower=True))
     assert np.abs(off).max() < 5e-3, (off, trace)
     result = E.run_expert(
         env, 0, steps_after_success=3, cfg=dataclasses.replace(carried, integral_lower=True)
@@ -329,23 +338,11 @@ def test_the_lower_integral_centres_what_a_drifting_lowering_hand_places_off_cen
 
 
 def test_the_place_tolerance_holds_the_release_until_the_object_is_over_the_centre():
-    env = KinematicEnv(obj_size=(0.05, 0.05, 0.08), target="plate_1", drift=0.15)
-    carried = E.ExpertConfig(
-        integral_gain=1.0, integral_descend=True, lift_clearance=0.1, lower_step=0.01
-    )
-
-    def placed(cfg):  # (xy offset from the target's centre, height above its top) at release
-        obs = env.reset(0)
-        ex = E.PickPlaceExpert(env, cfg)
-        while ex.phase != "release":
-            obs, _ = env.step(ex.act(obs))
-        lo, _ = ex._box(ex.obj)
-        return env.obj[:2] - env.target["centre"][:2], lo[2] - ex.plan["target_top"], ex.trace
-
-    off, _, trace = placed(carried)  # released 1.5 cm past the centre (as above)
+    env, carried = _drifting_env(), _SLOW_LOWER
+    off, _, trace = _at_release(env, carried)  # released 1.5 cm past the centre (as above)
     assert off[0] > 0.014 and "lower:19" in trace, (off, trace)
     for tol in (0.008, 0.002):
-        off, held, trace = placed(dataclasses.replace(carried, place_tolerance=tol))
+        off, held, trace = _at_release(env, dataclasses.replace(carried, place_tolerance=tol))
         # the release height reached first (within the 3 mm the lower allows), then held
         # while the hand moves sideways, without the drift of a hand moving down
         assert np.linalg.norm(off) <= tol, (tol, off)
