@@ -18,14 +18,18 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
 from timm.models.vision_transformer import VisionTransformer
 from torch import Tensor, nn
 
 from geometry.adapters.latents import pack_latents
 from geometry.depth.dpt import DPTHead
+from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.config import retire_options
 from geometry.layers.shapes import check_shape
@@ -174,10 +178,19 @@ def fit_with_budget(
     label: str,
     lr_scale: Callable[[int, float], float] | None = None,
     log: Callable[[str], None] = print,
+    resume: Path | None = None,
+    save_every: int = 200,
 ) -> dict[str, float]:
     """The pre-training loop shared by the frozen encoders: random batches of sample indices
     from a generator seeded by ``(seed, step)``, until ``max_steps`` or ``seconds`` run out,
     then the model is frozen (eval mode, no gradients).
+
+    With ``resume``, the loop's state (weights, optimizer moments, the global RNG, the step,
+    the recent losses and the seconds spent) is written atomically to that folder every
+    ``save_every`` steps and when the loop ends; a later call with the same folder and
+    settings continues from the last state written, and a finished one returns at once. With
+    a step budget (``seconds=math.inf``) the resumed run ends with the same weights as an
+    uninterrupted one; with a wall-clock budget the seconds already spent count against it.
 
     Args:
         model: the module being trained (trainable while the loop runs).
@@ -192,15 +205,37 @@ def fit_with_budget(
         lr_scale: ``(step, progress) -> multiplier`` of the base learning rates, where
             ``progress = max(step / max_steps, elapsed / seconds)``; ``None`` keeps them.
         log: progress printer (every 200 steps).
+        resume: a folder for the loop's resumable state (created if missing); ``None``
+            keeps nothing.
+        save_every: steps between two writes of the state.
 
     Returns:
         ``steps``, ``loss`` (last batch), ``loss_avg`` (mean of the last 50), ``seconds``.
+
+    Raises:
+        ValueError: ``resume`` holds the state of a loop with other settings (named, with
+            both values), or ``save_every`` is not positive.
     """
+    if save_every < 1:
+        raise ValueError(f"save_every must be a positive number of steps; got {save_every}")
     base = [g["lr"] for g in optimizer.param_groups]
     model.train().requires_grad_(True)
-    t0, step, loss = time.perf_counter(), 0, torch.tensor(0.0)
-    recent: list[float] = []
-    for step in range(max_steps):
+    settings = {
+        "label": label,
+        "max_steps": max_steps,
+        "seconds_budget": str(seconds),
+        "batch_size": batch_size,
+        "seed": seed,
+        "num_samples": num_samples,
+    }
+    done, spent, loss_value, recent, finished = 0, 0.0, 0.0, [], False
+    if resume is not None and (Path(resume) / _LOOP_JSON).exists():
+        state = _load_loop_state(Path(resume), model, optimizer, settings)
+        done, spent, finished = state["next_step"], state["seconds"], state["finished"]
+        loss_value, recent = state["loss"], state["recent"]
+        log(f"  {label}: {'finished' if finished else 'resuming'} at step {done} from {resume}")
+    t0 = time.perf_counter() - spent
+    for step in range(done, max_steps if not finished else done):
         if lr_scale is not None:
             progress = max(step / max_steps, (time.perf_counter() - t0) / seconds)
             for group, lr in zip(optimizer.param_groups, base):
@@ -210,18 +245,72 @@ def fit_with_budget(
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        recent = [*recent[-49:], loss.item()]
+        loss_value, done = loss.item(), step + 1
+        recent = [*recent[-49:], loss_value]
         if step % 200 == 0:
-            log(f"  {label} step {step}: loss {loss.item():.4f}")
-        if time.perf_counter() - t0 > seconds:
+            log(f"  {label} step {step}: loss {loss_value:.4f}")
+        finished = done == max_steps or time.perf_counter() - t0 > seconds
+        if resume is not None and (finished or done % save_every == 0):
+            state = {"next_step": done, "finished": finished, "loss": loss_value}
+            state |= {"recent": recent, "seconds": time.perf_counter() - t0}
+            _save_loop_state(Path(resume), model, optimizer, settings | state)
+        if finished:
             break
     model.eval().requires_grad_(False)
     return {
-        "steps": step + 1,
-        "loss": loss.item(),
+        "steps": done,
+        "loss": loss_value,
         "loss_avg": sum(recent) / max(len(recent), 1),
         "seconds": time.perf_counter() - t0,
     }
+
+
+_LOOP_TENSORS = "loop_state.safetensors"
+_LOOP_JSON = "loop_state.json"
+
+
+def _save_loop_state(
+    folder: Path, model: nn.Module, optimizer: torch.optim.Optimizer, state: dict[str, Any]
+) -> None:
+    """Write the tensors first and the JSON last: the JSON names the step they hold."""
+    folder.mkdir(parents=True, exist_ok=True)
+    sd = optimizer.state_dict()
+    tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
+    tensors |= {f"opt/{i}/{k}": v for i, st in sd["state"].items() for k, v in st.items()}
+    tensors["rng/torch"] = torch.get_rng_state()
+    save_tensors(folder / _LOOP_TENSORS, tensors, metadata={"next_step": str(state["next_step"])})
+    write_json(folder / _LOOP_JSON, {**state, "param_groups": sd["param_groups"]})
+
+
+def _load_loop_state(
+    folder: Path, model: nn.Module, optimizer: torch.optim.Optimizer, settings: dict[str, Any]
+) -> dict[str, Any]:
+    state = read_json(folder / _LOOP_JSON)
+    for key, want in settings.items():
+        if state.get(key) != want:
+            raise ValueError(
+                f"resume={folder} holds the state of a loop with {key}={state.get(key)!r}, this "
+                f"loop has {key}={want!r}: remove the folder or use the same settings"
+            )
+    with safe_open(str(folder / _LOOP_TENSORS), framework="pt") as f:
+        step = (f.metadata() or {}).get("next_step")
+    if step != str(state["next_step"]):
+        raise ValueError(
+            f"resume={folder}: {_LOOP_TENSORS} holds step {step}, {_LOOP_JSON} step "
+            f"{state['next_step']} (a write was cut short): remove the folder"
+        )
+    tensors = load_tensors(folder / _LOOP_TENSORS)
+    model.load_state_dict(
+        {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
+    )
+    opt_state: dict[int, dict[str, Tensor]] = {}
+    for key, v in tensors.items():
+        kind, *rest = key.split("/", 2)
+        if kind == "opt":
+            opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
+    optimizer.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
+    torch.set_rng_state(tensors["rng/torch"])
+    return state
 
 
 def train_depth_encoder(
@@ -235,11 +324,13 @@ def train_depth_encoder(
     lr: float = 1e-3,
     seed: int = 0,
     log: Callable[[str], None] = print,
+    resume: Path | None = None,
 ) -> dict[str, float]:
     """Train on ``images [N, 3, H, W]`` uint8 and metric ``depth [N, 1, H, W]``; freeze after.
 
     The loss is the mean absolute log-depth error over pixels with finite depth within the
     head's range (background pixels at the far plane are clamped to :data:`MAX_DEPTH`).
+    ``resume`` is a folder for the loop's resumable state (:func:`fit_with_budget`).
     """
     check_shape("images", images, ("N", 3, model.image_size, model.image_size))
     check_shape("depth", depth, (images.shape[0], 1, model.image_size, model.image_size))
@@ -263,6 +354,7 @@ def train_depth_encoder(
         seed=seed,
         label="depth encoder",
         log=log,
+        resume=resume,
     )
 
 
@@ -276,9 +368,11 @@ def train_autoencoder(
     lr: float = 2e-3,
     seed: int = 0,
     log: Callable[[str], None] = print,
+    resume: Path | None = None,
 ) -> dict[str, float]:
     """Train on uint8 ``images [N, 3, H, W]`` with an L1 + MSE loss, set the latent shift and
-    scale to the latent's mean and std, and freeze."""
+    scale to the latent's mean and std, and freeze. ``resume`` is a folder for the loop's
+    resumable state (:func:`fit_with_budget`)."""
     check_shape("images", images, ("N", 3, None, None))
     model.requires_grad_(True)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=0.0)
@@ -299,6 +393,7 @@ def train_autoencoder(
         seed=seed,
         label="autoencoder",
         log=log,
+        resume=resume,
     )
     with torch.no_grad():
         z = torch.cat(

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -208,6 +209,7 @@ def train_synthesizer(
     warmup_steps: int = 50,
     seed: int = 0,
     log: Callable[[str], None] = print,
+    resume: Path | None = None,
 ) -> dict[str, float]:
     """Regress ``side_latents [N, V, M, Cz]`` from ``main_images [N, 3, S, S]`` uint8 with an
     L2 loss, for ``seconds`` or ``max_steps``; freeze after.
@@ -217,6 +219,7 @@ def train_synthesizer(
     over whichever budget binds first (the schedule's progress is ``max(step / max_steps,
     elapsed / seconds)``). Batches are drawn from a generator seeded by ``seed`` and the step,
     so with ``seconds=math.inf`` (only the step budget binds) a run is exactly reproducible.
+    ``resume`` is a folder for the loop's resumable state (:func:`fit_with_budget`).
 
     Returns:
         ``steps``, ``loss`` (the last batch's MSE), ``loss_avg`` (mean of the last 50 steps'
@@ -247,6 +250,7 @@ def train_synthesizer(
         label="view synthesizer",
         lr_scale=lr_scale,
         log=log,
+        resume=resume,
     )
 
 

@@ -3,13 +3,16 @@
 From the demonstrations in ``DATA`` it writes the run inputs that training reads
 (:mod:`examples.run_inputs`): ``RUN/init_policy`` with the pre-trained, frozen encoders,
 ``RUN/training_set.safetensors`` with every frame's tensors and cached features, and last
-``RUN/prepared.json``, whose presence marks the stage done.
+``RUN/prepared.json``, whose presence marks the stage done. Until then ``RUN/pretrain_state``
+holds the frozen priors' training loops at their last saved step, so a prepare that was killed
+resumes the pre-training where it stopped (with step budgets, to the same weights).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict
@@ -149,7 +152,12 @@ def prepare(
         items = [ds[i] for i in range(len(ds))]
         pretraining = {"budgets": pretrain_budget_record(seconds, pretrain_steps)}
         pretraining |= pretrain_frozen_encoders(
-            policy, items, seconds=seconds, steps=pretrain_steps, log=log
+            policy,
+            items,
+            seconds=seconds,
+            steps=pretrain_steps,
+            state_dir=run / PRETRAIN_STATE,
+            log=log,
         )
     log("[prepare] caching frozen features")
     ts = build_training_set(
@@ -161,10 +169,13 @@ def prepare(
     summary["brightness_levels"] = list(ts.brightness_levels)
     summary["config"] = asdict(cfg) | {"stats": "...", "tokenizer": "..."}
     write_json(run / "prepared.json", summary)  # last: the stage is done
+    shutil.rmtree(run / PRETRAIN_STATE, ignore_errors=True)  # the priors are in init_policy
     return run
 
 
 FROZEN = ("geometry_encoder", "view_encoder", "synthesizer")
+#: the pre-training loops' resumable state inside a run folder, until the run is prepared
+PRETRAIN_STATE = "pretrain_state"
 
 
 def add_pretrain_arguments(ap: argparse.ArgumentParser) -> None:
@@ -241,6 +252,7 @@ def pretrain_frozen_encoders(
     *,
     seconds: tuple[float, float, float],
     steps: tuple[int, int, int] | None = None,
+    state_dir: Path | None = None,
     log: Callable[[str], None] = _log,
 ) -> dict[str, Any]:
     """Pre-train the policy's depth encoder (on main-view depth), image autoencoder (on main
@@ -252,6 +264,9 @@ def pretrain_frozen_encoders(
         seconds: the budgets of the depth encoder, the autoencoder and the synthesiser.
         steps: step budgets in the same order; when given they replace ``seconds`` (which
             are then unbounded), so the result does not depend on the machine's speed.
+        state_dir: where each module's training loop keeps its resumable state
+            (``STATE_DIR/<module>``, :func:`examples.encoders.fit_with_budget`), so that a
+            killed pre-training continues from its last saved step; ``None`` keeps nothing.
         log: progress lines.
 
     Returns:
@@ -285,6 +300,7 @@ def pretrain_frozen_encoders(
             depth,
             seconds=encoder_seconds,
             log=log,
+            resume=_state(state_dir, "geometry_encoder"),
             **_steps(budgets, "encoder"),
         )
         done["geometry_encoder"] = info
@@ -304,6 +320,7 @@ def pretrain_frozen_encoders(
             imgs,
             seconds=autoencoder_seconds,
             log=log,
+            resume=_state(state_dir, "view_encoder"),
             **_steps(budgets, "autoencoder"),
         )
         done["view_encoder"] = info
@@ -320,6 +337,7 @@ def pretrain_frozen_encoders(
             targets,
             seconds=synthesizer_seconds,
             log=log,
+            resume=_state(state_dir, "synthesizer"),
             **_steps(budgets, "synthesizer"),
         )
         ev = evaluate_synthesizer(
@@ -333,6 +351,10 @@ def pretrain_frozen_encoders(
     for enc in policy.frozen_modules():
         enc.requires_grad_(False)
     return done
+
+
+def _state(state_dir: Path | None, name: str) -> Path | None:
+    return None if state_dir is None else state_dir / name
 
 
 def _budget(budgets: dict[str, int], name: str, seconds: float) -> str:

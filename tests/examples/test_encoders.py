@@ -8,6 +8,7 @@ import torch
 from examples.encoders import (
     DepthViT,
     ImageAutoencoder,
+    fit_with_budget,
     to_float_image,
     train_autoencoder,
     train_depth_encoder,
@@ -104,3 +105,85 @@ def test_autoencoder_training_normalises_its_latent():
         z = model.encode(images)  # normalised latent has mean 0 and std 1 on these images
     torch.testing.assert_close(z.mean(), torch.tensor(0.0), atol=1e-4, rtol=0)
     torch.testing.assert_close(z.std(), torch.tensor(1.0), atol=1e-4, rtol=0)
+
+
+class _Killed(RuntimeError):
+    pass
+
+
+def _fit(model, resume, *, kill_at=None, max_steps=10, calls=None):
+    """``fit_with_budget`` on a dropout MLP (so the global RNG matters) with a cosine-like
+    schedule; ``kill_at`` raises inside that step, as a killed process would stop."""
+    x = torch.randn(12, 3, generator=torch.Generator().manual_seed(1))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-2)
+
+    def batch_loss(idx):
+        if calls is not None:
+            calls.append(len(calls))
+        if kill_at is not None and len(calls) > kill_at:
+            raise _Killed
+        return model(x[idx]).pow(2).mean()
+
+    return fit_with_budget(
+        model,
+        batch_loss,
+        len(x),
+        optimizer=opt,
+        seconds=math.inf,
+        max_steps=max_steps,
+        batch_size=4,
+        seed=3,
+        label="mlp",
+        lr_scale=lambda step, progress: 1.0 - progress,
+        log=lambda m: m,
+        resume=resume,
+        save_every=3,
+    )
+
+
+def _mlp():
+    torch.manual_seed(0)
+    return torch.nn.Sequential(torch.nn.Linear(3, 8), torch.nn.Dropout(0.5), torch.nn.Linear(8, 1))
+
+
+def test_a_killed_pretraining_loop_resumes_to_the_uninterrupted_weights(tmp_path):
+    whole = _mlp()
+    torch.manual_seed(7)  # the dropout masks come from the global RNG
+    info = _fit(whole, None)
+    part, calls = _mlp(), []
+    torch.manual_seed(7)
+    with pytest.raises(_Killed):  # killed in step 7: the state of step 6 was written
+        _fit(part, tmp_path / "state", kill_at=7, calls=calls)
+    resumed, calls = _mlp(), []
+    torch.manual_seed(123)  # another process: its RNG is the saved one, not this
+    again = _fit(resumed, tmp_path / "state", calls=calls)
+    assert len(calls) == 4  # steps 6-9 only
+    assert again["steps"] == info["steps"] == 10
+    assert again["loss"] == info["loss"] and again["loss_avg"] == info["loss_avg"]
+    for k, v in whole.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k
+    # a finished state returns at once with the trained weights
+    done, calls = _mlp(), []
+    assert _fit(done, tmp_path / "state", calls=calls)["steps"] == 10 and calls == []
+    for k, v in whole.state_dict().items():
+        assert torch.equal(v, done.state_dict()[k]), k
+    assert not done.training and not any(p.requires_grad for p in done.parameters())
+
+
+def test_a_resumed_loop_refuses_the_state_of_other_settings(tmp_path):
+    _fit(_mlp(), tmp_path / "state", max_steps=4)
+    with pytest.raises(ValueError, match=r"max_steps=4.*max_steps=10"):
+        _fit(_mlp(), tmp_path / "state", max_steps=10)
+    with pytest.raises(ValueError, match="save_every"):
+        fit_with_budget(
+            _mlp(),
+            lambda i: torch.tensor(0.0),
+            4,
+            optimizer=torch.optim.SGD(_mlp().parameters(), 0.1),
+            seconds=1.0,
+            max_steps=1,
+            batch_size=1,
+            seed=0,
+            label="x",
+            save_every=0,
+        )

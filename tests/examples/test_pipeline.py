@@ -217,6 +217,7 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
     tiny += ["--synthesizer-seconds", "0.5", "--batch-size", "2", "--ema", "0.5", "--device", "cpu"]
     assert main(["export", *tiny]) == run / "policy"
     prepared = (run / "prepared.json").stat().st_mtime_ns
+    assert not (run / "pretrain_state").exists()  # the loops' state goes once the run is prepared
     ckpt = latest_checkpoint(run)
     assert ckpt.name == "step-0000002"
     _assert_exported_ema(run / "policy", ckpt)

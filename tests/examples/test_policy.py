@@ -440,9 +440,10 @@ def test_the_denoising_steps_are_a_config_field_that_a_load_can_override(tmp_pat
         PolicyConfig(num_inference_steps=0)
 
 
-def test_step_budgeted_pretraining_gives_the_same_priors_on_every_rebuild():
+def test_step_budgeted_pretraining_gives_the_same_priors_on_every_rebuild(tmp_path):
     """With step budgets the frozen priors do not depend on the machine's speed or load: two
-    pre-trainings of the same initial policy on the same frames are bit-identical."""
+    pre-trainings of the same initial policy on the same frames are bit-identical, and so is
+    one that keeps its loops' state and one that finds that state finished."""
     from examples.pipeline.prepare import FROZEN, pretrain_frozen_encoders
 
     batch = tiny_batch(tiny_policy(), b=6, seed=3)
@@ -455,15 +456,19 @@ def test_step_budgeted_pretraining_gives_the_same_priors_on_every_rebuild():
         for i in range(6)
     ]
     runs = []
-    for _ in range(2):
+    for state_dir in (None, None, tmp_path / "state", tmp_path / "state"):
         policy = tiny_policy(seed=1)
-        info = pretrain_frozen_encoders(policy, items, seconds=(1e-9,) * 3, steps=(3, 2, 4))
+        info = pretrain_frozen_encoders(
+            policy, items, seconds=(1e-9,) * 3, steps=(3, 2, 4), state_dir=state_dir
+        )
         assert [info[n]["steps"] for n in FROZEN] == [3, 2, 4]  # the steps bind, not seconds
         runs.append({n: getattr(policy, n).state_dict() for n in FROZEN})
     untrained = tiny_policy(seed=1)
+    assert sorted(p.name for p in (tmp_path / "state").iterdir()) == sorted(FROZEN)
     for name in FROZEN:
-        first, second = runs[0][name], runs[1][name]
-        assert all(torch.equal(first[k], second[k]) for k in first)
+        first = runs[0][name]
+        for other in runs[1:]:
+            assert all(torch.equal(first[k], other[name][k]) for k in first)
         before = getattr(untrained, name).state_dict()
         assert any(not torch.equal(first[k], before[k]) for k in first)  # it did train
     for bad in ((3, 2), (3, 0, 4), (3, 2.5, 4)):
