@@ -30,6 +30,8 @@ __all__ = [
     "CHECKPOINT_FILES",
     "CheckpointData",
     "latest_checkpoint",
+    "optimizer_from_tensors",
+    "optimizer_tensors",
     "prune_checkpoints",
     "read_checkpoint",
     "verify_checkpoint",
@@ -182,3 +184,20 @@ def prune_checkpoints(root: Path, *, step: int, keep: int) -> None:
     current = [p for p in done if checkpoint_step(p) <= step]
     for old in [*stale, *current[:-keep]]:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def optimizer_tensors(state: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """An optimizer's ``state_dict()`` moments as flat tensors ``"opt/<i>/<key>"`` (the
+    ``param_groups`` are JSON and stored beside them)."""
+    return {f"opt/{i}/{k}": v for i, st in state["state"].items() for k, v in st.items()}
+
+
+def optimizer_from_tensors(tensors: dict[str, torch.Tensor]) -> dict[int, dict[str, torch.Tensor]]:
+    """The ``"state"`` of an optimizer's ``state_dict`` from :func:`optimizer_tensors`' keys
+    (other keys are ignored)."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, v in tensors.items():
+        kind, *rest = key.split("/", 2)
+        if kind == "opt":
+            state.setdefault(int(rest[0]), {})[rest[1]] = v
+    return state

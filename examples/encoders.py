@@ -27,6 +27,7 @@ from safetensors import safe_open
 from timm.models.vision_transformer import VisionTransformer
 from torch import Tensor, nn
 
+from examples.checkpoint import optimizer_from_tensors, optimizer_tensors
 from geometry.adapters.latents import pack_latents
 from geometry.depth.dpt import DPTHead
 from geometry.io.atomic import load_tensors, read_json, save_tensors, write_json
@@ -276,7 +277,7 @@ def _save_loop_state(
     folder.mkdir(parents=True, exist_ok=True)
     sd = optimizer.state_dict()
     tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
-    tensors |= {f"opt/{i}/{k}": v for i, st in sd["state"].items() for k, v in st.items()}
+    tensors |= optimizer_tensors(sd)
     tensors["rng/torch"] = torch.get_rng_state()
     save_tensors(folder / _LOOP_TENSORS, tensors, metadata={"next_step": str(state["next_step"])})
     write_json(folder / _LOOP_JSON, {**state, "param_groups": sd["param_groups"]})
@@ -303,11 +304,7 @@ def _load_loop_state(
     model.load_state_dict(
         {k.removeprefix("model/"): v for k, v in tensors.items() if k.startswith("model/")}
     )
-    opt_state: dict[int, dict[str, Tensor]] = {}
-    for key, v in tensors.items():
-        kind, *rest = key.split("/", 2)
-        if kind == "opt":
-            opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
+    opt_state = optimizer_from_tensors(tensors)
     optimizer.load_state_dict({"state": opt_state, "param_groups": state["param_groups"]})
     torch.set_rng_state(tensors["rng/torch"])
     return state

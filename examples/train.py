@@ -41,6 +41,8 @@ from torch import nn
 from examples.checkpoint import (
     STATE_JSON,
     latest_checkpoint,
+    optimizer_from_tensors,
+    optimizer_tensors,
     prune_checkpoints,
     read_checkpoint,
     write_checkpoint,
@@ -192,7 +194,7 @@ class Trainer:
         if self.rank != 0:
             return None
         sd = self.opt.state_dict()
-        tensors = {f"opt/{i}/{k}": v for i, st in sd["state"].items() for k, v in st.items()}
+        tensors = optimizer_tensors(sd)
         tensors.update({f"ema/{n}": t for n, t in self.ema.items()})
         state = {
             "step": self.step,
@@ -218,11 +220,7 @@ class Trainer:
         data = read_checkpoint(ckpt)
         weights = str(data.policy_dir / "model.safetensors")
         load_model(self.policy, weights, strict=True, device=str(self.device))
-        opt_state: dict[int, dict[str, torch.Tensor]] = {}
-        for key, v in data.tensors.items():
-            kind, *rest = key.split("/", 2)
-            if kind == "opt":
-                opt_state.setdefault(int(rest[0]), {})[rest[1]] = v
+        opt_state = optimizer_from_tensors(data.tensors)
         if data.ema.keys() != self.ema.keys():
             raise ValueError(
                 f"{data.path} holds EMA weights for {len(data.ema)} parameters, this run "
