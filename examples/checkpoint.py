@@ -2,7 +2,7 @@
 
 A checkpoint ``RUN/checkpoints/step-XXXXXXX/`` holds the policy (``policy/model.safetensors`` +
 ``policy/config.json``), the training state (``train_state.safetensors``: optimizer moments and
-EMA weights; ``train_state.json``: step, schedule, config, metric history) and a
+EMA weights; ``train_state.json``: step, schedule, config, metric history, training seconds) and a
 ``manifest.json`` with the SHA-256 of each of those files and a digest of itself. The folder is
 written under a temporary name and renamed, so a checkpoint is either whole or absent; a file
 damaged later is caught by the manifest, and :func:`latest_checkpoint` then falls back to the

@@ -10,8 +10,8 @@ device come from ``--device``, :mod:`examples.devices`: gloo on CPU, nccl on ``c
   head's noise and times (drawn on CPU, then moved to the device): a run resumed from a
   checkpoint continues exactly as if never stopped, and the draws do not depend on the device.
 * Checkpoints (:mod:`examples.checkpoint`): ``RUN/checkpoints/step-XXXXXXX/`` holds the
-  policy and the training state (optimizer, EMA, schedule, metric history) with a manifest of
-  checksums; ``--resume`` continues from the newest intact one.
+  policy and the training state (optimizer, EMA, schedule, metric history, training time) with
+  a manifest of checksums; ``--resume`` continues from the newest intact one.
 * Metrics are appended to ``RUN/metrics.csv`` and ``RUN/metrics.jsonl`` as they are logged,
   ``RUN/loss.png`` is redrawn at each checkpoint; ``RUN/train_summary.json`` at the end.
   With ``--tensorboard`` the same scalars also go to ``RUN/tensorboard/`` (rank 0; needs the
@@ -181,6 +181,10 @@ class Trainer:
         self.history: list[dict[str, float]] = []
         self.running: dict[str, float] = {}  # sums since the last logged row (checkpointed)
         self.running_count = 0
+        # wall time spent in fit() over every call that led to the current step (checkpointed,
+        # so a resumed run reports its whole training time); None: resumed from a checkpoint
+        # written before this was recorded, so the total is unknown
+        self.seconds: float | None = 0.0
         self.tensorboard = tensorboard
         self._writer = None  # SummaryWriter over RUN/tensorboard, open during fit (rank 0)
 
@@ -203,6 +207,7 @@ class Trainer:
             "history": self.history,
             "running": self.running,
             "running_count": self.running_count,
+            "seconds": self.seconds,
         }
         root = self.run / "checkpoints"
         final = write_checkpoint(root, self.step, policy=self.policy, tensors=tensors, state=state)
@@ -211,7 +216,7 @@ class Trainer:
         return final
 
     def load(self, ckpt: str | os.PathLike) -> None:
-        """Restore weights, optimizer, EMA, step and metric history from ``ckpt``.
+        """Restore weights, optimizer, EMA, step, metric history and training time from ``ckpt``.
 
         Raises:
             ValueError: naming the checkpoint file that is missing or fails its checksum, or
@@ -235,6 +240,7 @@ class Trainer:
         self.step = state["step"]
         self.history = state["history"]
         self.running, self.running_count = state["running"], state["running_count"]
+        self.seconds = state.get("seconds")
         self.sync_metric_files()
 
     # ------------------------------------------------------------------ metrics
@@ -336,6 +342,7 @@ class Trainer:
         self.sync_metric_files()
         self._open_tensorboard()
         t0 = time.perf_counter()
+        before = self.seconds
         bar = None
         if progress and self.rank == 0:
             try:
@@ -367,6 +374,8 @@ class Trainer:
                 self.append_metrics(row)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
+            if before is not None:
+                self.seconds = before + time.perf_counter() - t0
             if self.step % cfg.checkpoint_every == 0 or self.step == end:
                 self.save()
                 if self.world > 1:
@@ -380,7 +389,8 @@ class Trainer:
         return {"steps": self.step, "seconds": time.perf_counter() - t0}
 
     def write_summary(self) -> None:
-        """``train_summary.json``: steps, config, the last logged row, world size."""
+        """``train_summary.json``: steps, config, the last logged row, world size, training seconds
+        (summed over resumed calls; null when a checkpoint before it did not record them)."""
         write_json(
             self.run / "train_summary.json",
             {
@@ -389,6 +399,7 @@ class Trainer:
                 "final": self.history[-1] if self.history else {},
                 "world_size": self.world,
                 "device": str(self.device),
+                "seconds": self.seconds,
             },
         )
 

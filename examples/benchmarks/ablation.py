@@ -69,7 +69,6 @@ from examples.pipeline.stages import (
     evaluate_stage,
     export_stage,
     train_stage,
-    training_finished,
 )
 from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
 from geometry.io.atomic import read_json
@@ -277,9 +276,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         **preparing,
         **seconds,
     )
-    trained_before = latest_checkpoint(run) is not None and training_finished(
-        latest_checkpoint(run)
-    )
+    started_before = latest_checkpoint(run) is not None
     t0 = time.perf_counter()
     ckpt = train_stage(
         run,
@@ -294,8 +291,7 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         log=_log,
         **training,
     )
-    # the training's wall time when this call trained it (None: trained by an earlier call)
-    train_seconds = None if trained_before else time.perf_counter() - t0
+    call_seconds = time.perf_counter() - t0
     policy_dir = export_stage(run, log=_log)
     by_steps = {}
     for k in args.inference_steps:
@@ -319,6 +315,12 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
             "heldout": error,
         }
     history = read_json(ckpt / STATE_JSON)
+    # the training's wall time over every call that trained it, as the checkpoint records it; a
+    # checkpoint written before that was recorded: this call's time if it trained from scratch,
+    # else unknown (None)
+    train_seconds = history.get("seconds")
+    if "seconds" not in history:
+        train_seconds = None if started_before else call_seconds
     main_k = str(4 if 4 in args.inference_steps else args.inference_steps[0])
     return {
         "priors": priors_fingerprint(MultiViewVLAPolicy.from_pretrained(policy_dir)),

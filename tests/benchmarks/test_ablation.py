@@ -2,6 +2,7 @@
 
 import itertools
 import json
+from pathlib import Path
 
 import pytest
 
@@ -38,6 +39,9 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
     stored = {u: json.loads((tmp_path / "units" / u).read_text())["result"] for u in units}
     assert stored["baseline_seed0.json"]["priors"] is None  # no frozen module at all
     assert stored["full_seed0.json"]["priors"] == ablation.priors_fingerprint(full)
+    for result in stored.values():  # the training time is the one its checkpoint recorded
+        state = json.loads((Path(result["checkpoint"]) / "train_state.json").read_text())
+        assert result["train_seconds"] == state["seconds"] > 0
     full.synthesizer.state_dict()[next(iter(full.synthesizer.state_dict()))].add_(1.0)
     assert ablation.priors_fingerprint(full) != stored["full_seed0.json"]["priors"]
     stamps = [p.stat().st_mtime_ns for p in sorted((tmp_path / "units").iterdir())]

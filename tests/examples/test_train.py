@@ -287,3 +287,36 @@ def test_adamw_is_fused_on_cpu_even_resuming_a_checkpoint_of_the_loop(tmp_path, 
             assert torch.equal(sa[i][k], sb[i][k]), (i, k)
     b.fit(progress=False)  # the fused update continues from the loop's moments
     assert b.step == 6 and all(torch.isfinite(p).all() for p in b.policy.parameters())
+
+
+def test_a_resumed_run_records_its_whole_training_time(tmp_path, monkeypatch):
+    run = tiny_run(tmp_path)
+    _trainer(run).fit(stop_after=3, progress=False)
+    first = json.loads((run / "checkpoints" / "step-0000003" / "train_state.json").read_text())
+    assert first["seconds"] > 0
+    resumed = _trainer(run)
+    resumed.load(latest_checkpoint(run))
+    assert resumed.seconds == first["seconds"]
+    call = resumed.fit(progress=False)["seconds"]
+    last = json.loads((run / "checkpoints" / "step-0000006" / "train_state.json").read_text())
+    # the first call's time plus the part of this call before its last checkpoint
+    assert first["seconds"] < last["seconds"] <= first["seconds"] + call
+    summary = json.loads((run / "train_summary.json").read_text())
+    assert summary["seconds"] == last["seconds"]
+
+    # a checkpoint from before the time was recorded: the total is unknown, not this call's part
+    import examples.train as train_module
+
+    real = train_module.read_checkpoint
+
+    def without_seconds(ckpt):
+        data = real(ckpt)
+        data.state.pop("seconds")
+        return data
+
+    monkeypatch.setattr(train_module, "read_checkpoint", without_seconds)
+    old = _trainer(run)
+    old.load(run / "checkpoints" / "step-0000003")
+    assert old.seconds is None
+    old.fit(progress=False)
+    assert json.loads((run / "train_summary.json").read_text())["seconds"] is None
