@@ -374,9 +374,9 @@ class Trainer:
                 self.append_metrics(row)
                 if bar is not None:
                     bar.set_postfix(loss=f"{row['loss']:.4f}")
-            if before is not None:
-                self.seconds = before + time.perf_counter() - t0
             if self.step % cfg.checkpoint_every == 0 or self.step == end:
+                if before is not None:  # the last step always lands here, before the summary
+                    self.seconds = before + time.perf_counter() - t0
                 self.save()
                 if self.world > 1:
                     ids = [self.device.index] if self.device.type == "cuda" else None

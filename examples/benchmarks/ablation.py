@@ -42,7 +42,6 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import time
 from pathlib import Path
 from typing import Any
 
@@ -276,8 +275,6 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         **preparing,
         **seconds,
     )
-    started_before = latest_checkpoint(run) is not None
-    t0 = time.perf_counter()
     ckpt = train_stage(
         run,
         steps=args.steps,
@@ -291,7 +288,6 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         log=_log,
         **training,
     )
-    call_seconds = time.perf_counter() - t0
     policy_dir = export_stage(run, log=_log)
     by_steps = {}
     for k in args.inference_steps:
@@ -315,12 +311,6 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
             "heldout": error,
         }
     history = read_json(ckpt / STATE_JSON)
-    # the training's wall time over every call that trained it, as the checkpoint records it; a
-    # checkpoint written before that was recorded: this call's time if it trained from scratch,
-    # else unknown (None)
-    train_seconds = history.get("seconds")
-    if "seconds" not in history:
-        train_seconds = None if started_before else call_seconds
     main_k = str(4 if 4 in args.inference_steps else args.inference_steps[0])
     return {
         "priors": priors_fingerprint(MultiViewVLAPolicy.from_pretrained(policy_dir)),
@@ -328,7 +318,9 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         "inference_steps": int(main_k),
         "by_steps": by_steps,
         "train_steps": history["step"],
-        "train_seconds": train_seconds,
+        # the training's wall time over every call that trained it, as its checkpoint records
+        # it (None: a checkpoint written before that was recorded)
+        "train_seconds": history.get("seconds"),
         "checkpoint": str(latest_checkpoint(run)),
     }
 
