@@ -40,7 +40,7 @@ from aml.sampling import check_num_steps, euler_sample, time_grid
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.config import ANY, retire_options
 from geometry.layers import zero_masked
-from geometry.layers.shapes import check_shape
+from geometry.layers.shapes import check_finite, check_shape
 
 __all__ = ["PRESETS", "AMLHead", "AMLOutput", "default_time_sampler"]
 
@@ -256,7 +256,8 @@ class AMLHead(PretrainedMixin, nn.Module):
             context_mask: ``[B, L]`` bool, True = valid token.
             action_mask: bool, True = valid: ``[B, H, D]``, ``[B, D]`` (padded action dims) or
                 ``[B, H]`` (padded steps, ``~action_is_pad``). Padded entries are replaced by
-                zeros first, so inf/NaN there reach neither the loss nor any gradient.
+                zeros first, so inf/NaN there reach neither the loss nor any gradient; an
+                inf/NaN in a valid entry raises.
             noise: ``[B, H, D]``; drawn from ``N(0, I)`` when omitted.
             t: ``[B]`` times in ``[0, 1]``; drawn from ``time_sampler`` when omitted.
             generator: randomness for ``noise`` and ``t``.
@@ -266,7 +267,8 @@ class AMLHead(PretrainedMixin, nn.Module):
 
         Raises:
             ValueError: a wrong shape, a tensor on another device than ``context``, ``t``
-                outside ``[0, 1]``.
+                outside ``[0, 1]``, an inf or NaN in ``actions`` (valid entries), ``state``
+                or ``noise`` (one device-to-host sync; skipped under ``torch.compile``).
             TypeError: a non-floating tensor; ``context`` or ``state`` in another dtype than
                 the parameters outside autocast.
         """
@@ -287,6 +289,7 @@ class AMLHead(PretrainedMixin, nn.Module):
         if mask is not None and mask.device != actions.device:
             raise ValueError(f"action_mask is on {mask.device} but actions on {actions.device}")
         actions = zero_masked(actions, mask)
+        check_finite(actions=actions, state=state, noise=noise)
         x_t = interpolate(actions, noise, t)
         pred = self.model(
             x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state
@@ -333,7 +336,9 @@ class AMLHead(PretrainedMixin, nn.Module):
             ``[B, H, D]`` float32 action chunks.
 
         Raises:
-            ValueError, TypeError: as :meth:`forward`; ``num_steps < 1`` or not integral.
+            ValueError, TypeError: as :meth:`forward` (an inf or NaN in ``state`` or
+                ``noise`` raises rather than reaching the robot as NaN actions);
+                ``num_steps < 1`` or not integral.
         """
         dims, context, state = self._check_inputs(context, context_mask, state, noise=noise)
         steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
@@ -342,6 +347,7 @@ class AMLHead(PretrainedMixin, nn.Module):
             noise = self._draw_noise(shape, generator, context.device)
         else:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
+        check_finite(state=state, noise=noise)
         cache = self.model.encode_context(context, context_mask)
         # the sampler's times are known ahead: modulate every step in one call per layer
         b = dims["B"]

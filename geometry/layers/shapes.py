@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["check_floating", "check_mask", "check_shape"]
+__all__ = ["check_finite", "check_floating", "check_mask", "check_shape"]
 
 Spec = Sequence[int | str | None]
 
@@ -101,3 +101,39 @@ def check_floating(name: str, x: object, *, like: torch.Tensor | torch.dtype | N
         f"{name} has dtype {x.dtype} but the module computes in {want}; cast it first "
         f"(x.to({want})) or run under torch.autocast"
     )
+
+
+def check_finite(**tensors: torch.Tensor | None) -> None:
+    """Raise ``ValueError`` naming every tensor that holds an inf or NaN.
+
+    Args:
+        tensors: the arguments to check, by name; ``None`` entries are skipped.
+
+    The tensors must share one device. They are reduced there and read back together, so the
+    check costs one device-to-host sync whatever their number. Meta tensors carry no values
+    and pass, as do traces under ``torch.compile`` (no graph break for a check).
+
+    Raises:
+        ValueError: ``"actions has 3 non-finite entries of 112 (2 NaN, 1 inf); first at
+            index (0, 4, 1)"``, one such part per offending tensor.
+    """
+    named = {k: x for k, x in tensors.items() if x is not None and x.numel() > 0}
+    named = {k: x for k, x in named.items() if x.device.type != "meta"}
+    if not named or torch.compiler.is_compiling():
+        return
+    flags = torch.stack([x.isfinite().all() for x in named.values()])  # one device
+    if bool(flags.all()):
+        return
+    parts = []
+    for (name, x), ok in zip(named.items(), flags.tolist(), strict=True):
+        if ok:
+            continue
+        x = x.detach()
+        bad = ~x.isfinite()
+        first = tuple(int(i) for i in bad.nonzero()[0].tolist())
+        n_nan, n_bad = int(x.isnan().sum()), int(bad.sum())
+        parts.append(
+            f"{name} has {n_bad} non-finite entries of {x.numel()} ({n_nan} NaN, "
+            f"{n_bad - n_nan} inf); first at index {first}"
+        )
+    raise ValueError("; ".join(parts) + " (clean or mask them before the call)")

@@ -316,6 +316,37 @@ def test_nan_in_masked_actions_reaches_neither_loss_nor_gradient(kind, predictio
         assert torch.equal(g, r)
 
 
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("where", ["actions", "state", "noise"])
+def test_a_non_finite_valid_input_is_refused_with_its_name_and_index(where, value):
+    head = _head()
+    ctx, actions, state, cmask = _batch()
+    inputs = dict(actions=actions.clone(), state=state.clone(), noise=torch.randn(B, H, D))
+    index = (1, 2, 3) if where != "state" else (1, 2)
+    inputs[where][index] = value
+    kind = "NaN" if value != value else "inf"
+    with pytest.raises(ValueError) as err:
+        head(
+            ctx, inputs["actions"], state=inputs["state"], noise=inputs["noise"], context_mask=cmask
+        )
+    text = str(err.value)
+    assert f"{where} has 1 non-finite entries of {inputs[where].numel()}" in text
+    assert ("(1 NaN, 0 inf)" if kind == "NaN" else "(0 NaN, 1 inf)") in text
+    assert f"first at index {index}" in text and text.count("non-finite") == 1
+    if where == "actions":
+        return
+    with pytest.raises(ValueError, match=f"{where} has 1 non-finite"):
+        head.predict_action(ctx, state=inputs["state"], noise=inputs["noise"], context_mask=cmask)
+
+
+def test_every_non_finite_input_is_named_in_one_error():
+    head = _head()
+    ctx, actions, state, cmask = _batch()
+    actions[0, 0, 0], state[2, 1] = float("nan"), float("inf")
+    with pytest.raises(ValueError, match=r"actions has 1 .*; state has 1 "):
+        head(ctx, actions, state=state, context_mask=cmask)
+
+
 def test_nan_in_masked_context_tokens_reaches_nothing():
     head = _trained_head().train()
     ctx, actions, state, mask = _batch()
