@@ -419,7 +419,13 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
     pairs = [(b, a) for a, b in itertools.pairwise(LADDER)]
     pairs += [("full", "baseline")]
     extras = ("oracle", *FUSER_ROWS)
-    variants = ("full_brightness", "full_prior_brightness", "full_aux", "full_conv")
+    variants = (
+        "full_brightness",
+        "full_prior_brightness",
+        "full_aux",
+        "full_conv",
+        "full_aux_conv",
+    )
     pairs += [(x, "full") for x in (*extras, *variants)]
     pairs += [("full_aux_conv", "full_aux"), ("full_aux_conv", "full_conv")]
     comparisons = [_compare(a, b, rows[a], rows[b]) for a, b in pairs if a in rows and b in rows]

@@ -29,7 +29,7 @@ CLI (in the LIBERO environment, ``.venv-libero``)::
 
     python -m examples.libero.collect --suite libero_object --episodes 50 \\
         --out outputs/libero/object --workers 2
-    python -m examples.libero.collect --suite libero_spatial --tasks 4 --no-images \
+    python -m examples.libero.collect --suite libero_spatial --tasks 4 --no-images \\
         --expert rim_opening=0.065 --out outputs/libero/spatial_rim --summary DIR
 """
 
