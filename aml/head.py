@@ -277,6 +277,7 @@ class AMLHead(PretrainedMixin, nn.Module):
         )
         check_shape("actions", actions, ("B", self.horizon, self.action_dim), dims)
         b = dims["B"]
+        given_noise = noise  # drawn noise is finite: only the caller's is checked
         if noise is None:
             noise = self._draw_noise(tuple(actions.shape), generator, actions.device)
         else:
@@ -289,7 +290,7 @@ class AMLHead(PretrainedMixin, nn.Module):
         if mask is not None and mask.device != actions.device:
             raise ValueError(f"action_mask is on {mask.device} but actions on {actions.device}")
         actions = zero_masked(actions, mask)
-        check_finite(actions=actions, state=state, noise=noise)
+        check_finite(actions=actions, state=state, noise=given_noise)
         x_t = interpolate(actions, noise, t)
         pred = self.model(
             x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state
@@ -344,10 +345,11 @@ class AMLHead(PretrainedMixin, nn.Module):
         steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
         shape = (dims["B"], self.horizon, self.action_dim)
         if noise is None:
+            check_finite(state=state)  # drawn noise is finite: only the caller's is checked
             noise = self._draw_noise(shape, generator, context.device)
         else:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
-        check_finite(state=state, noise=noise)
+            check_finite(state=state, noise=noise)
         cache = self.model.encode_context(context, context_mask)
         # the sampler's times are known ahead: modulate every step in one call per layer
         b = dims["B"]

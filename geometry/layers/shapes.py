@@ -117,8 +117,11 @@ def check_finite(**tensors: torch.Tensor | None) -> None:
         ValueError: ``"actions has 3 non-finite entries of 112 (2 NaN, 1 inf); first at
             index (0, 4, 1)"``, one such part per offending tensor.
     """
-    named = {k: x for k, x in tensors.items() if x is not None and x.numel() > 0}
-    named = {k: x for k, x in named.items() if x.device.type != "meta"}
+    named = {
+        k: x
+        for k, x in tensors.items()
+        if x is not None and x.numel() > 0 and x.device.type != "meta"
+    }
     if not named or torch.compiler.is_compiling():
         return
     flags = torch.stack([x.isfinite().all() for x in named.values()])  # one device
