@@ -231,8 +231,9 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
-def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
-    """Prepare, train, export and evaluate row ``name`` with ``seed``; its result."""
+def collect_data(args: argparse.Namespace) -> tuple[Path, Path]:
+    """The study's demonstrations under ``args.work``: ``data`` (training) and ``heldout``
+    (layouts neither training nor evaluation uses); finished episodes are kept."""
     work = Path(args.work)
     data, heldout = work / "data", work / "heldout"
     collect_stage(
@@ -254,6 +255,13 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         workers=args.nproc,
         progress=False,
     )
+    return data, heldout
+
+
+def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
+    """Prepare, train, export and evaluate row ``name`` with ``seed``; its result."""
+    work = Path(args.work)
+    data, heldout = collect_data(args)
     seconds = pretrain_budgets(args)
     donor = work / "runs" / DONOR / "seed0" if args.frozen_from is None else args.frozen_from
     if args.frozen_from is None and not (donor / "prepared.json").exists():

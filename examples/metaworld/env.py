@@ -26,9 +26,11 @@ variable is unset and ``mujoco`` is not loaded yet. Set it yourself to choose an
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -228,6 +230,38 @@ def import_mujoco() -> Any:
     return mujoco
 
 
+_SAMPLED_TASKS: dict[tuple, list] = {}
+
+
+@contextlib.contextmanager
+def _stored_tasks_sampled_once() -> Iterator[None]:
+    """Within the block, Meta-World's seeded task sampling is done once per process.
+
+    ``gym.make("Meta-World/MT1", seed=s)`` samples the task's 50 stored goals (50 env resets,
+    about 1.6 s, most of making an env) through ``metaworld._make_tasks``. With a seed that is a
+    pure function of its arguments (it seeds NumPy's global generator and restores it after),
+    so its first result is reused for the same arguments; the list of (immutable) tasks is
+    copied each time. Unseeded calls, and Meta-World outside the block, are untouched.
+    """
+    import metaworld
+
+    original = metaworld._make_tasks
+
+    def sampled_once(classes, args_kwargs, kwargs_override, seed=None):
+        if seed is None:
+            return original(classes, args_kwargs, kwargs_override, seed=seed)
+        key = (tuple(classes.items()), repr(args_kwargs), repr(kwargs_override), seed)
+        if key not in _SAMPLED_TASKS:
+            _SAMPLED_TASKS[key] = original(classes, args_kwargs, kwargs_override, seed=seed)
+        return list(_SAMPLED_TASKS[key])
+
+    metaworld._make_tasks = sampled_once
+    try:
+        yield
+    finally:
+        metaworld._make_tasks = original
+
+
 def _free_camera(rig: MetaWorldCameras, azimuth: float) -> mujoco.MjvCamera:
     mujoco = import_mujoco()
     cam = mujoco.MjvCamera()
@@ -264,9 +298,10 @@ class MetaWorldEnv:
 
         self.task = check_task(task)
         self.rig = rig
-        self._env = gym.make(
-            "Meta-World/MT1", env_name=f"{task}-v3", seed=seed, disable_env_checker=True
-        )
+        with _stored_tasks_sampled_once():
+            self._env = gym.make(
+                "Meta-World/MT1", env_name=f"{task}-v3", seed=seed, disable_env_checker=True
+            )
         # The reproducible-layout recipe: stop sampling one of the 50 stored tasks on reset and
         # let the env draw its random vector from its own seeded generator instead.
         self._env.reset()

@@ -12,10 +12,10 @@ from tests.benchmarks._schema import check_document
 
 
 @pytest.mark.slow
-def test_quick_run_and_resume(tmp_path, monkeypatch):
+def test_quick_run_and_resume(tmp_path, monkeypatch, quick_work):
     """Two rows train and evaluate for real on a tiny collection; a rerun reuses the units."""
-    pytest.importorskip("metaworld")
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    quick_work(tmp_path / "work")
     argv = ["--quick", "--out", str(tmp_path)]
     doc = ablation.main(argv)
     results = check_document(doc, tmp_path, "ablation", argv)
@@ -57,6 +57,7 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
     # record the donor and its budgets; its units are keyed by the donor
     donor = runs / "full" / "seed0"
     more = tmp_path / "more"
+    quick_work(more / "work")
     other = ablation.main(["--quick", "--out", str(more), "--frozen-from", str(donor)])
     assert other["config"]["frozen_from"] == str(donor)
     prepared = json.loads((more / "work" / "runs" / "full" / "seed0" / "prepared.json").read_text())
@@ -71,9 +72,9 @@ def test_quick_run_and_resume(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_quick_grid_evaluates_each_row_at_each_step_count(tmp_path, monkeypatch):
-    pytest.importorskip("metaworld")
+def test_quick_grid_evaluates_each_row_at_each_step_count(tmp_path, monkeypatch, quick_work):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    quick_work(tmp_path / "work")
     argv = ["--quick", "--study", "grid", "--out", str(tmp_path)]
     results = check_document(ablation.main(argv), tmp_path, "ablation", argv)
     grid = results["grid"]

@@ -10,9 +10,9 @@ from tests.benchmarks._schema import check_document
 
 
 @pytest.mark.slow
-def test_quick_run(tmp_path, monkeypatch):
-    pytest.importorskip("metaworld")
+def test_quick_run(tmp_path, monkeypatch, quick_work):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    quick_work(tmp_path / "work")
     argv = ["--quick", "--out", str(tmp_path)]
     results = check_document(robustness.main(argv), tmp_path, "robustness", argv)
     pooled = results["rows"]["full"]

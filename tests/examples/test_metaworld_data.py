@@ -70,6 +70,43 @@ def test_same_layout_seed_same_layout_other_seeds_differ():
         b.close()
 
 
+def test_an_env_made_from_the_reused_task_sampling_is_the_one_made_afresh(monkeypatch):
+    """The second env of a task in a process skips Meta-World's seeded sampling of its 50
+    stored goals; it must be the env a fresh sampling gives, and leave ``_make_tasks`` and
+    NumPy's global generator as they were."""
+    import metaworld
+
+    from examples.metaworld import env as env_module
+
+    original = metaworld._make_tasks
+    calls = []
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs.get("seed"))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(env_module, "_SAMPLED_TASKS", {})
+    monkeypatch.setattr(metaworld, "_make_tasks", counting)
+    runs = []
+    for _ in range(3):  # the first samples afresh (an empty cache), the others reuse it
+        np.random.seed(11)  # noqa: NPY002  (the global generator Meta-World seeds)
+        env = make_env(TASK, seed=2)
+        try:
+            tasks = [t.data for t in env._env.get_wrapper_attr("tasks")]
+            obs = [env.reset(5)] + [env.step(np.full(4, 0.3, np.float32))[0] for _ in range(3)]
+            draw = np.random.rand()  # noqa: NPY002
+            runs.append((tasks, np.stack(obs), env.data.qpos.copy(), draw))
+        finally:
+            env.close()
+    assert calls == [2]  # sampled once; the later envs reused it
+    for tasks, obs, qpos, draw in runs[1:]:
+        assert tasks == runs[0][0]
+        np.testing.assert_array_equal(obs, runs[0][1])
+        np.testing.assert_array_equal(qpos, runs[0][2])
+        assert draw == runs[0][3]  # the global generator is where the fresh sampling left it
+    assert metaworld._make_tasks is counting  # restored after each env was made
+
+
 def test_render_views_shapes_and_depth():
     with make_env(TASK, rig=MetaWorldCameras(image_size=32)) as env:
         env.reset(0)
