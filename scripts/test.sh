@@ -1,16 +1,31 @@
 #!/usr/bin/env bash
 # The test command: lint, the test suite, a strict docs build and its check in a browser.
+# Each phase prints its wall time ("[test] setup: 212 s").
 set -euo pipefail
 cd "$(dirname "$0")/.."
+started=$SECONDS
+phase() { echo "[test] $1: $((SECONDS - started)) s"; started=$SECONDS; }
+# LIBERO's simulator in its own environment (MuJoCo 2.3.7), for tests/examples/test_libero_sim.py,
+# installed beside the project's: both mostly wait on downloads.
+mkdir -p .cache
+bash scripts/setup_libero.sh --sim-only >.cache/setup_libero.log 2>&1 &
+libero=$!
 bash scripts/setup.sh dev,hf,scenes,kinematics,sim,lerobot,libero,docs
-# LIBERO's simulator in its own environment (MuJoCo 2.3.7): tests/examples/test_libero_sim.py
-bash scripts/setup_libero.sh --sim-only
+if ! wait "$libero"; then
+  cat .cache/setup_libero.log >&2
+  echo "test: error: bash scripts/setup_libero.sh --sim-only failed (its log is above)" >&2
+  exit 1
+fi
+phase setup
 export PYTHONHASHSEED=0 OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
+phase lint
 .venv/bin/python -m pytest -n "${PYTEST_WORKERS:-2}" "$@"
+phase tests
 .venv/bin/mkdocs build --strict --quiet --site-dir site
 echo "docs: built into site/"
 # Every page in headless Chromium: console errors, 404s, broken images, unrendered maths,
 # anything loaded from off the site; screenshots and report.json in outputs/docs_check/.
 .venv/bin/python scripts/docs_check.py --site site --out outputs/docs_check --all
+phase docs
