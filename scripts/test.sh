@@ -21,7 +21,7 @@ export PYTHONHASHSEED=0 OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 phase lint
-.venv/bin/python -m pytest -n "${PYTEST_WORKERS:-2}" "$@"
+.venv/bin/python -m pytest -n "${PYTEST_WORKERS:-2}" --durations=25 "$@"
 phase tests
 .venv/bin/mkdocs build --strict --quiet --site-dir site
 echo "docs: built into site/"

@@ -6,6 +6,10 @@ A benchmark builds its parser with :func:`parser`, runs, and hands its results t
 ``seconds``, plus ``table.md`` and ``plot.png``. Studies made of independent configurations
 compute each one through :func:`unit`, which stores it under ``<out>/units/`` as it finishes,
 so a killed run recomputes only the missing ones.
+
+``seconds`` is this invocation's wall time: a run that resumes from stored units counts only
+the units it computed (a report rebuilt from every unit takes seconds). A study's own cost is
+in its units, where it records one (e.g. the ablation's ``train_seconds``).
 """
 
 from __future__ import annotations

@@ -15,6 +15,9 @@ Glossary: ``T`` steps in an episode, ``H = W`` the image side (``MetaWorldCamera
   and gripper opening ``obs[:4]`` (optionally the previous step's too). The object and goal
   entries are privileged.
 
+Making a task's env again in the same process reuses Meta-World's seeded sampling of the
+task's 50 stored goals (the same tasks, byte for byte): about 0.3 s instead of 3 s here.
+
 Rendering uses one ``mujoco.Renderer`` per env, created on the first ``render_views`` call, with
 multisampling, shadows and reflections off.
 
