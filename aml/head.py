@@ -344,12 +344,11 @@ class AMLHead(PretrainedMixin, nn.Module):
         dims, context, state = self._check_inputs(context, context_mask, state, noise=noise)
         steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
         shape = (dims["B"], self.horizon, self.action_dim)
-        if noise is None:
-            check_finite(state=state)  # drawn noise is finite: only the caller's is checked
-            noise = self._draw_noise(shape, generator, context.device)
-        else:
+        if noise is not None:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
-            check_finite(state=state, noise=noise)
+        check_finite(state=state, noise=noise)  # drawn noise is finite: only the caller's
+        if noise is None:
+            noise = self._draw_noise(shape, generator, context.device)
         cache = self.model.encode_context(context, context_mask)
         # the sampler's times are known ahead: modulate every step in one call per layer
         b = dims["B"]

@@ -10,6 +10,7 @@ phase() { echo "[test] $1: $((SECONDS - started)) s"; started=$SECONDS; }
 mkdir -p .cache
 bash scripts/setup_libero.sh --sim-only >.cache/setup_libero.log 2>&1 &
 libero=$!
+trap 'pkill -P "$libero" 2>/dev/null; kill "$libero" 2>/dev/null || true' EXIT  # a failed setup stops the LIBERO install too
 bash scripts/setup.sh dev,hf,scenes,kinematics,sim,lerobot,libero,docs
 if ! wait "$libero"; then
   cat .cache/setup_libero.log >&2
