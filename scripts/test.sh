@@ -10,13 +10,18 @@ phase() { echo "[test] $1: $((SECONDS - started)) s"; started=$SECONDS; }
 mkdir -p .cache
 bash scripts/setup_libero.sh --sim-only >.cache/setup_libero.log 2>&1 &
 libero=$!
-trap 'pkill -P "$libero" 2>/dev/null; kill "$libero" 2>/dev/null || true' EXIT  # a failed setup stops the LIBERO install too
+# A failed setup stops the LIBERO install too: its children are listed before it is stopped (once
+# it has gone they belong to init). The trap runs under `set -e`, so it must never fail itself
+# (nothing is left to stop once the install has ended), and it is cleared when the install is done.
+trap '{ kids=$(pgrep -P "$libero"); kill "$libero"; kill $kids; } 2>/dev/null || true' EXIT
 bash scripts/setup.sh dev,hf,scenes,kinematics,sim,lerobot,libero,docs
 if ! wait "$libero"; then
+  trap - EXIT
   cat .cache/setup_libero.log >&2
   echo "test: error: bash scripts/setup_libero.sh --sim-only failed (its log is above)" >&2
   exit 1
 fi
+trap - EXIT
 phase setup
 export PYTHONHASHSEED=0 OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/ruff check .
