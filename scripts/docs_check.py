@@ -6,14 +6,15 @@ Usage: python scripts/docs_check.py [--site site] [--out outputs/docs_check] [--
    fonts, icons, preloads) may point off the site, so that it works with no network.
 2. The site is served on 127.0.0.1 (a free port) and each page (by default the home page, a
    guide with equations, the policy tutorial, an API page and the Results page; with
-   ``--all``, every other page after them) is opened in
-   headless Chromium, driven over its DevTools protocol on a pipe (``--remote-debugging-pipe``;
-   the standard library only). A page fails on a console error or an uncaught exception, on
+   ``--all``, every other page after them) is opened in headless Chromium, ``--jobs`` tabs at
+   once, driven over its DevTools protocol on a pipe (``--remote-debugging-pipe``; the
+   standard library only). A page fails on a console error or an uncaught exception, on
    any HTTP error (404 included) or failed request for the page or anything it loads, on a
    request that leaves the site, on a broken image (``naturalWidth == 0``), on maths left
    unrendered (an ``arithmatex`` element without ``mjx-container``, raw ``$$``, ``\\(``,
    ``\\[`` or ``\\begin{`` in the text outside code) or rendered as a MathJax error, and, for
-   a page marked ``=maths``, on no rendered maths at all.
+   a page marked ``=maths``, on no rendered maths at all. An error status in the server's own
+   log that no page's report names fails the check too.
 3. A screenshot of each page goes to ``--out`` (``<page>.png``) with ``report.json``.
 
 A PAGE is a path under the site (``aml/``), optionally followed by ``=maths``. Chromium is
@@ -38,6 +39,7 @@ import sys
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import ClassVar
@@ -146,7 +148,7 @@ def external_assets(site: Path) -> list[str]:
 
 
 class _Handler(SimpleHTTPRequestHandler):
-    log: ClassVar[list] = []  # (time, path, status) of each request; one list per server
+    log: ClassVar[list] = []  # (path, status, referer path) of each request; one list per server
 
     def log_message(self, format, *args):
         pass
@@ -157,7 +159,8 @@ class _Handler(SimpleHTTPRequestHandler):
         return None
 
     def log_request(self, code="-", size="-"):
-        self.log.append((time.monotonic(), self.path, int(getattr(code, "value", code))))
+        referer = urlsplit(self.headers.get("Referer", "")).path if self.headers else ""
+        self.log.append((self.path, int(getattr(code, "value", code)), referer))
 
 
 def serve(site: Path) -> tuple[ThreadingHTTPServer, list]:
@@ -223,6 +226,7 @@ class Browser:
         self.pending: dict[int, queue.Queue] = {}
         self.events: dict[str | None, queue.Queue] = {}
         self.lock = threading.Lock()
+        self.write_lock = threading.Lock()  # pages are checked from several threads
         self.closed = False
         self.log_path = log_path
         self.reader = threading.Thread(target=self._read, daemon=True)
@@ -266,7 +270,8 @@ class Browser:
         if session:
             msg["sessionId"] = session
         try:
-            os.write(self.out, json.dumps(msg).encode() + b"\0")
+            with self.write_lock:
+                os.write(self.out, json.dumps(msg).encode() + b"\0")
         except OSError as exc:
             raise CheckError(f"docs check: Chromium: {method}: {exc}{self._log_tail()}") from None
         try:
@@ -317,6 +322,11 @@ class Browser:
 
 
 # ------------------------------------------------------------------------------- page check
+
+
+def server_error_log(server_log: list) -> list[tuple[str, int, str]]:
+    """The server's 4xx and 5xx answers so far: (path, status, referer path)."""
+    return [entry for entry in list(server_log) if entry[1] >= 400]
 
 
 def check_page(
@@ -413,11 +423,11 @@ def check_page(
         elif method == "Network.loadingFailed" and not params.get("canceled"):
             what = urls.get(params["requestId"], params.get("type"))
             problems.append(f"request failed ({params.get('errorText')}): {what}")
-    # The server's own log catches what the browser's events might miss; a path already
-    # reported from the browser's side is not repeated.
+    # The server's own log catches what the browser's events might miss: an error for this
+    # page or for a file it asked for (its Referer); one already reported is not repeated.
     reported = " ".join(problems)
-    for when, req, code in list(server_log):
-        if when >= start and code >= 400 and f"{origin}{req}" not in reported:
+    for req, code, referer in server_error_log(server_log):
+        if f"/{path}" in (req, referer) and f"{origin}{req}" not in reported:
             problems.append(f"server answered {code} for {req}")
 
     if info:
@@ -470,7 +480,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--all", action="store_true", help="also every other page of the site, after PAGE ..."
     )
+    ap.add_argument(
+        "--jobs", type=int, default=3, help="pages open at once, each in its own tab (default 3)"
+    )
     args = ap.parse_args(argv)
+    if args.jobs < 1:
+        ap.error(f"--jobs must be at least 1, got {args.jobs}")
     t0 = time.monotonic()
     try:
         if not (args.site / "index.html").is_file():
@@ -491,16 +506,24 @@ def main(argv: list[str] | None = None) -> int:
         base = f"http://127.0.0.1:{server.server_address[1]}/"
         try:
             version = browser.send("Browser.getVersion")["product"]
-            reports = []
-            for spec in pages:
+
+            def check(spec: str) -> dict:
                 path, _, flag = spec.partition("=")
                 path = path.lstrip("/")
                 slug = re.sub(r"[^\w.-]+", "_", path.strip("/")) or "index"
-                reports.append(
-                    check_page(
-                        browser, base, path, flag == "maths", args.out / f"{slug}.png", server_log
-                    )
-                )
+                shot = args.out / f"{slug}.png"
+                return check_page(browser, base, path, flag == "maths", shot, server_log)
+
+            with ThreadPoolExecutor(args.jobs) as pool:
+                reports = list(pool.map(check, pages))  # in the order of `pages`
+            # An error the server answered that no page's report names (e.g. a font that a
+            # stylesheet asked for) fails the check on its own.
+            named = " ".join(p for r in reports for p in r["problems"])
+            stray = [
+                f"server answered {code} for {req} (asked for by {referer or 'no page'})"
+                for req, code, referer in server_error_log(server_log)
+                if req not in named
+            ]
         finally:
             browser.close()
             server.shutdown()
@@ -508,12 +531,13 @@ def main(argv: list[str] | None = None) -> int:
     except CheckError as exc:
         print(exc, file=sys.stderr)
         return 2
-    ok = not external and all(r["ok"] for r in reports)
+    ok = not external and not stray and all(r["ok"] for r in reports)
     report = {
         "ok": ok,
         "browser": version,
         "site": str(args.site),
         "external_assets": external,
+        "server_errors": stray,
         "pages": reports,
         "seconds": round(time.monotonic() - t0, 2),
     }
@@ -523,6 +547,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  FAIL  {len(external)} script/link tag(s) point off the site:")
         for line in external[:20]:
             print(f"        {line}")
+    if stray:
+        print(f"  FAIL  {len(stray)} server error(s) that no page reported:")
+        for line in stray[:20]:
+            print(f"        {line}")
     for r in reports:
         extra = f", {r['maths_rendered']} maths rendered" if r["maths_rendered"] else ""
         print(
@@ -531,8 +559,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         for p in r["problems"][:20]:
             print(f"        {p}")
-    failed = sum(not r["ok"] for r in reports) + bool(external)
-    verdict = "all checks pass" if ok else f"{failed} of {len(reports) + 1} checks FAIL"
+    failed = sum(not r["ok"] for r in reports) + bool(external) + bool(stray)
+    verdict = "all checks pass" if ok else f"{failed} of {len(reports) + 2} checks FAIL"
     print(f"docs check: {verdict} ({report['seconds']} s)")
     return 0 if ok else 1
 

@@ -28,5 +28,9 @@ else
   "$venv/bin/python" -m pip install -q --find-links "$dl" -c constraints.txt "${sim[@]}" \
     "numpy==1.26.4" -e .
 fi
+# robosuite compiles its controllers with numba on first use, into a cache in its package
+# folder: compile them now, once, rather than in the first episode of every new environment.
+PYTHONPATH=. "$venv/bin/python" -m examples.libero.smoke --warm-up
 rm -f "$venv"/.installed-*
 touch "$stamp"
+echo "setup_libero: done in $SECONDS s"

@@ -22,6 +22,7 @@ if ! wait "$libero"; then
   exit 1
 fi
 trap - EXIT
+tail -n 1 .cache/setup_libero.log
 phase setup
 export PYTHONHASHSEED=0 OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/ruff check .

@@ -5,6 +5,11 @@ prints a JSON report and exits 1 when the expert fails.
     .venv-libero/bin/python -m examples.libero.smoke --suite libero_object --task 0 --init 0
 
 Needs only the simulator side (``bash scripts/setup_libero.sh --sim-only``): no torch.
+
+``--warm-up`` only makes the env and steps it, with no renderer (no EGL needed): robosuite's
+controllers are numba functions compiled on first use into a cache in its package folder, and
+that compilation is most of a first episode's time in a new environment (on 2 busy cores, 46 s
+of a 87 s smoke). ``scripts/setup_libero.sh`` runs it once after installing.
 """
 
 from __future__ import annotations
@@ -35,7 +40,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--frame-stride", type=int, default=10)
     p.add_argument("--out", default=None, help="also write the report to this JSON file")
+    p.add_argument(
+        "--warm-up",
+        action="store_true",
+        help="only make the env and step it (fills robosuite's numba cache), then exit",
+    )
     args = p.parse_args(argv)
+    if args.warm_up:
+        return warm_up(args.suite, args.task, args.init)
     t0 = time.perf_counter()
     env = LiberoEnv(args.suite, args.task)
     made = time.perf_counter() - t0
@@ -98,6 +110,26 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             json.dump(report, f, indent=1)
     if not result["success"]:
         sys.exit(1)
+    return report
+
+
+def warm_up(suite: str, task: int, init: int, steps: int = 5) -> dict[str, Any]:
+    """Make the env, reset it and step it ``steps`` times with the hand moving and turning,
+    so that every numba function of robosuite's OSC controller is compiled and cached, with
+    every signature a smoke episode uses (checked: a smoke leaves the same cache files)."""
+    t0 = time.perf_counter()
+    env = LiberoEnv(suite, task)
+    env.reset(init)
+    for t in range(steps):
+        env.step(np.array([0.2, -0.2, 0.1, 0.1, 0.1, -0.1, 1.0 if t % 2 else -1.0]))
+    env.close()
+    report = {
+        "suite": suite,
+        "task": task,
+        "steps": steps,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
+    print(json.dumps(report))
     return report
 
 
