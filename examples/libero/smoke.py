@@ -8,8 +8,9 @@ Needs only the simulator side (``bash scripts/setup_libero.sh --sim-only``): no 
 
 ``--warm-up`` only makes the env and steps it, with no renderer (no EGL needed): robosuite's
 controllers are numba functions compiled on first use into a cache in its package folder, and
-that compilation is most of a first episode's time in a new environment (on 2 busy cores, 46 s
-of a 87 s smoke). ``scripts/setup_libero.sh`` runs it once after installing.
+that compilation is most of a first episode's time in a new environment (an idle machine: a
+first smoke 70 s with an empty cache, 30 s with a warm one). ``scripts/setup_libero.sh`` runs
+it once after installing.
 """
 
 from __future__ import annotations
