@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -622,7 +623,9 @@ def reversed_velocity(v: Tensor) -> Tensor:
     return -v
 
 
-def from_reversed_denoiser(denoise_fn, prediction: Prediction = "velocity"):
+def from_reversed_denoiser(
+    denoise_fn: Callable[[Tensor, Tensor], Tensor], prediction: Prediction = "velocity"
+) -> Callable[[Tensor, Tensor], Tensor]:
     """Wrap a reversed-convention network ``f(x_s, s)`` as this library's ``denoise_fn(x_t, t)``.
 
     The state is the same tensor in both conventions; only the time and the velocity's sign

@@ -6,6 +6,6 @@
 # Arguments are passed to `python -m examples.pipeline` (see --help).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh dev,sim
+bash scripts/setup.sh
 export MUJOCO_GL="${MUJOCO_GL:-egl}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 .venv/bin/python -m examples.pipeline "$@"

@@ -1,19 +1,21 @@
 #!/usr/bin/env bash
-# Create (or refresh) the project's virtual environment in .venv.
-# Idempotent: re-installs only when pyproject.toml or constraints.txt changed.
-# Usage: bash scripts/setup.sh [extra,extra,...]   (default extras: dev)
-# "docs" is not a pip extra: it installs what the docs build and its browser check need outside
-# Python (Debian's Chromium; npm, which fetches the pinned MathJax into .cache/docs/).
+# Create (or refresh) the project's virtual environment in .venv, exactly as locked.
+# Idempotent: re-installs only when pyproject.toml or the lock changed.
+# Usage: bash scripts/setup.sh [docs]
+# .venv holds exactly requirements/main.txt (every package pinned: the project with all its
+# extras; refresh it with `bash scripts/lock.sh`), then this project, editable, with no deps.
+# "docs" also installs what the docs build and its browser check need outside Python (Debian's
+# Chromium; npm, which fetches the pinned MathJax into .cache/docs/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-requested="${1:-dev}"
 py="${PYTHON:-python3}"
+lock=requirements/main.txt
 docs=0
-extras=""
-IFS=, read -ra _names <<<"$requested"
-for name in "${_names[@]}"; do
-  if [ "$name" = docs ]; then docs=1; elif [ -n "$name" ]; then extras="${extras:+$extras,}$name"; fi
-done
+case "${1:-}" in
+  "") ;;
+  docs) docs=1 ;;
+  *) echo "setup: error: unknown argument ${1@Q}; usage: bash scripts/setup.sh [docs]" >&2; exit 2 ;;
+esac
 apt_install() {  # apt_install PACKAGE...: true when they installed
   command -v apt-get >/dev/null 2>&1 || return 1
   if [ -z "${_apt_updated:-}" ]; then apt-get update -qq >/dev/null || return 1; _apt_updated=1; fi
@@ -37,19 +39,18 @@ if [ "$docs" = 1 ]; then
   fi
 fi
 # MuJoCo renders offscreen through EGL (Mesa); the machine image normally ships it.
-if [[ ",$extras," == *",sim,"* ]] && ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
+if ! ldconfig -p 2>/dev/null | grep -q "libEGL.so.1"; then
   apt_install libegl1 libgl1-mesa-dri \
     || echo "warning: could not install libegl1/libgl1-mesa-dri; MuJoCo rendering may fail" >&2
 fi
 if [ ! -x .venv/bin/python ]; then
   "$py" -m venv .venv
 fi
-stamp=".venv/.installed-$(cat pyproject.toml constraints.txt | sha1sum | cut -c1-12)-${extras//,/_}"
+stamp=".venv/.installed-$(cat pyproject.toml "$lock" scripts/install_locked.sh | sha1sum | cut -c1-12)"
 if [ ! -f "$stamp" ]; then
-  .venv/bin/python -m pip install -q --upgrade pip
-  # torch and torchvision first, pinned, so that nothing later swaps them.
-  .venv/bin/python -m pip install -q -c constraints.txt torch torchvision
-  .venv/bin/python -m pip install -q -c constraints.txt -e ".${extras:+[$extras]}"
+  bash scripts/install_locked.sh .venv "$lock"
+  .venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+  .venv/bin/python -m pip check
   rm -f .venv/.installed-*
   touch "$stamp"
 fi

@@ -14,7 +14,7 @@ libero=$!
 # it has gone they belong to init). The trap runs under `set -e`, so it must never fail itself
 # (nothing is left to stop once the install has ended), and it is cleared when the install is done.
 trap '{ kids=$(pgrep -P "$libero"); kill "$libero"; kill $kids; } 2>/dev/null || true' EXIT
-bash scripts/setup.sh dev,hf,scenes,kinematics,sim,lerobot,libero,docs
+bash scripts/setup.sh docs
 if ! wait "$libero"; then
   trap - EXIT
   cat .cache/setup_libero.log >&2
@@ -30,7 +30,8 @@ export PYTHONHASHSEED=0 OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}"
 phase lint
 .venv/bin/python -m pytest -n "${PYTEST_WORKERS:-2}" --durations=25 "$@"
 phase tests
-.venv/bin/mkdocs build --strict --quiet --site-dir site
+# Not --quiet: it hides the warnings that --strict turns into a failed build.
+NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict --site-dir site
 echo "docs: built into site/"
 # Every page in headless Chromium: console errors, 404s, broken images, unrendered maths,
 # anything loaded from off the site; screenshots and report.json in outputs/docs_check/.

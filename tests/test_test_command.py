@@ -25,8 +25,8 @@ def _tree(tmp_path: Path, *, setup_fails: bool = False, libero_body: str = "exit
     shutil.copy(ROOT / "scripts" / "test.sh", tmp_path / "scripts" / "test.sh")
     _stand_in(tmp_path / "scripts" / "setup.sh", "exit 3" if setup_fails else "exit 0")
     _stand_in(tmp_path / "scripts" / "setup_libero.sh", libero_body)
-    for tool in ("ruff", "mkdocs"):
-        _stand_in(tmp_path / ".venv" / "bin" / tool, "exit 0")
+    _stand_in(tmp_path / ".venv" / "bin" / "ruff", "exit 0")
+    _stand_in(tmp_path / ".venv" / "bin" / "mkdocs", 'echo "mkdocs $*" >> calls.log')
     _stand_in(tmp_path / ".venv" / "bin" / "python", 'echo "python $*" >> calls.log')
     return tmp_path
 
@@ -49,7 +49,9 @@ def test_a_passing_run_exits_0_after_every_phase(tmp_path):
     assert phases == ["[test] setup", "[test] lint", "[test] tests", "[test] docs"]
     calls = (tree / "calls.log").read_text().splitlines()
     assert calls[0].startswith("python -m pytest") and calls[0].endswith("tests/x.py")
-    assert calls[1].startswith("python scripts/docs_check.py")
+    # --quiet would hide the warnings that --strict must turn into a failure
+    assert calls[1].startswith("mkdocs build --strict") and "--quiet" not in calls[1]
+    assert calls[2].startswith("python scripts/docs_check.py")
 
 
 def test_a_failed_libero_install_fails_the_run_and_prints_its_log(tmp_path):
