@@ -88,6 +88,12 @@ class AMLOutput:
         }
 
 
+def _valid_tokens(context: Tensor, context_mask: Tensor | None) -> Tensor:
+    """``context`` with its masked tokens zeroed: what the finiteness check looks at (a masked
+    token may hold anything)."""
+    return context if context_mask is None else zero_masked(context, context_mask)
+
+
 class AMLHead(PretrainedMixin, nn.Module):
     """Action expert ``V_theta(phi, A_t, q)`` with its loss and sampler.
 
@@ -267,8 +273,9 @@ class AMLHead(PretrainedMixin, nn.Module):
 
         Raises:
             ValueError: a wrong shape, a tensor on another device than ``context``, ``t``
-                outside ``[0, 1]``, an inf or NaN in ``actions`` (valid entries), ``state``
-                or ``noise`` (one device-to-host sync; skipped under ``torch.compile``).
+                outside ``[0, 1]``, an inf or NaN in ``actions`` (valid entries), ``context``
+                (valid tokens), ``state`` or ``noise`` (one device-to-host sync; skipped under
+                ``torch.compile``).
             TypeError: a non-floating tensor; ``context`` or ``state`` in another dtype than
                 the parameters outside autocast.
         """
@@ -290,7 +297,10 @@ class AMLHead(PretrainedMixin, nn.Module):
         if mask is not None and mask.device != actions.device:
             raise ValueError(f"action_mask is on {mask.device} but actions on {actions.device}")
         actions = zero_masked(actions, mask)
-        check_finite(actions=actions, state=state, noise=given_noise)
+        check_finite(
+            actions=actions, context=_valid_tokens(context, context_mask), state=state,
+            noise=given_noise,
+        )  # fmt: skip
         x_t = interpolate(actions, noise, t)
         pred = self.model(
             x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state
@@ -337,16 +347,17 @@ class AMLHead(PretrainedMixin, nn.Module):
             ``[B, H, D]`` float32 action chunks.
 
         Raises:
-            ValueError, TypeError: as :meth:`forward` (an inf or NaN in ``state`` or
-                ``noise`` raises rather than reaching the robot as NaN actions);
-                ``num_steps < 1`` or not integral.
+            ValueError, TypeError: as :meth:`forward` (an inf or NaN in a valid ``context``
+                token, ``state`` or ``noise`` raises rather than reaching the robot as NaN
+                actions); ``num_steps`` outside ``[1, MAX_NUM_STEPS]`` or not integral.
         """
         dims, context, state = self._check_inputs(context, context_mask, state, noise=noise)
         steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
         shape = (dims["B"], self.horizon, self.action_dim)
         if noise is not None:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
-        check_finite(state=state, noise=noise)  # drawn noise is finite: only the caller's
+        # drawn noise is finite: only the caller's is checked
+        check_finite(context=_valid_tokens(context, context_mask), state=state, noise=noise)
         if noise is None:
             noise = self._draw_noise(shape, generator, context.device)
         cache = self.model.encode_context(context, context_mask)

@@ -28,8 +28,14 @@ __all__ = ["check_num_steps", "euler_sample", "heun_sample", "time_grid"]
 DenoiseFn = Callable[[Tensor, Tensor], Tensor]
 
 
+#: The most sampler steps a call may ask for: the step count sizes allocations (the time grid,
+#: per-step modulation), so a typo such as ``10**12`` raises instead of exhausting memory.
+MAX_NUM_STEPS = 10_000
+
+
 def check_num_steps(num_steps: int, name: str = "num_steps") -> int:
-    """``num_steps`` as an ``int`` (any integral type, e.g. ``numpy.int64``); must be >= 1."""
+    """``num_steps`` as an ``int`` (any integral type, e.g. ``numpy.int64``) in
+    ``[1, MAX_NUM_STEPS]``."""
     try:
         if isinstance(num_steps, bool):
             raise TypeError
@@ -38,8 +44,8 @@ def check_num_steps(num_steps: int, name: str = "num_steps") -> int:
         raise TypeError(
             f"{name} must be an integer >= 1; got {num_steps!r} ({type(num_steps).__name__})"
         ) from None
-    if n < 1:
-        raise ValueError(f"{name} must be an integer >= 1; got {n}")
+    if not 1 <= n <= MAX_NUM_STEPS:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_NUM_STEPS}]; got {n}")
     return n
 
 

@@ -2,8 +2,9 @@
 
 A crash never leaves a half-written file under the real name, and every rename is followed by an
 fsync of the folder that holds it, so a power loss cannot undo it. Temporaries are named
-``.<name>.<pid>.<unix time>.<random>.tmp``: :func:`remove_stale_temporaries` deletes those whose
-writer is dead (or that are older than an hour), never a live writer's. Nothing is pickled:
+``.<name>.<pid>.<unix time>.<random>.tmp``. A writer removes its own temporary when it fails;
+:func:`remove_stale_temporaries` deletes those older than an hour, by age alone: a writer in
+another container (another pid namespace) sharing the folder looks dead to a pid check. Nothing is pickled:
 tensors go through safetensors, everything else through JSON.
 """
 
@@ -27,7 +28,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-#: Temporaries older than this (seconds) are stale even if their pid is alive (pids are reused).
+#: Temporaries older than this (seconds) are stale, whoever wrote them.
 STALE_AFTER = 3600.0
 
 _TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>\d+)\.(?P<time>\d+)\.[0-9a-f]{8}\.(?P<kind>tmp|old)$")
@@ -75,20 +76,26 @@ def _remove(path: Path) -> None:
 
 
 def remove_stale_temporaries(
-    folder: str | os.PathLike, *, name: str | None = None, max_age: float = STALE_AFTER
+    folder: str | os.PathLike, *, name: str | None = None, max_age: float | None = None
 ) -> list[Path]:
-    """Delete the temporaries in ``folder`` whose writer is dead or that are older than ``max_age``.
+    """Delete the temporaries in ``folder`` that are older than ``max_age``.
+
+    Age is the only test: a pid that this process cannot see may be a live writer in another
+    container sharing the folder, so a pid check alone would delete work in progress.
 
     Args:
         folder: where to look (not recursive).
         name: only the temporaries of this target name (None: all of them).
-        max_age: seconds after which a temporary is stale even if its writer's pid is alive.
+        max_age: seconds (from the time in the temporary's name) after which it is stale
+            (None: :data:`STALE_AFTER`).
 
     Returns:
-        The paths removed. An aside copy (``.old``) of a target that no longer exists is the only
-        committed copy of it: it is renamed back to the target instead of being removed.
+        The paths removed. An aside copy (``.old``) of a target that exists again has been
+        superseded and goes at any age; one of a target that no longer exists is the only
+        committed copy of it: once stale it is renamed back to the target instead of removed.
     """
     folder = Path(folder)
+    max_age = STALE_AFTER if max_age is None else max_age
     removed = []
     now = time.time()
     try:
@@ -99,7 +106,8 @@ def remove_stale_temporaries(
         match = _TEMP.match(entry.name)
         if match is None or (name is not None and match["name"] != name):
             continue
-        if _pid_alive(int(match["pid"])) and now - int(match["time"]) <= max_age:
+        superseded = match["kind"] == "old" and (folder / match["name"]).exists()
+        if not superseded and now - int(match["time"]) <= max_age:
             continue
         if match["kind"] == "old":
             target = folder / match["name"]
@@ -220,8 +228,14 @@ def write_json(path: str | os.PathLike, obj: Any) -> Path:
 
 
 def read_json(path: str | os.PathLike) -> Any:
+    """The JSON value in ``path``; a ``ValueError`` naming the file when it is not JSON."""
     with open(path) as f:
-        return json.load(f)
+        try:
+            return json.load(f)
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{path} is not valid JSON: {err}") from None
+        except RecursionError:
+            raise ValueError(f"{path} is nested too deeply to read as JSON") from None
 
 
 def save_tensors(path: str | os.PathLike, tensors: dict[str, torch.Tensor], metadata=None) -> Path:

@@ -145,11 +145,15 @@ def _read_pair(folder: Path) -> tuple[bytes, bytes]:
 
 
 def _parse(raw: bytes, where: str, cls: type) -> tuple[dict[str, Any], str]:
-    """``(init arguments, recorded weights SHA-256)`` from a format 1 or 2 ``config.json``."""
+    """``(init arguments as saved, recorded weights SHA-256)`` from a format 1 or 2
+    ``config.json``; nothing is decoded yet (:func:`_decode_arguments`, after the keys are
+    checked against the class's signature)."""
     try:
         meta = json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"{where} is not valid JSON: {err}") from None
+    except RecursionError:
+        raise ValueError(f"{where} is nested too deeply to be a checkpoint config") from None
     if not isinstance(meta, dict):
         raise ValueError(f"{where} must hold a JSON object; got a {type(meta).__name__}")
 
@@ -188,13 +192,19 @@ def _parse(raw: bytes, where: str, cls: type) -> tuple[dict[str, Any], str]:
         init = need("config", dict)
     else:
         init = {k: v for k, v in meta.items() if not k.startswith("_")}
+    return init, digest
+
+
+def _decode_arguments(init: dict[str, Any], where: str) -> dict[str, Any]:
     decoded = {}
     for key, value in init.items():
         try:
             decoded[key] = decode_config({key: value})[key]
         except ValueError as err:
             raise ValueError(f"{where}: init argument {key!r} cannot be decoded: {err}") from None
-    return decoded, digest
+        except RecursionError:
+            raise ValueError(f"{where}: init argument {key!r} is nested too deeply") from None
+    return decoded
 
 
 def _check_arguments(cls: type, init: dict[str, Any], overrides: dict[str, Any], where: str):
@@ -233,28 +243,82 @@ def _aliases(tensor: torch.Tensor, other: torch.Tensor) -> bool:
     )
 
 
+#: safetensors dtype names and what they hold (F: floating, I: integer, B: bool).
+_DTYPE_KIND = {"BOOL": "B", "U8": "I", "I8": "I", "I16": "I", "I32": "I", "I64": "I",
+               "U16": "I", "U32": "I", "U64": "I", "F8_E4M3": "F", "F8_E5M2": "F",
+               "F16": "F", "BF16": "F", "F32": "F", "F64": "F"}  # fmt: skip
+
+
+def _kind(dtype: torch.dtype) -> str:
+    return "B" if dtype is torch.bool else "F" if dtype.is_floating_point else "I"
+
+
+def _weights_header(data: bytes, where: str) -> dict[str, tuple[tuple[int, ...], str]]:
+    """``{name: (shape, safetensors dtype)}`` from a safetensors file's header, unread tensors."""
+    try:
+        size = int.from_bytes(data[:8], "little")
+        if len(data) < 8 or size > len(data) - 8:
+            raise ValueError("the header is cut short")
+        header = json.loads(data[8 : 8 + size])
+        entries = {
+            k: (tuple(int(n) for n in v["shape"]), str(v["dtype"]))
+            for k, v in header.items()
+            if k != "__metadata__"
+        }
+    except (ValueError, TypeError, KeyError, AttributeError, RecursionError) as err:
+        raise ValueError(f"{where} is not a readable safetensors file: {err}") from None
+    return entries
+
+
+def _fit_problems(module: nn.Module, header: dict[str, tuple[tuple[int, ...], str]]) -> list[str]:
+    """Why weights with ``header`` do not fit ``module`` (empty when they do)."""
+    own = module.state_dict()
+    name = type(module).__name__
+    unexpected = [k for k in header if k not in own]
+    missing = [k for k in own if k not in header]
+    # safetensors stores a tensor shared by several names once: the other names are aliases
+    missing = [k for k in missing if not any(_aliases(own[k], own[j]) for j in header if j in own)]
+    if missing or unexpected:
+        return [f"does not fit {name}: missing {missing[:5]}, unexpected {unexpected[:5]}"]
+    problems = []
+    for key, (shape, dtype) in header.items():
+        if shape != tuple(own[key].shape):
+            problems.append(f"{key!r} is {shape}, {name} expects {tuple(own[key].shape)}")
+        elif _DTYPE_KIND.get(dtype) != _kind(own[key].dtype):
+            problems.append(f"{key!r} is {dtype}, {name} expects {own[key].dtype}")
+    return problems
+
+
+def _check_header_before_building(
+    cls: type, init: dict[str, Any], header: dict[str, tuple[tuple[int, ...], str]], where: str
+) -> None:
+    """Refuse weights that cannot fit before the module is allocated: the module is built on
+    the meta device first (no memory), so a small file whose config asks for a huge model is
+    refused by name, not after gigabytes were allocated."""
+    try:
+        with torch.device("meta"):
+            probe = cls(**init)
+    except Exception:  # a constructor that cannot run on meta is built for real
+        return
+    problems = _fit_problems(probe, header)
+    if problems:
+        raise ValueError(f"{where}: {problems[0]}")
+
+
 def _load_weights(module: nn.Module, data: bytes, where: str) -> None:
-    """Load safetensors ``data`` into ``module`` strictly; names and shapes must all fit."""
+    """Load safetensors ``data`` into ``module`` strictly: names, shapes and kinds of dtype
+    (floating, integer, bool) must all fit, and floating weights must be finite."""
+    problems = _fit_problems(module, _weights_header(data, where))
+    if problems:
+        raise ValueError(f"{where}: {problems[0]}")
     try:
         tensors = load_safetensors(data)
     except Exception as err:  # safetensors raises its own error type
         raise ValueError(f"{where} is not a readable safetensors file: {err}") from None
-    own = module.state_dict()
-    unexpected = [k for k in tensors if k not in own]
-    missing = [k for k in own if k not in tensors]
-    # safetensors stores a tensor shared by several names once: the other names are aliases
-    missing = [k for k in missing if not any(_aliases(own[k], own[j]) for j in tensors if j in own)]
-    if missing or unexpected:
-        raise ValueError(
-            f"{where} does not fit {type(module).__name__}: missing {missing[:5]}, "
-            f"unexpected {unexpected[:5]}"
-        )
     for key, tensor in tensors.items():
-        if tensor.shape != own[key].shape:
-            raise ValueError(
-                f"{where}: {key!r} is {tuple(tensor.shape)}, {type(module).__name__} expects "
-                f"{tuple(own[key].shape)}"
-            )
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            bad = int((~torch.isfinite(tensor)).sum())
+            raise ValueError(f"{where}: {key!r} holds {bad} non-finite value(s) (NaN or inf)")
     module.load_state_dict(tensors, strict=False)
 
 
@@ -406,6 +470,9 @@ class PretrainedMixin(ConfigMixin):
             raise error
         init = cls._upgrade_config(init, where=str(config_path))
         _check_arguments(cls, init, overrides, str(config_path))
+        init = _decode_arguments(init, str(config_path))
+        header = _weights_header(raw_weights, str(weights_path))
+        _check_header_before_building(cls, {**init, **overrides}, header, str(weights_path))
         try:
             module = cls(**{**init, **overrides})
         except (TypeError, ValueError) as err:

@@ -7,9 +7,16 @@ flattened in), set *before* the constructor body runs. A constructor that resolv
 ``self.config`` so that a saved model rebuilds exactly. ``type(self)(**self.config)`` rebuilds it.
 
 :func:`encode_config` turns such a dict into JSON: plain values as they are, tuples as lists,
-objects with a ``to_config()`` method as that dict, and classes (``norm_layer=nn.LayerNorm``)
-as ``{"__class__": "module:qualname"}``, which :func:`decode_config` imports back only from
-``torch.nn`` and this library's packages. Anything else raises, naming the argument.
+objects with a ``to_config()`` method as that dict, and module classes
+(``norm_layer=nn.LayerNorm``) as ``{"__class__": "module:Name"}``. Anything else raises, naming
+the argument.
+
+Trust model: a ``config.json`` is data. :func:`decode_config` turns a ``{"__class__": ...}``
+value back into a class only when it names an ``nn.Module`` subclass *defined* in ``torch.nn``
+or in this library's packages (``aml``, ``g3t``, ``fusion``, ``geometry``; matched on dotted
+module boundaries), by its plain name in the module that defines it: no attribute traversal, no
+re-exported names, nothing imported from anywhere else, no functions. ``examples`` (application
+code) is not trusted.
 """
 
 from __future__ import annotations
@@ -18,12 +25,26 @@ import functools
 import importlib
 import inspect
 import math
+import sys
 from typing import Any
 
 __all__ = ["ANY", "ConfigMixin", "decode_config", "encode_config", "retire_options"]
 
-#: Modules whose classes a config may name (and :func:`decode_config` may import).
-TRUSTED_MODULES = ("torch.nn", "aml", "g3t", "fusion", "geometry", "examples")
+#: Packages whose module classes a config may name (and :func:`decode_config` may import).
+TRUSTED_PACKAGES = ("torch.nn", "aml", "g3t", "fusion", "geometry")
+
+
+def _trusted_module(module: str) -> bool:
+    parts = module.split(".")
+    if not module or not all(p.isidentifier() for p in parts):
+        return False
+    return any(module == p or module.startswith(p + ".") for p in TRUSTED_PACKAGES)
+
+
+def _module_class(value: type) -> bool:
+    from torch import nn  # the library's packages import torch anyway; config.py itself need not
+
+    return issubclass(value, nn.Module)
 
 
 def _bind(signature: inspect.Signature, args: tuple, kwargs: dict) -> dict[str, Any]:
@@ -82,10 +103,14 @@ def _encode(name: str, value: Any) -> Any:
         return {k: _encode(f"{name}.{k}", v) for k, v in value.items()}
     if isinstance(value, type):
         path = f"{value.__module__}:{value.__qualname__}"
-        if not value.__module__.startswith(TRUSTED_MODULES) or "<locals>" in path:
+        if (
+            not _trusted_module(value.__module__)
+            or not value.__qualname__.isidentifier()
+            or not _module_class(value)
+        ):
             raise TypeError(
-                f"config argument {name!r} = {path} cannot be saved: only classes of "
-                f"{', '.join(TRUSTED_MODULES)} are recorded by name"
+                f"config argument {name!r} = {path} cannot be saved: only nn.Module classes "
+                f"defined at the top level of {', '.join(TRUSTED_PACKAGES)} are recorded by name"
             )
         return {"__class__": path}
     if callable(getattr(value, "to_config", None)):
@@ -101,29 +126,55 @@ def encode_config(config: dict[str, Any]) -> dict[str, Any]:
     return {k: _encode(k, v) for k, v in config.items()}
 
 
+def _resolve_class(path: Any) -> type:
+    """The class that ``{"__class__": path}`` names, under the trust model above."""
+    if not isinstance(path, str):
+        raise ValueError(f"a '__class__' value must be a 'module:Name' string; got {path!r}")
+    module, sep, name = path.partition(":")
+    if not sep or not name.isidentifier():
+        raise ValueError(f"config names {path!r}; a class is named 'module:Name'")
+    if not _trusted_module(module):
+        raise ValueError(
+            f"config names a class outside {', '.join(TRUSTED_PACKAGES)}: {path!r} "
+            "(a config may name only this library's and torch.nn's module classes)"
+        )
+    try:
+        namespace = vars(sys.modules.get(module) or importlib.import_module(module))
+    except ImportError as err:
+        raise ValueError(f"config names a class that does not exist: {path}") from err
+    obj = namespace.get(name)
+    if obj is None:
+        raise ValueError(f"config names a class that does not exist: {path}")
+    if (
+        not isinstance(obj, type)
+        or obj.__module__ != module
+        or obj.__qualname__ != name
+        or not _module_class(obj)
+    ):
+        raise ValueError(
+            f"config names {path!r}, which is not an nn.Module class defined in {module}"
+        )
+    return obj
+
+
 def _decode(value: Any) -> Any:
     if isinstance(value, list):
         return [_decode(v) for v in value]
     if isinstance(value, dict):
-        if set(value) == {"__class__"}:
-            module, _, qualname = str(value["__class__"]).partition(":")
-            if not module.startswith(TRUSTED_MODULES):
-                raise ValueError(f"config names a class outside {TRUSTED_MODULES}: {module}")
-            try:
-                obj: Any = importlib.import_module(module)
-                for part in qualname.split("."):
-                    obj = getattr(obj, part)
-            except (ImportError, AttributeError) as err:
-                raise ValueError(
-                    f"config names a class that does not exist: {module}:{qualname}"
-                ) from err
-            return obj
+        if "__class__" in value:
+            if set(value) != {"__class__"}:
+                raise ValueError(f"a '__class__' value has no other keys; got {sorted(value)}")
+            return _resolve_class(value["__class__"])
         return {k: _decode(v) for k, v in value.items()}
     return value
 
 
 def decode_config(config: dict[str, Any]) -> dict[str, Any]:
-    """Inverse of :func:`encode_config` (lists stay lists; constructors accept them)."""
+    """Inverse of :func:`encode_config` (lists stay lists; constructors accept them).
+
+    Raises:
+        ValueError: a ``__class__`` value that the trust model (module docstring) refuses.
+    """
     return {k: _decode(v) for k, v in config.items()}
 
 

@@ -7,6 +7,7 @@ import torch.utils._device
 
 from aml import AMLHead
 from aml.dit import DiT
+from aml.sampling import MAX_NUM_STEPS
 from geometry.layers import MultiHeadAttention
 
 B, L, C, H, D, Q = 3, 5, 16, 6, 4, 5
@@ -317,18 +318,23 @@ def test_nan_in_masked_actions_reaches_neither_loss_nor_gradient(kind, predictio
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), -float("inf")])
-@pytest.mark.parametrize("where", ["actions", "state", "noise"])
+@pytest.mark.parametrize("where", ["actions", "context", "state", "noise"])
 def test_a_non_finite_valid_input_is_refused_with_its_name_and_index(where, value):
     head = _head()
     ctx, actions, state, cmask = _batch()
-    inputs = dict(actions=actions.clone(), state=state.clone(), noise=torch.randn(B, H, D))
-    index = (1, 2, 3) if where != "state" else (1, 2)
+    inputs = dict(
+        actions=actions.clone(),
+        context=ctx.clone(),
+        state=state.clone(),
+        noise=torch.randn(B, H, D),
+    )
+    index = {"state": (1, 2), "context": (1, 0, 3)}.get(where, (1, 2, 3))
+    assert where != "context" or cmask[1, 0]  # a valid token
     inputs[where][index] = value
     kind = "NaN" if value != value else "inf"
+    kw = dict(state=inputs["state"], noise=inputs["noise"], context_mask=cmask)
     with pytest.raises(ValueError) as err:
-        head(
-            ctx, inputs["actions"], state=inputs["state"], noise=inputs["noise"], context_mask=cmask
-        )
+        head(inputs["context"], inputs["actions"], **kw)
     text = str(err.value)
     assert f"{where} has 1 non-finite entries of {inputs[where].numel()}" in text
     assert ("(1 NaN, 0 inf)" if kind == "NaN" else "(0 NaN, 1 inf)") in text
@@ -336,7 +342,27 @@ def test_a_non_finite_valid_input_is_refused_with_its_name_and_index(where, valu
     if where == "actions":
         return
     with pytest.raises(ValueError, match=f"{where} has 1 non-finite"):
-        head.predict_action(ctx, state=inputs["state"], noise=inputs["noise"], context_mask=cmask)
+        head.predict_action(inputs["context"], **kw)
+
+
+def test_non_finite_context_without_a_mask_is_refused():
+    head = _head()
+    ctx, _, state, _ = _batch()
+    ctx[0, -1, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"context has 1 non-finite .* index \(0, \d+, 0\)"):
+        head.predict_action(ctx, state=state)
+
+
+@pytest.mark.parametrize("steps", [MAX_NUM_STEPS + 1, 10**12])
+def test_a_step_count_past_the_bound_is_refused_before_any_allocation(steps):
+    head = _head()
+    ctx, _, state, cmask = _batch()
+    with pytest.raises(
+        ValueError, match=rf"num_steps must be an integer in \[1, {MAX_NUM_STEPS}\]"
+    ):
+        head.predict_action(ctx, state=state, context_mask=cmask, num_steps=steps)
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        AMLHead(D, H, C, num_inference_steps=steps)
 
 
 def test_every_non_finite_input_is_named_in_one_error():

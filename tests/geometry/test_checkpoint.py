@@ -492,7 +492,7 @@ print("finished")
     ids=["staged", "exchanged", "aside", "renamed"],
 )
 def test_a_killed_save_leaves_an_intact_checkpoint_and_stale_temporaries_go(
-    tmp_path, when, k, exchange
+    tmp_path, when, k, exchange, monkeypatch
 ):
     folder = tmp_path / "ckpt"
     Marked(marker=1.0).save_pretrained(folder)
@@ -501,7 +501,10 @@ def test_a_killed_save_leaves_an_intact_checkpoint_and_stale_temporaries_go(
     loaded = Marked.from_pretrained(folder)
     assert float(loaded.config["marker"]) in (1.0, 2.0)
     assert torch.all(loaded.w == float(loaded.config["marker"]))
-    Marked(marker=3.0).save_pretrained(folder)  # cleans the dead writer's temporaries
+    # the dead writer's temporaries go once stale by age (here: at once); a pid check alone
+    # never removes them (a live writer in another pid namespace looks dead)
+    monkeypatch.setattr(atomic, "STALE_AFTER", -1.0)
+    Marked(marker=3.0).save_pretrained(folder)
     assert torch.all(Marked.from_pretrained(folder).w == 3.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
     assert not [p for p in folder.rglob("*") if p.name.endswith((".tmp", ".old"))]
@@ -523,12 +526,29 @@ def test_only_stale_temporaries_are_removed(tmp_path):
     file_live = tmp_path / f".other.json.{os.getpid()}.{now}.0123abd0.tmp"
     file_live.write_text("partial")
     Marked(marker=1.0).save_pretrained(folder)
-    assert live.exists() and file_live.exists()
-    assert not old.exists() and not gone.exists()
+    # `gone`'s pid is dead here, but it may be a live writer in another container: it stays
+    assert live.exists() and file_live.exists() and gone.exists()
+    assert not old.exists()
     atomic.remove_stale_temporaries(tmp_path)
-    assert live.exists() and file_live.exists()
+    assert live.exists() and file_live.exists() and gone.exists()
     atomic.remove_stale_temporaries(tmp_path, max_age=-1.0)
-    assert not live.exists() and not file_live.exists()
+    assert not live.exists() and not file_live.exists() and not gone.exists()
+
+
+def test_a_writer_whose_pid_is_invisible_keeps_its_staging_folder(tmp_path):
+    """Another container's writer: its pid names no process here, its save must still land."""
+    folder = tmp_path / "ckpt"
+    Marked(marker=1.0).save_pretrained(folder)
+    staged = atomic.temporary_name(folder)
+    staged = staged.with_name(staged.name.replace(f".{os.getpid()}.", ".999999999.", 1))
+    staged.mkdir()
+    Marked(marker=2.0).save_pretrained(staged)  # the other writer staging its checkpoint
+    for _ in range(3):  # loaders and writers here tidy the folder meanwhile
+        Marked.from_pretrained(folder)
+        Marked(marker=3.0).save_pretrained(folder)
+    assert staged.exists()
+    atomic.replace_dir(staged, folder)  # the other writer commits
+    assert torch.all(Marked.from_pretrained(folder).w == 2.0)
 
 
 def test_a_lost_target_is_recovered_from_the_aside_copy(tmp_path):
@@ -543,3 +563,88 @@ def test_a_lost_target_is_recovered_from_the_aside_copy(tmp_path):
     Marked(marker=2.0).save_pretrained(folder)
     assert torch.all(Marked.from_pretrained(folder).w == 2.0)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
+
+
+# -- a config or weights file crafted or broken by someone else
+
+
+class Counted(PretrainedMixin, nn.Module):
+    """Records on which device each construction allocated its weight."""
+
+    built: list[str] = []
+
+    def __init__(self, *, size: int = 8) -> None:
+        super().__init__()
+        self.w = nn.Parameter(torch.zeros(size))
+        Counted.built.append(self.w.device.type)
+
+
+def _rewrite_config(folder: Path, **changes) -> None:
+    path = folder / "config.json"
+    config = json.loads(path.read_text())
+    config.update(changes)
+    path.write_text(json.dumps(config))
+
+
+def _rewrite_weights(folder: Path, tensors: dict[str, torch.Tensor]) -> None:
+    from safetensors.torch import save_file
+
+    save_file(tensors, str(folder / "model.safetensors"))
+    digest = hashlib.sha256((folder / "model.safetensors").read_bytes()).hexdigest()
+    _rewrite_config(folder, _weights_sha256=digest)
+
+
+def test_a_config_that_asks_for_a_huge_model_is_refused_before_allocating_it(tmp_path):
+    Counted(size=8).save_pretrained(tmp_path / "ckpt")
+    _rewrite_config(tmp_path / "ckpt", size=10**11)  # 400 GB of float32
+    Counted.built.clear()
+    with pytest.raises(ValueError, match=r"'w' is \(8,\), Counted expects \(100000000000,\)"):
+        Counted.from_pretrained(tmp_path / "ckpt")
+    assert Counted.built == ["meta"]  # only the free probe was built
+    _rewrite_config(tmp_path / "ckpt", size=8)
+    Counted.built.clear()
+    Counted.from_pretrained(tmp_path / "ckpt")
+    assert Counted.built == ["meta", "cpu"]
+
+
+@pytest.mark.parametrize(
+    ("w", "steps", "problem"),
+    [
+        (torch.ones(64, dtype=torch.bool), torch.arange(3), r"'w' is BOOL, Marked expects"),
+        (torch.ones(64, dtype=torch.int32), torch.arange(3), r"'w' is I32, Marked expects"),
+        (torch.ones(64), torch.arange(3).float(), r"'steps' is F32, Marked expects torch.int64"),
+        (torch.full((64,), float("nan")), torch.arange(3), r"'w' holds 64 non-finite"),
+        (torch.ones(64).index_fill(0, torch.tensor([3]), float("inf")), torch.arange(3),
+         r"'w' holds 1 non-finite"),
+    ],
+)  # fmt: skip
+def test_weights_of_the_wrong_kind_or_not_finite_are_refused(tmp_path, w, steps, problem):
+    Marked(marker=1.0).save_pretrained(tmp_path / "ckpt")
+    _rewrite_weights(tmp_path / "ckpt", {"w": w, "steps": steps})
+    with pytest.raises(ValueError, match=problem):
+        Marked.from_pretrained(tmp_path / "ckpt")
+
+
+def test_float16_weights_load_into_a_float32_module(tmp_path):
+    """Released weights are float16: another floating dtype is a legal cast, not an error."""
+    Marked(marker=1.0).save_pretrained(tmp_path / "ckpt")
+    _rewrite_weights(
+        tmp_path / "ckpt", {"w": torch.full((64,), 0.5).half(), "steps": torch.arange(3)}
+    )
+    loaded = Marked.from_pretrained(tmp_path / "ckpt")
+    assert loaded.w.dtype == torch.float32 and torch.all(loaded.w == 0.5)
+
+
+@pytest.mark.parametrize("text", ["[" * 200_000 + "]" * 200_000, '{"a": ' * 200_000])
+def test_a_deeply_nested_config_is_a_value_error_naming_the_file(tmp_path, text):
+    Marked(marker=1.0).save_pretrained(tmp_path / "ckpt")
+    (tmp_path / "ckpt" / "config.json").write_text(text)
+    with pytest.raises(ValueError, match=r"config\.json is (nested too deeply|not valid JSON)"):
+        Marked.from_pretrained(tmp_path / "ckpt")
+
+
+def test_read_json_names_the_file_it_cannot_read(tmp_path):
+    path = tmp_path / "state.json"
+    path.write_text("not json")
+    with pytest.raises(ValueError, match=r"state\.json is not valid JSON"):
+        atomic.read_json(path)

@@ -1,8 +1,12 @@
 import json
+import sys
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from torch import nn
 
+from aml import AMLHead
 from fusion import CrossAttentionFusion
 from geometry.io.config import ConfigMixin, decode_config, encode_config
 
@@ -56,6 +60,99 @@ def test_unsaveable_values_name_the_argument():
 def test_decode_refuses_untrusted_modules():
     with pytest.raises(ValueError, match="os"):
         decode_config({"x": {"__class__": "os:system"}})
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        "geometry.io.atomic:os.system",  # traversal into what a trusted module imported
+        "geometry.io.atomic:os",  # a module re-exported by a trusted one
+        "geometry.io.checkpoint:nn",
+        "examples.pipeline.__main__:main",  # application code is not trusted
+        "examples.policy:MultiViewVLAPolicy",
+        "examplesX:Thing",  # a prefix, not a package boundary
+        "geometryX.evil:Thing",
+        "torch.nnx:Linear",
+        "torch:nn",
+        "torch.nn.functional:relu",  # a function, not a class
+        "torch.nn.modules.normalization:LayerNorm.__init__",
+        "torch.nn.modules.normalization:LayerNorm.__class__",
+        "fusion:CrossAttentionFusion",  # re-exported: named only where it is defined
+        "geometry.io.config:ConfigMixin",  # a library class, but not an nn.Module
+        "geometry.io.atomic:Path",
+        "torch.nn.modules.linear:__builtins__",
+        "torch.nn..modules:Linear",
+        ":Linear",
+        "torch.nn.modules.linear",
+    ],
+)
+def test_decode_names_only_module_classes_where_they_are_defined(path):
+    with pytest.raises(ValueError, match="config names|'__class__'"):
+        decode_config({"norm_layer": {"__class__": path}})
+
+
+@pytest.mark.parametrize("value", [{"__class__": 3}, {"__class__": ["os", "system"]}])
+def test_decode_refuses_a_class_value_that_is_not_a_string(value):
+    with pytest.raises(ValueError, match="'module:Name' string"):
+        decode_config({"norm_layer": value})
+
+
+def test_a_class_value_with_other_keys_is_refused():
+    with pytest.raises(ValueError, match="no other keys"):
+        decode_config({"x": {"__class__": "torch.nn.modules.linear:Linear", "args": [1]}})
+
+
+def test_the_shell_command_of_a_crafted_config_never_runs(tmp_path, monkeypatch):
+    m = CrossAttentionFusion(8, 8, num_heads=2, variant="residual")
+    m.save_pretrained(tmp_path / "ckpt")
+    path = tmp_path / "ckpt" / "config.json"
+    config = json.loads(path.read_text())
+    pwned = tmp_path / "pwned"
+    config["norm_layer"] = {"__class__": "geometry.io.atomic:os.system"}
+    config["semantic_dim"] = f"touch {pwned}"
+    path.write_text(json.dumps(config))
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="norm_layer"):
+        CrossAttentionFusion.from_pretrained(tmp_path / "ckpt")
+    assert not pwned.exists()
+
+
+def test_an_unknown_key_is_refused_before_any_value_is_decoded(tmp_path):
+    head = AMLHead(2, 4, 8, hidden_dim=16, depth=1, num_heads=2)
+    head.save_pretrained(tmp_path / "ckpt")
+    path = tmp_path / "ckpt" / "config.json"
+    config = json.loads(path.read_text())
+    config["hook"] = {"__class__": "examples.pipeline.__main__:main"}
+    path.write_text(json.dumps(config))
+    before = set(sys.modules)
+    with pytest.raises(ValueError, match="unknown init argument 'hook'"):
+        AMLHead.from_pretrained(tmp_path / "ckpt")
+    assert not {m for m in set(sys.modules) - before if m.startswith("examples")}
+
+
+_NAMES = st.sampled_from(
+    ["torch", "nn", "torch.nn", "torch.nn.modules", "torch.nn.modules.linear", "os", "sys",
+     "system", "Linear", "LayerNorm", "geometry", "geometry.io", "geometry.io.atomic", "aml",
+     "aml.head", "AMLHead", "examples", "examples.policy", "builtins", "eval", "__class__",
+     "__init__", "__globals__", "subprocess", "Popen", "import_module", "importlib", "", "."]
+)  # fmt: skip
+
+
+@settings(max_examples=300, deadline=None)
+@given(module=st.lists(_NAMES, min_size=1, max_size=3), name=st.lists(_NAMES, max_size=3))
+def test_fuzz_a_decoded_class_is_always_a_trusted_module_class(module, name):
+    path = ".".join(module) + ":" + ".".join(name)
+    before = set(sys.modules)
+    try:
+        cls = decode_config({"x": {"__class__": path}})["x"]
+    except ValueError:
+        pass
+    else:
+        assert isinstance(cls, type) and issubclass(cls, nn.Module)
+        assert cls.__module__ == path.split(":")[0] and cls.__qualname__ == path.split(":")[1]
+        assert cls.__module__.split(".")[0] in {"torch", "aml", "g3t", "fusion", "geometry"}
+    imported = {m.split(".")[0] for m in set(sys.modules) - before}
+    assert imported <= {"torch", "aml", "g3t", "fusion", "geometry"}, imported
 
 
 @pytest.mark.parametrize("path", ["torch.nn:NoSuchNorm", "geometry.no_such_module:Thing"])
