@@ -29,6 +29,7 @@ from geometry.io.digest import fingerprint_digest
 __all__ = [
     "CHECKPOINT_FILES",
     "CheckpointData",
+    "checkpoint_dirs",
     "latest_checkpoint",
     "optimizer_from_tensors",
     "optimizer_tensors",
@@ -62,7 +63,7 @@ def checkpoint_step(path: Path) -> int:
     return int(path.name.removeprefix("step-"))
 
 
-def _checkpoint_dirs(root: Path) -> list[Path]:
+def checkpoint_dirs(root: Path) -> list[Path]:
     """The checkpoint folders under ``root``, oldest first."""
     if not root.is_dir():
         return []
@@ -90,16 +91,22 @@ def write_checkpoint(
     name = f"step-{step:07d}"
     tmp, final = root / f".{name}.tmp", root / name
     shutil.rmtree(tmp, ignore_errors=True)
-    policy.save_pretrained(tmp / POLICY_DIR)
-    save_tensors(tmp / STATE_TENSORS, tensors)
-    write_json(tmp / STATE_JSON, state)
-    files = {
-        p.relative_to(tmp).as_posix(): sha256_file(p) for p in sorted(tmp.rglob("*")) if p.is_file()
-    }
-    content = {"step": step, "files": files}
-    write_json(tmp / MANIFEST, {**content, "sha256": fingerprint_digest(content)})
-    shutil.rmtree(final, ignore_errors=True)
-    os.replace(tmp, final)
+    try:
+        policy.save_pretrained(tmp / POLICY_DIR)
+        save_tensors(tmp / STATE_TENSORS, tensors)
+        write_json(tmp / STATE_JSON, state)
+        files = {
+            p.relative_to(tmp).as_posix(): sha256_file(p)
+            for p in sorted(tmp.rglob("*"))
+            if p.is_file()
+        }
+        content = {"step": step, "files": files}
+        write_json(tmp / MANIFEST, {**content, "sha256": fingerprint_digest(content)})
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk leaves no partial copy behind
+        raise
     return final
 
 
@@ -139,7 +146,7 @@ def latest_checkpoint(
 
     Damaged checkpoints are skipped, newest first, each with a ``log`` line saying why.
     """
-    for ckpt in reversed(_checkpoint_dirs(Path(run) / "checkpoints")):
+    for ckpt in reversed(checkpoint_dirs(Path(run) / "checkpoints")):
         try:
             return verify_checkpoint(ckpt)
         except ValueError as e:
@@ -179,7 +186,7 @@ def read_checkpoint(ckpt: str | os.PathLike) -> CheckpointData:
 def prune_checkpoints(root: Path, *, step: int, keep: int) -> None:
     """Keep the ``keep`` newest checkpoints up to ``step``; later ones belong to an abandoned
     (interrupted or damaged) branch that the resumed run is rewriting."""
-    done = _checkpoint_dirs(root)
+    done = checkpoint_dirs(root)
     stale = [p for p in done if checkpoint_step(p) > step]
     current = [p for p in done if checkpoint_step(p) <= step]
     for old in [*stale, *current[:-keep]]:

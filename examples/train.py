@@ -1,6 +1,7 @@
 """Train the multi-view VLA policy.
 
-``python -m examples.train --run-dir RUN [--steps N | --minutes M] [--resume] [--device D]``;
+``python -m examples.train --run-dir RUN [--steps N | --minutes M] [--resume | --overwrite]
+[--device D]``;
 under ``torchrun --nproc_per_node K`` it runs data-parallel (DDP; the backend and each rank's
 device come from ``--device``, :mod:`examples.devices`: gloo on CPU, nccl on ``cuda:LOCAL_RANK``).
 
@@ -18,15 +19,22 @@ device come from ``--device``, :mod:`examples.devices`: gloo on CPU, nccl on ``c
   ``tensorboard`` package).
 * A finished run exports its policy (EMA weights when EMA was on) to ``RUN/policy``
   (:func:`examples.export.export_policy`).
+* One trainer at a time holds the run folder (:class:`examples.run_lock.RunLock`). A folder
+  that holds an earlier run's checkpoints is refused without ``--resume`` (continue it) or
+  ``--overwrite`` (delete its checkpoints and metrics, then start over); a resume refuses flags
+  and a policy configuration that differ from the run's, naming them.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import io
 import json
+import math
 import os
+import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -39,7 +47,9 @@ from safetensors.torch import load_model
 from torch import nn
 
 from examples.checkpoint import (
+    POLICY_DIR,
     STATE_JSON,
+    checkpoint_dirs,
     latest_checkpoint,
     optimizer_from_tensors,
     optimizer_tensors,
@@ -58,8 +68,10 @@ from examples.devices import (
 from examples.export import export_policy
 from examples.policy import MultiViewVLAPolicy
 from examples.run_inputs import load_run_inputs
+from examples.run_lock import RunInUseError, RunLock
 from examples.schedule import cosine_with_warmup
 from geometry.io.atomic import atomic_write, read_json, write_json
+from geometry.io.config import encode_config
 
 __all__ = [
     "TrainConfig",
@@ -97,10 +109,20 @@ class TrainConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.steps < 1 or self.batch_size < 1:
-            raise ValueError(
-                f"steps and batch_size must be >= 1; got {self.steps}, {self.batch_size}"
-            )
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1; got {value!r}")
+        for name in ("warmup_steps", "image_shift"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"{name} must be an integer >= 0; got {value!r}")
+        for name, low in (("lr", 0.0), ("semantic_lr", 0.0), ("grad_clip", 0.0)):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > low):
+                raise ValueError(f"{name} must be a finite number > {low}; got {value}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0; got {self.weight_decay}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must lie in [0, 1); got {self.ema_decay}")
         if not 0.0 <= self.image_brightness < 1.0:
@@ -530,7 +552,13 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the newest intact checkpoint (with its saved settings)",
+        help="continue from the newest intact checkpoint (with its saved settings; a flag "
+        "given with another value than the run's is refused)",
+    )
+    ap.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete the checkpoints and metrics of an earlier run in RUN_DIR, then start over",
     )
     ap.add_argument(
         "--stop-after", type=int, default=None, help="stop after this many steps (testing)"
@@ -549,31 +577,130 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+#: ``--flag`` destinations and the :class:`TrainConfig` fields they set.
+_FLAG_FIELDS = {
+    "steps": "steps",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "semantic_lr": "semantic_lr",
+    "ema": "ema_decay",
+    "bf16": "bf16",
+    "image_brightness": "image_brightness",
+    "prior_brightness": "prior_brightness",
+    "seed": "seed",
+    "log_every": "log_every",
+    "checkpoint_every": "checkpoint_every",
+}
+#: What a run writes besides its checkpoints; ``--overwrite`` deletes them with the checkpoints.
+RUN_OUTPUTS = ("metrics.csv", "metrics.jsonl", "train_summary.json", "loss.png", "tensorboard")
+
+
+def _given_flags(argv: list[str] | None) -> set[str]:
+    """The destinations of the flags that ``argv`` names itself (not left at their defaults)."""
+    ap = build_parser()
+    for action in ap._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(ap.parse_args(argv)))
+
+
+def new_config(args: argparse.Namespace) -> TrainConfig:
+    """The :class:`TrainConfig` of a new run from the CLI's flags (validated: ``ValueError``)."""
+    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise ValueError(f"--minutes must be a positive number of minutes; got {args.minutes}")
+    return TrainConfig(**{name: getattr(args, dest) for dest, name in _FLAG_FIELDS.items()})
+
+
+def resume_conflicts(
+    args: argparse.Namespace, given: set[str], saved: TrainConfig, policy: nn.Module, ckpt: Path
+) -> list[str]:
+    """Why ``ckpt`` cannot be resumed as asked: each flag given with another value than the
+    run's, and each policy configuration field that differs from the checkpoint's policy."""
+    problems = []
+    for dest, name in _FLAG_FIELDS.items():
+        if dest not in given or (dest == "steps" and args.minutes is not None):
+            continue
+        new, old = getattr(args, dest), getattr(saved, name)
+        if new != old:
+            problems.append(f"--{dest.replace('_', '-')} {new} (the run's is {old})")
+    saved_policy = {
+        k: v for k, v in read_json(ckpt / POLICY_DIR / "config.json").items() if k[0] != "_"
+    }
+    current = json.loads(json.dumps(encode_config(policy.config)))
+    changed = sorted(k for k in {*saved_policy, *current} if saved_policy.get(k) != current.get(k))
+    if changed:
+        problems.append(
+            f"the policy configuration fields {changed} of {ckpt.parent.parent}/init_policy "
+            f"differ from those {ckpt.name} was trained with"
+        )
+    return problems
+
+
+def _overwrite(run: Path, log) -> None:
+    """Delete an earlier run's checkpoints and metrics in ``run``."""
+    shutil.rmtree(run / "checkpoints", ignore_errors=True)
+    for name in RUN_OUTPUTS:
+        path = run / name
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+    log(f"--overwrite: deleted the earlier run's checkpoints and metrics in {run}")
+
+
+def _check_new_run(run: Path, overwrite: bool, log) -> None:
+    earlier = checkpoint_dirs(run / "checkpoints")
+    if not earlier:
+        return
+    if not overwrite:
+        raise ValueError(
+            f"--run-dir {run} holds {len(earlier)} checkpoint(s) of an earlier run (newest "
+            f"{earlier[-1].name}); pass --resume to continue it or --overwrite to start over"
+        )
+    _overwrite(run, log)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        if args.resume and args.overwrite:
+            raise ValueError("--resume continues the run and --overwrite deletes it; pass one")
+        cfg = new_config(args)  # validated before any work, on resume as well
+    except ValueError as err:
+        ap.error(str(err))
     if args.tensorboard:
         tensorboard_writer_class()  # fail before any work when tensorboard is missing
     device = setup_device(args.device)
     rank, world = _dist()
     log = _log if rank == 0 else _quiet
+    lock = RunLock(args.run_dir) if rank == 0 else contextlib.nullcontext()
+    try:
+        with lock:
+            return _train(args, argv, ap, cfg, device, rank, log)
+    except RunInUseError as err:
+        ap.error(str(err))
+    finally:
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(args, argv, ap, cfg: TrainConfig, device, rank: int, log) -> dict[str, Any]:
     policy, data = load_run_inputs(args.run_dir)
     ckpt = latest_checkpoint(args.run_dir, log=log) if args.resume else None
-    if ckpt is not None:
-        cfg = TrainConfig(**read_json(ckpt / STATE_JSON)["config"])
-    else:
-        cfg = TrainConfig(
-            steps=args.steps,
-            batch_size=args.batch_size,
-            lr=args.lr,
-            semantic_lr=args.semantic_lr,
-            ema_decay=args.ema,
-            bf16=args.bf16,
-            image_brightness=args.image_brightness,
-            prior_brightness=args.prior_brightness,
-            seed=args.seed,
-            log_every=args.log_every,
-            checkpoint_every=args.checkpoint_every,
-        )
+    try:
+        if ckpt is not None:
+            saved = TrainConfig(**read_json(ckpt / STATE_JSON)["config"])
+            problems = resume_conflicts(args, _given_flags(argv), saved, policy, ckpt)
+            if problems:
+                raise ValueError(
+                    f"cannot resume {ckpt} as asked: " + "; ".join(problems) + ". Resume with "
+                    "the run's settings, or start another --run-dir"
+                )
+            cfg = saved
+        elif rank == 0:
+            _check_new_run(args.run_dir, args.overwrite, log)
+    except ValueError as err:
+        ap.error(str(err))
     trainer = Trainer(policy, data, cfg, args.run_dir, device=device, tensorboard=args.tensorboard)
     if ckpt is not None:
         trainer.load(ckpt)
@@ -588,8 +715,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result["export"] = str(out)
     if rank == 0:
         print(json.dumps({"run": str(args.run_dir), **result}))
-    if dist.is_initialized():
-        dist.destroy_process_group()
     return result
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -14,7 +15,13 @@ import torch
 from examples.devices import cpu_threads, default_device, device_arg
 from examples.lerobot import parse_cameras
 from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
-from examples.pipeline.prepare import add_pretrain_arguments, prepare, pretrain_budgets
+from examples.pipeline.prepare import (
+    add_pretrain_arguments,
+    check_prepared,
+    check_pretrain_arguments,
+    prepare,
+    pretrain_budgets,
+)
 from examples.pipeline.stages import (
     collect_stage,
     evaluate_stage,
@@ -24,6 +31,7 @@ from examples.pipeline.stages import (
     train_stage,
 )
 from examples.policy import FUSERS, OBJECT_GOAL_DIMS
+from examples.train import TrainConfig
 from geometry.io.atomic import read_json
 
 __all__ = ["STAGES", "build_parser", "main"]
@@ -171,12 +179,47 @@ def _simulated(data: Path) -> bool:
     return "instructions" not in manifest and all(t in TASKS_MT10 for t in manifest["tasks"])
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Refuse bad flags before any stage runs (a ``ValueError`` naming the flag)."""
+    for flag in ("episodes", "eval_episodes", "frame_stride", "workers", "image_size"):
+        value = getattr(args, flag)
+        if value < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {value}")
+    if args.nproc is not None and args.nproc < 1:
+        raise ValueError(f"--nproc must be >= 1; got {args.nproc}")
+    if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise ValueError(f"--minutes must be a positive number of minutes; got {args.minutes}")
+    # the training stage's own checks (--steps, --batch-size, --ema, --image-brightness), now
+    TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        ema_decay=args.ema,
+        image_brightness=args.image_brightness,
+        prior_brightness=bool(args.brightness_levels),
+        seed=args.seed,
+    )
+    check_pretrain_arguments(args)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the stages up to ``stage``; returns the last stage's result."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    overrides = {"geometry": args.geometry, "prediction": args.prediction}
+    overrides |= {"view_source": args.view_source, "fuser": args.fuser, "seed": args.seed}
+    overrides["semantic_stem"] = args.semantic_stem
+    # always passed, so that a run prepared with the option is not reused without it
+    overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS) if args.aux_state else []
+    budgets = pretrain_budgets(args)
+    budgets["frozen_from"] = args.frozen_from
+    budgets["brightness_levels"] = tuple(args.brightness_levels or ())
+    try:
+        check_arguments(args)
+        if STAGES.index(args.stage) >= STAGES.index("prepare"):
+            check_prepared(args.run, overrides=overrides, **budgets)
+    except ValueError as err:
+        parser.error(str(err))  # one line, exit status 2, before any work
     nproc = default_nproc(args.device) if args.nproc is None else args.nproc
-    if nproc < 1:
-        raise ValueError(f"--nproc must be >= 1; got {nproc}")
     last = STAGES.index(args.stage)
     timings: dict[str, float] = {}
 
@@ -208,17 +251,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             log=_log,
         )
     if last >= STAGES.index("prepare"):
-        options = {"geometry": args.geometry, "prediction": args.prediction}
-        seconds = pretrain_budgets(args)
-        overrides = {**options, "view_source": args.view_source, "fuser": args.fuser}
-        overrides["seed"] = args.seed
-        overrides["semantic_stem"] = args.semantic_stem
-        if args.aux_state:
-            overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS)
-        seconds["frozen_from"] = args.frozen_from
-        seconds["brightness_levels"] = tuple(args.brightness_levels or ())
         with cpu_threads():  # one process: every core, whatever OMP_NUM_THREADS says
-            result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **seconds)
+            result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **budgets)
     if last >= STAGES.index("train"):
         train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
         train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)

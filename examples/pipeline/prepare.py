@@ -11,6 +11,7 @@ resumes the pre-training where it stopped (with step budgets, to the same weight
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import shutil
 import time
@@ -77,16 +78,24 @@ def prepare(
         log: progress lines.
 
     Raises:
-        ValueError: ``run`` is prepared already with other ``brightness_levels``.
+        ValueError: ``run`` is prepared already with other ``brightness_levels``, other
+            policy options (``overrides``), other pre-training budgets or another
+            ``frozen_from``, naming each.
     """
     run.mkdir(parents=True, exist_ok=True)
-    if (run / "prepared.json").exists():
-        have = read_json(run / "prepared.json").get("brightness_levels", [])
-        if [float(f) for f in have] != [float(f) for f in brightness_levels]:
-            raise ValueError(
-                f"{run} is prepared with brightness_levels {have}; asked for "
-                f"{list(brightness_levels)}: use another run folder"
-            )
+    budgets = dict(
+        encoder_seconds=encoder_seconds,
+        autoencoder_seconds=autoencoder_seconds,
+        synthesizer_seconds=synthesizer_seconds,
+        pretrain_steps=pretrain_steps,
+    )
+    if check_prepared(
+        run,
+        overrides=overrides or {},
+        frozen_from=frozen_from,
+        brightness_levels=brightness_levels,
+        **budgets,
+    ):
         log(f"[prepare] {run} already prepared")
         return run
     manifest = read_json(data / "manifest.json")
@@ -173,6 +182,74 @@ def prepare(
     return run
 
 
+def check_prepared(
+    run: Path,
+    *,
+    overrides: dict[str, Any],
+    encoder_seconds: float,
+    autoencoder_seconds: float,
+    synthesizer_seconds: float,
+    pretrain_steps: Sequence[int] | None,
+    frozen_from: Path | None,
+    brightness_levels: Sequence[float],
+) -> bool:
+    """Whether ``run`` is prepared already (False: not yet) with exactly these settings (the
+    arguments of :func:`prepare`).
+
+    Raises:
+        ValueError: ``run`` is prepared with other settings, naming each (:func:`reuse_conflicts`,
+            and the ``brightness_levels``).
+    """
+    if not (run / "prepared.json").exists():
+        return False
+    summary = read_json(run / "prepared.json")
+    have = summary.get("brightness_levels", [])
+    if [float(f) for f in have] != [float(f) for f in brightness_levels]:
+        raise ValueError(
+            f"{run} is prepared with brightness_levels {have}; asked for "
+            f"{list(brightness_levels)}: use another run folder"
+        )
+    seconds = (encoder_seconds, autoencoder_seconds, synthesizer_seconds)
+    budgets = None if frozen_from is not None else pretrain_budget_record(seconds, pretrain_steps)
+    conflicts = reuse_conflicts(summary, overrides, budgets, frozen_from)
+    if conflicts:
+        raise ValueError(
+            f"{run} is prepared already with other settings: {'; '.join(conflicts)}; "
+            "use another run folder (or the run's settings)"
+        )
+    return True
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value))
+
+
+def reuse_conflicts(
+    summary: dict[str, Any],
+    overrides: dict[str, Any],
+    budgets: dict[str, Any] | None,
+    frozen_from: Path | None,
+) -> list[str]:
+    """How a request differs from the prepared run whose ``prepared.json`` is ``summary``:
+    each policy option of ``overrides`` the run was prepared otherwise, the priors' budgets
+    (``budgets``, :func:`pretrain_budget_record`; None: the priors are copied) and their donor.
+    A field that ``summary`` does not record (a run prepared by an older version) is not
+    compared."""
+    stored = summary.get("config", {})
+    problems = [
+        f"{key}={value!r} (the run's is {stored[key]!r})"
+        for key, value in sorted(overrides.items())
+        if key in stored and _as_json(stored[key]) != _as_json(value)
+    ]
+    pretraining = summary.get("pretraining", {})
+    donor = pretraining.get("frozen_from", "None")
+    if "frozen_from" in pretraining and donor != str(frozen_from):
+        problems.append(f"frozen_from={str(frozen_from)!r} (the run's is {donor!r})")
+    elif budgets is not None and pretraining.get("budgets") not in (None, budgets):
+        problems.append(f"pre-training budgets {budgets} (the run's are {pretraining['budgets']})")
+    return problems
+
+
 FROZEN = ("geometry_encoder", "view_encoder", "synthesizer")
 #: the pre-training loops' resumable state inside a run folder, until the run is prepared
 PRETRAIN_STATE = "pretrain_state"
@@ -194,6 +271,16 @@ def add_pretrain_arguments(ap: argparse.ArgumentParser) -> None:
         help="step budgets of the three frozen priors instead of the seconds: a rebuilt run "
         "then holds the same priors whatever the machine's load; None: the seconds bind",
     )
+
+
+def check_pretrain_arguments(args: argparse.Namespace) -> None:
+    """Refuse budgets that cannot train (a ``ValueError`` naming the flag)."""
+    for flag in ("encoder_seconds", "autoencoder_seconds", "synthesizer_seconds"):
+        value = getattr(args, flag)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"--{flag.replace('_', '-')} must be a positive number; got {value}")
+    if args.pretrain_steps is not None and min(args.pretrain_steps) < 1:
+        raise ValueError(f"--pretrain-steps must each be >= 1; got {args.pretrain_steps}")
 
 
 def pretrain_budget_record(

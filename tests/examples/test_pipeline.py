@@ -206,7 +206,7 @@ def test_a_rollout_is_seeded_locally(tmp_path):
     assert a["inferences"] >= 1
 
 
-def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
+def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch, capsys):
     """The stages end to end on a tiny collection: prepare, train, export; rerun skips all."""
     from examples.pipeline import main
 
@@ -227,6 +227,17 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
     main(["export", *tiny])  # a restarted job redoes nothing
     assert (run / "prepared.json").stat().st_mtime_ns == prepared
     assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
+    # other options on the prepared run: refused by name, before any stage runs
+    for flags, problem in [
+        (["--prediction", "velocity"], "prediction='velocity' (the run's is 'action')"),
+        (["--aux-state"], "aux_state_dims="),
+        (["--pretrain-steps", "5", "5", "5"], "pre-training budgets"),
+    ]:
+        with pytest.raises(SystemExit) as exit_:
+            main(["export", *tiny, *flags])
+        assert exit_.value.code == 2
+        assert problem in capsys.readouterr().err
+    assert (run / "prepared.json").stat().st_mtime_ns == prepared
 
     # --collected trains on the folder as it is (a LIBERO collection, say): nothing collects
     import examples.pipeline.cli as cli
@@ -255,7 +266,8 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match=r"--collected: no manifest\.json"):
         main(["prepare", "--collected", "--data", str(tmp_path), "--run", str(tmp_path / "r3")])
     with pytest.raises(ValueError, match="--collected and --lerobot"):
-        main(["prepare", "--collected", *other, "--lerobot", str(tmp_path)])
+        fresh = ["--data", str(data), "--run", str(tmp_path / "run5")]
+        main(["prepare", "--collected", *fresh, "--lerobot", str(tmp_path)])
 
 
 def test_the_default_process_count_follows_the_device(monkeypatch):
@@ -287,3 +299,27 @@ def test_the_train_stage_passes_the_device_to_training(tmp_path, monkeypatch):
         )
     (args,) = seen
     assert args[args.index("--device") + 1] == "cuda:1"
+
+
+@pytest.mark.parametrize(
+    ("flags", "problem"),
+    [
+        (["--steps", "-1"], "steps must be an integer >= 1; got -1"),
+        (["--batch-size", "0"], "batch_size must be an integer >= 1; got 0"),
+        (["--ema", "nan"], "ema_decay must lie in [0, 1); got nan"),
+        (["--minutes", "-5"], "--minutes must be a positive number of minutes; got -5.0"),
+        (["--episodes", "0"], "--episodes must be >= 1; got 0"),
+        (["--encoder-seconds", "-1"], "--encoder-seconds must be a positive number"),
+    ],
+)
+def test_bad_pipeline_flags_are_refused_before_collection(
+    tmp_path, monkeypatch, capsys, flags, problem
+):
+    import examples.pipeline.cli as cli
+
+    monkeypatch.setattr(cli, "collect_stage", lambda *a, **k: pytest.fail("work started"))
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["--data", str(tmp_path / "d"), "--run", str(tmp_path / "r"), *flags])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    assert problem in err and "Traceback" not in err

@@ -320,3 +320,117 @@ def test_a_resumed_run_records_its_whole_training_time(tmp_path, monkeypatch):
     assert old.seconds is None
     old.fit(progress=False)
     assert json.loads((run / "train_summary.json").read_text())["seconds"] is None
+
+
+# -- the CLI: one trainer per run folder, no silent loss, no silent change of settings
+
+
+def _cli(run: Path, *flags: str) -> dict:
+    from examples.train import main
+
+    base = ["--run-dir", str(run), "--batch-size", "4", "--log-every", "2", "--device", "cpu"]
+    return main([*base, *flags])
+
+
+def _refused(capsys, run: Path, *flags: str) -> str:
+    with pytest.raises(SystemExit) as exit_:
+        _cli(run, *flags)
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "Traceback" not in "\n".join(err)
+    return err[-1]  # argparse's one line: "prog: error: ..."
+
+
+def test_a_rerun_without_resume_is_refused_and_loses_nothing(tmp_path, capsys):
+    run = tiny_run(tmp_path)
+    _cli(run, "--steps", "8", "--checkpoint-every", "4")
+    kept = sorted(p.name for p in (run / "checkpoints").iterdir())
+    rows = (run / "metrics.csv").read_text()
+    err = _refused(capsys, run, "--steps", "8", "--checkpoint-every", "2", "--stop-after", "2")
+    assert "holds 2 checkpoint(s) of an earlier run" in err and "--overwrite" in err
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == kept
+    assert (run / "metrics.csv").read_text() == rows
+    _cli(run, "--steps", "8", "--checkpoint-every", "2", "--stop-after", "2", "--overwrite")
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["step-0000002"]
+    assert [r["step"] for r in csv.DictReader((run / "metrics.csv").open())] == ["2"]
+
+
+def test_a_second_trainer_on_a_held_run_folder_is_refused_by_name(tmp_path, capsys):
+    from examples.run_lock import RunLock
+
+    run = tiny_run(tmp_path)
+    with RunLock(run):  # another trainer holds the folder
+        err = _refused(capsys, run, "--steps", "4")
+        assert f"is in use by another trainer (pid {os.getpid()} on " in err
+    assert not (run / "checkpoints").exists()
+    _cli(run, "--steps", "4")  # released: the folder is free again
+    assert (run / ".lock").read_text() == ""  # the holder's name went with the hold
+
+
+def test_two_trainers_started_together_one_trains_the_other_is_refused(tmp_path):
+    run = tiny_run(tmp_path)
+    cmd = [sys.executable, "-m", "examples.train", "--run-dir", str(run), "--steps", "30"]
+    cmd += ["--batch-size", "4", "--checkpoint-every", "10", "--device", "cpu"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    procs = [subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    results = [(p.wait(timeout=300), p.stderr.read()) for p in procs]
+    assert sorted(code for code, _ in results) == [0, 2], results
+    refused = next(err for code, err in results if code == 2)
+    assert "is in use by another trainer" in refused
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").open()]
+    assert steps == sorted(set(steps)) and steps[-1] == 30
+
+
+def test_resume_refuses_flags_that_differ_from_the_run(tmp_path, capsys):
+    run = tiny_run(tmp_path)
+    _cli(run, "--steps", "6", "--checkpoint-every", "2", "--stop-after", "2")
+    err = _refused(capsys, run, "--resume", "--seed", "5", "--ema", "0.5")
+    assert "--seed 5 (the run's is 0)" in err and "--ema 0.5 (the run's is 0.0)" in err
+    _cli(run, "--resume", "--steps", "6", "--seed", "0")  # the run's own values are fine
+    assert latest_checkpoint(run).name == "step-0000006"
+
+
+def test_resume_refuses_a_policy_configured_otherwise_than_the_checkpoint(tmp_path, capsys):
+    run = tiny_run(tmp_path)
+    _cli(run, "--steps", "6", "--checkpoint-every", "2", "--stop-after", "2")
+    config = run / "init_policy" / "config.json"
+    saved = json.loads(config.read_text())
+    config.write_text(json.dumps({**saved, "prediction": "velocity"}))
+    err = _refused(capsys, run, "--resume")
+    assert "fields ['prediction']" in err and "step-0000002" in err
+    assert latest_checkpoint(run).name == "step-0000002"
+
+
+@pytest.mark.parametrize(
+    ("flags", "problem"),
+    [
+        (("--steps", "-1"), "steps must be an integer >= 1; got -1"),
+        (("--batch-size", "0"), "batch_size must be an integer >= 1; got 0"),
+        (("--ema", "nan"), "ema_decay must lie in [0, 1); got nan"),
+        (("--lr", "inf"), "lr must be a finite number > 0.0; got inf"),
+        (("--minutes", "-5"), "--minutes must be a positive number of minutes; got -5.0"),
+        (("--resume", "--overwrite"), "pass one"),
+    ],
+)
+def test_bad_flags_are_one_line_errors_before_any_work(
+    tmp_path, capsys, monkeypatch, flags, problem
+):
+    import examples.train as train
+
+    monkeypatch.setattr(train, "load_run_inputs", lambda run: pytest.fail("work started"))
+    assert problem in _refused(capsys, tmp_path, *flags)
+
+
+def test_a_failed_checkpoint_write_leaves_no_partial_copy(tmp_path, monkeypatch):
+    import examples.checkpoint as checkpoint
+
+    run = tiny_run(tmp_path)
+    trainer = _trainer(run)
+
+    def full_disk(path, tensors):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(checkpoint, "save_tensors", full_disk)
+    with pytest.raises(OSError, match="No space"):
+        trainer.save()
+    assert list((run / "checkpoints").iterdir()) == []

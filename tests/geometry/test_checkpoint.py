@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import pytest
 import torch
@@ -571,7 +572,7 @@ def test_a_lost_target_is_recovered_from_the_aside_copy(tmp_path):
 class Counted(PretrainedMixin, nn.Module):
     """Records on which device each construction allocated its weight."""
 
-    built: list[str] = []
+    built: ClassVar[list[str]] = []
 
     def __init__(self, *, size: int = 8) -> None:
         super().__init__()

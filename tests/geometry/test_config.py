@@ -87,7 +87,7 @@ def test_decode_refuses_untrusted_modules():
     ],
 )
 def test_decode_names_only_module_classes_where_they_are_defined(path):
-    with pytest.raises(ValueError, match="config names|'__class__'"):
+    with pytest.raises(ValueError, match=r"config names|'__class__'"):
         decode_config({"norm_layer": {"__class__": path}})
 
 
