@@ -38,13 +38,14 @@ from examples.metaworld.env import (
 )
 from examples.metaworld.perturb import Perturbation
 from examples.policy import MultiViewVLAPolicy
+from examples.splits import METAWORLD_OFFSETS, TrainedStateError, check_untrained, layout_split
 from examples.workers import spawn_executor
 from geometry.io.atomic import write_json
 from geometry.io.digest import module_digest
 
 __all__ = ["build_parser", "evaluate", "heldout_action_error", "main", "rollout"]
 
-EVAL_SEED_OFFSET = 100_000
+EVAL_SEED_OFFSET = METAWORLD_OFFSETS["test"]  # the test split (examples.splits)
 
 
 def _obs_batch(
@@ -239,10 +240,16 @@ def evaluate(
     videos: bool = False,
     workers: int = 1,
     perturbation: Perturbation | None = None,
+    allow_trained_states: bool = False,
     log=print,
 ) -> dict[str, Any]:
     """Success rate per task over ``episodes`` unseen layouts; writes table/JSON/GIFs (and
     with ``videos`` mp4s of the same frames) to ``out``.
+
+    Layouts are seeds ``seed_offset + k`` (default: the test split, :mod:`examples.splits`).
+    The report records their ``split`` and ``trained_states_evaluated``, how many of them a
+    demonstration of the policy started from; above 0 the evaluation is refused
+    (:class:`examples.splits.TrainedStateError`) unless ``allow_trained_states``.
 
     ``workers > 1`` shares the episodes among that many processes (spawned, one torch thread
     each, the policy rebuilt from its config and weights); every episode depends on its task,
@@ -255,6 +262,10 @@ def evaluate(
         raise ValueError(f"workers must be >= 1; got {workers}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1; got {episodes}")
+    evaluated = {t: [f"layout:{seed_offset + k}" for k in range(episodes)] for t in tasks}
+    trained = check_untrained(
+        policy.cfg.trained_states, evaluated, allow=allow_trained_states
+    )  # before any episode runs
     policy.eval()
     t0 = time.perf_counter()
     jobs = [(task, k) for task in tasks for k in range(episodes)]
@@ -305,6 +316,10 @@ def evaluate(
         "seconds": time.perf_counter() - t0,
         "episodes_per_task": episodes,
         "seed_offset": seed_offset,
+        "split": layout_split(seed_offset)
+        if layout_split(seed_offset) == layout_split(seed_offset + episodes - 1)
+        else "mixed",
+        "trained_states_evaluated": trained,
         "max_steps": max_steps,
         "workers": workers,
         "num_inference_steps": policy.cfg.num_inference_steps,
@@ -536,7 +551,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=10, help="unseen layouts per task")
     ap.add_argument("--max-steps", type=int, default=500, help="environment steps per episode")
     ap.add_argument(
-        "--seed-offset", type=int, default=EVAL_SEED_OFFSET, help="layout seed of episode 0"
+        "--split",
+        default="test",
+        choices=tuple(METAWORLD_OFFSETS),
+        help="the layouts' split (examples.splits): test for reported figures, validation for "
+        "choices",
+    )
+    ap.add_argument(
+        "--seed-offset",
+        type=int,
+        default=None,
+        help="layout seed of episode 0 (None: the first of --split)",
+    )
+    ap.add_argument(
+        "--allow-trained-states",
+        action="store_true",
+        help="evaluate even on layouts the policy's demonstrations started from (a figure "
+        "that must be reported as such; its report counts them in trained_states_evaluated)",
     )
     ap.add_argument(
         "--out", type=Path, default=None, help="report folder (None: next to the policy, eval/)"
@@ -562,7 +593,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.seed_offset is None:
+        args.seed_offset = METAWORLD_OFFSETS[args.split]
     if args.mp4:
         _imageio_ffmpeg()  # fail before any rollout when the plugin is missing
     policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval().to(args.device)
@@ -581,20 +615,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown tasks {unknown}; valid: {sorted(INSTRUCTIONS)}")
     rig = MetaWorldCameras.from_dict(cfg.rig)
-    report = evaluate(
-        policy,
-        tasks,
-        episodes=args.episodes,
-        rig=rig,
-        normalizer=Normalizer(cfg.stats, clip=False),
-        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
-        seed_offset=args.seed_offset,
-        max_steps=args.max_steps,
-        out=out,
-        gifs=not args.no_gif,
-        videos=args.mp4,
-        workers=args.workers,
-    )
+    try:
+        report = evaluate(
+            policy,
+            tasks,
+            episodes=args.episodes,
+            rig=rig,
+            normalizer=Normalizer(cfg.stats, clip=False),
+            tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
+            seed_offset=args.seed_offset,
+            max_steps=args.max_steps,
+            out=out,
+            gifs=not args.no_gif,
+            videos=args.mp4,
+            workers=args.workers,
+            allow_trained_states=args.allow_trained_states,
+        )
+    except TrainedStateError as err:
+        parser.error(str(err))
     print(json.dumps({"mean_success_rate": report["mean_success_rate"]}))
     return report
 

@@ -212,6 +212,9 @@ class PolicyConfig:
     tokenizer: dict = field(default_factory=dict)
     rig: dict = field(default_factory=dict)  # the camera rig the policy was trained with
     tasks: tuple = ()
+    # the states its demonstrations started from, per task (examples.splits: "layout:<seed>",
+    # "placement:<seed>", "init:<index>"); evaluations count how many they score on
+    trained_states: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.semantic_encoder not in SEMANTIC_ENCODERS:

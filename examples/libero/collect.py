@@ -3,7 +3,11 @@
 Glossary: ``T`` recorded steps, ``T'`` frames with images (``t % frame_stride == 0``),
 ``H = W`` the image side, ``S`` the simulator state's width.
 
-One episode per (task, init state), ``episodes/<task>_<init:04d>.safetensors``:
+One episode per (task, starting state), ``episodes/<task>_<seed:04d>.safetensors``. Episodes
+start from fresh placements of the train split by default (``--states train``: placement seeds
+``0 ..``; ``validation``: seeds from 50000; :mod:`examples.splits`), never from the benchmark's
+50 init states, which are the test split; ``--states init`` starts from those (init state ``k``)
+to measure the expert, and a policy trained on such data is refused by the evaluation.
 
 =============== ===================== ==================================================
 ``state``       float32 [T, 9]        robot state before step t (:func:`proprio`)
@@ -30,7 +34,7 @@ CLI (in the LIBERO environment, ``.venv-libero``)::
     python -m examples.libero.collect --suite libero_object --episodes 50 \\
         --out outputs/libero/object --workers 2
     python -m examples.libero.collect --suite libero_spatial --tasks 4 --no-images \\
-        --expert rim_opening=0.065 --out outputs/libero/spatial_rim --summary DIR
+        --states init --expert rim_opening=0.065 --out outputs/libero/spatial_rim --summary DIR
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ from examples.metaworld.collect import (
     write_episode,
 )
 from examples.metaworld.dataset import MANIFEST_NAME
+from examples.splits import LIBERO_PLACEMENT_OFFSETS
 from geometry.io.atomic import read_json, write_json
 
 __all__ = [
@@ -72,9 +77,11 @@ __all__ = [
 
 FORMAT_VERSION = 1
 VIEWS = ("main", "left", "right", "wrist")
-_SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success", "images", "expert")
+_SETTINGS = ("suite", "rig", "frame_stride", "steps_after_success", "images", "expert", "states")
 # what a manifest written before a setting existed was collected with
-_SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}}
+_SETTING_DEFAULTS: dict[str, Any] = {"images": True, "expert": {}, "states": "init"}
+#: where episodes start: fresh placements of a split, or the benchmark's init states (test)
+STATES = ("train", "validation", "init")
 
 
 def parse_expert(items: Sequence[str]) -> ExpertConfig:
@@ -128,15 +135,16 @@ def expert_overrides(cfg: ExpertConfig) -> dict[str, Any]:
 def record_episode(
     env: LiberoEnv,
     renderer: LiberoRenderer | None,
-    init_index: int,
+    init_index: int | None,
     *,
+    placement_seed: int | None = None,
     frame_stride: int = 1,
     steps_after_success: int = 10,
     cfg: ExpertConfig | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Roll the expert out from ``init_index``, recording the module table's arrays (images
-    only with a ``renderer``); ``(arrays, info)`` with ``info`` from :func:`run_expert` plus
-    ``render_seconds``."""
+    """Roll the expert out from ``init_index`` (or the fresh placement ``placement_seed``),
+    recording the module table's arrays (images only with a ``renderer``); ``(arrays, info)``
+    with ``info`` from :func:`run_expert` plus ``render_seconds``."""
     states, sims, actions, frame_index = [], [], [], []
     frames: dict[str, list[np.ndarray]] = {f"rgb_{v}": [] for v in VIEWS}
     frames["depth_main"] = []
@@ -156,7 +164,12 @@ def record_episode(
             frame_index.append(t)
 
     info = run_expert(
-        env, init_index, steps_after_success=steps_after_success, cfg=cfg, on_step=on_step
+        env,
+        init_index,
+        placement_seed=placement_seed,
+        steps_after_success=steps_after_success,
+        cfg=cfg,
+        on_step=on_step,
     )
     arrays = {
         "state": np.stack(states),
@@ -201,6 +214,7 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
         env,
         renderer,
         job["init_index"],
+        placement_seed=job["placement_seed"],
         frame_stride=job["frame_stride"],
         steps_after_success=job["steps_after_success"],
         cfg=ExpertConfig(**job["expert"]),
@@ -209,7 +223,8 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
         "task": job["task"],
         "task_index": job["task_index"],
         "init_index": job["init_index"],
-        "layout_seed": job["init_index"],
+        "placement_seed": job["placement_seed"],
+        "layout_seed": job["seed"],
         "length": info["length"],
         "num_frames": len(arrays.get("frame_index", ())),
         "success": info["success"],
@@ -236,9 +251,13 @@ def collect(
     steps_after_success: int = 10,
     images: bool = True,
     expert: ExpertConfig | None = None,
+    states: str = "train",
 ) -> dict[str, Any]:
-    """Collect the expert's episodes from init states ``0 .. episodes_per_task - 1`` of each
-    task (indices into the suite; default all) into ``out_dir``; resumable. ``images=False``
+    """Collect the expert's episodes ``k = 0 .. episodes_per_task - 1`` of each task (indices
+    into the suite; default all) into ``out_dir``; resumable. ``states``: where episode ``k``
+    starts, the fresh placement ``offset + k`` of the ``"train"`` or ``"validation"`` split
+    (:data:`examples.splits.LIBERO_PLACEMENT_OFFSETS`), or the benchmark's init state ``k``
+    (``"init"``: the test split, for measuring the expert, never for training). ``images=False``
     records no images (the expert's success and actions only; the manifest lists no views, so
     training refuses it); ``expert`` configures the expert (default :class:`ExpertConfig`).
 
@@ -252,8 +271,14 @@ def collect(
     bad = [t for t in tasks if not 0 <= t < len(listing)]
     if bad or len(set(tasks)) != len(tasks):
         raise ValueError(f"tasks must be distinct indices in [0, {len(listing)}); got {tasks}")
-    if not 1 <= episodes_per_task <= 50:
-        raise ValueError(f"episodes_per_task must be in [1, 50]; got {episodes_per_task}")
+    if states not in STATES:
+        raise ValueError(f"states must be one of {STATES}; got {states!r}")
+    most = 50 if states == "init" else 50_000
+    if not 1 <= episodes_per_task <= most:
+        raise ValueError(
+            f"episodes_per_task must be in [1, {most}] with states={states!r}; "
+            f"got {episodes_per_task}"
+        )
     if frame_stride < 1:
         raise ValueError(f"frame_stride must be >= 1; got {frame_stride}")
     if workers < 1:
@@ -267,6 +292,7 @@ def collect(
         "steps_after_success": steps_after_success,
         "images": bool(images),
         "expert": expert_overrides(expert or ExpertConfig()),
+        "states": states,
     }
     path = out / MANIFEST_NAME
     names = [listing[t].name for t in tasks]
@@ -297,13 +323,16 @@ def collect(
     jobs = []
     for t, name in zip(tasks, names, strict=True):
         for k in range(episodes_per_task):
-            file = episode_file_name(name, k)
+            seed = k if states == "init" else LIBERO_PLACEMENT_OFFSETS[states] + k
+            file = episode_file_name(name, seed)
             if file not in done and (out / file).exists():
                 entry = _entry_from_file(out / file)
                 if entry is not None:
                     done[file] = entry
             if file not in done:
-                job = {"task": name, "task_index": t, "init_index": k, "file": file}
+                job = {"task": name, "task_index": t, "seed": seed, "file": file}
+                job["init_index"] = seed if states == "init" else None
+                job["placement_seed"] = None if states == "init" else seed
                 jobs.append({**job, **settings, "out_dir": str(out)})
 
     run_jobs(
@@ -312,8 +341,10 @@ def collect(
         manifest=manifest,
         path=path,
         done=done,
-        order=lambda e: (e["task_index"], e["init_index"]),
-        where=lambda e: f"init {e['init_index']}",
+        order=lambda e: (e["task_index"], e["layout_seed"]),
+        where=lambda e: (
+            f"{'init' if e.get('init_index') is not None else 'placement'} {e['layout_seed']}"
+        ),
         close=_close_worker,
         workers=workers,
         progress=progress,
@@ -329,7 +360,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--tasks", type=int, nargs="+", default=None, help="task indices (all)")
-    p.add_argument("--episodes", type=int, default=50, help="init states per task")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per task")
+    p.add_argument(
+        "--states",
+        default="train",
+        choices=STATES,
+        help="where episodes start: fresh placements of the train or validation split "
+        "(examples.splits), or the benchmark's init states (init: the test split, to measure "
+        "the expert; a policy trained on them is refused by the evaluation)",
+    )
     p.add_argument("--out", required=True, help="collection folder")
     p.add_argument("--frame-stride", type=int, default=2)
     p.add_argument("--image-size", type=int, default=LiberoCameras.image_size)
@@ -365,6 +404,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         progress=not args.quiet,
         images=not args.no_images,
         expert=parse_expert(args.expert),
+        states=args.states,
     )
     print(format_table(summarize(manifest)))
     print(f"wall time of this run: {time.perf_counter() - t0:.1f} s ({args.workers} workers)")

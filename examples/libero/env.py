@@ -219,6 +219,30 @@ class LiberoEnv:
         self.obs = self._env.set_init_state(self.init_states[init_index])
         return self.obs
 
+    def reset_placement(self, placement_seed: int) -> dict[str, np.ndarray]:
+        """A fresh scene from the environment's own placement sampler, not a benchmark init
+        state: LIBERO's reset draws every object's and fixture's placement from numpy's global
+        generator, seeded here with ``(seed, placement_seed)`` (so a placement seed gives the
+        same scene in every process; the generator is restored afterwards). The observation
+        dict. Demonstrations start here (:mod:`examples.splits`), evaluations from the init
+        states."""
+        if isinstance(placement_seed, bool) or not isinstance(placement_seed, int | np.integer):
+            raise TypeError(f"placement_seed must be an int; got {placement_seed!r}")
+        if placement_seed < 0:
+            raise ValueError(f"placement_seed must be >= 0; got {placement_seed}")
+        saved = np.random.get_state()  # noqa: NPY002
+        # a third word keeps these draws apart from reset(init_index)'s fixture seeds
+        words = [self.seed or 0, int(placement_seed), 1]
+        np.random.seed(np.random.SeedSequence(words).generate_state(1)[0])  # noqa: NPY002
+        try:
+            self.obs = self._env.reset()
+        finally:
+            np.random.set_state(saved)  # noqa: NPY002
+        for robot in self._inner.robots:  # as reset(): a reused env starts as a fresh one
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
+        self.data.qacc_warmstart[:] = 0.0
+        return self.obs
+
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
         """One control step; ``(obs, success)``.
 

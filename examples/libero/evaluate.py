@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from examples.splits import TrainedStateError, check_untrained
 from examples.workers import spawn_pool
 
 WAIT_STEPS = 10
@@ -292,8 +293,20 @@ def pool(reports: Sequence[dict[str, Any]], out: str | Path) -> dict[str, Any]:
     for row in rows:
         row["success_rate"] = float(np.mean(row["successes"]))
     report = {key: reports[0][key] for key in (*keys, "inputs", "wait_steps")}
-    report |= {"pooled_from": len(reports), "tasks": rows}
+    counts = [r.get("trained_states_evaluated") for r in reports]
+    trained = None if any(c is None for c in counts) else sum(counts)
+    report |= {"pooled_from": len(reports), "trained_states_evaluated": trained, "tasks": rows}
     return _summarise(report, Path(out))
+
+
+def trained_states(policy: str | Path) -> dict[str, list[str]]:
+    """The states the exported policy's demonstrations started from, per task (from its
+    ``config.json``; :mod:`examples.splits`); empty for a policy that does not record them."""
+    config = json.loads((Path(policy) / "config.json").read_text())
+    states = config.get("trained_states") or {}
+    if not isinstance(states, dict):
+        raise ValueError(f"{policy}/config.json: trained_states must be a dict; got {states!r}")
+    return states
 
 
 def evaluate(
@@ -307,10 +320,16 @@ def evaluate(
     workers: int = 1,
     instruction: str = "benchmark",
     seed: int = 0,
+    allow_trained_states: bool = False,
 ) -> dict[str, Any]:
     """Evaluate the exported policy at ``policy`` on ``trials`` init states of each task:
-    ``first_init .. first_init + trials - 1`` of the suite's 50 (the standard protocol: all 50;
-    a later start keeps the trials off the init states a smaller collection trained on).
+    ``first_init .. first_init + trials - 1`` of the suite's 50 (the standard protocol: all 50,
+    the test split of :mod:`examples.splits`).
+
+    The report records ``trained_states_evaluated``: how many of the evaluated init states a
+    demonstration of the policy started from (its ``trained_states``; None when it records
+    none). Above 0 the evaluation is refused before any trial runs
+    (:class:`examples.splits.TrainedStateError`) unless ``allow_trained_states``.
 
     ``instruction``: ``"benchmark"`` gives the policy the text LIBERO's evaluation gives (the
     one the demonstrations carry); ``"bddl"`` the BDDL file's own, where a LIBERO-PRO
@@ -338,6 +357,9 @@ def evaluate(
         raise ValueError(
             f"tasks must be distinct indices in [0, {len(listing)}) of {suite}; got {tasks}"
         )
+    inits = list(range(first_init, first_init + trials))
+    evaluated = {listing[t].name: [f"init:{i}" for i in inits] for t in tasks}
+    trained = check_untrained(trained_states(policy), evaluated, allow=allow_trained_states)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     digest = policy_digest(policy)
@@ -375,6 +397,8 @@ def evaluate(
         "tasks": rows,
         "first_init": first_init,
         "seed": seed,
+        "split": "test",
+        "trained_states_evaluated": trained,
     }
     return _summarise(report, out)
 
@@ -402,6 +426,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--instruction", default="benchmark", choices=("benchmark", "bddl"))
     p.add_argument("--seed", type=int, default=0, help="seeds each trial with (seed, task, init)")
+    p.add_argument(
+        "--allow-trained-states",
+        action="store_true",
+        help="evaluate even on init states the policy's demonstrations started from (a figure "
+        "that must be reported as such; the report counts them in trained_states_evaluated)",
+    )
     args = p.parse_args(argv)
     if args.pool:
         report = pool([json.loads(Path(f).read_text()) for f in args.pool], args.out)
@@ -409,17 +439,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return report
     if args.policy is None:
         p.error("--policy is required (unless --pool)")
-    report = evaluate(
-        args.policy,
-        args.suite,
-        out=args.out,
-        tasks=args.tasks,
-        trials=args.trials,
-        first_init=args.first_init,
-        workers=args.workers,
-        instruction=args.instruction,
-        seed=args.seed,
-    )
+    try:
+        report = evaluate(
+            args.policy,
+            args.suite,
+            out=args.out,
+            tasks=args.tasks,
+            trials=args.trials,
+            first_init=args.first_init,
+            workers=args.workers,
+            instruction=args.instruction,
+            seed=args.seed,
+            allow_trained_states=args.allow_trained_states,
+        )
+    except TrainedStateError as err:
+        p.error(str(err))
     print(format_table(report))
     return report
 

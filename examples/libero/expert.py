@@ -375,14 +375,16 @@ class PickPlaceExpert:
 
 def run_expert(
     env: LiberoEnv,
-    init_index: int,
+    init_index: int | None = None,
     *,
+    placement_seed: int | None = None,
     max_steps: int | None = None,
     steps_after_success: int = 10,
     cfg: ExpertConfig | None = None,
     on_step: Callable[[int, dict[str, np.ndarray], np.ndarray], None] | None = None,
 ) -> dict[str, Any]:
-    """Roll the expert out from init state ``init_index``.
+    """Roll the expert out from init state ``init_index`` or, given ``placement_seed``
+    instead, from that fresh placement (:meth:`LiberoEnv.reset_placement`).
 
     ``on_step(t, obs, action)`` is called before each step (a collector records there).
 
@@ -390,7 +392,11 @@ def run_expert(
         ``{"success", "first_success", "length", "phases", "successes"}`` (``phases``: each
         finished phase with its step count; ``successes``: the check after every step).
     """
-    obs = env.reset(init_index)
+    if (init_index is None) == (placement_seed is None):
+        raise ValueError(
+            f"pass init_index or placement_seed, one of them; got {init_index}, {placement_seed}"
+        )
+    obs = env.reset(init_index) if placement_seed is None else env.reset_placement(placement_seed)
     expert = PickPlaceExpert(env, cfg)
     limit = env.max_steps if max_steps is None else max_steps
     first = None

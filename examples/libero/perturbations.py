@@ -118,9 +118,11 @@ def run(
     workers: int = 1,
     tasks: Sequence[int] | None = None,
     seed: int = 0,
+    allow_trained_states: bool = False,
 ) -> dict[str, Any]:
     """Evaluate ``policy`` on ``suite`` and each family's variant (trials seeded from
-    ``seed``, see :func:`examples.libero.evaluate.trial_seed`); the summary of these and of
+    ``seed``, see :func:`examples.libero.evaluate.trial_seed`; ``allow_trained_states`` as
+    there); the summary of these and of
     every other family already stored under ``out`` for the same evaluation (also written to
     ``<out>/summary.json`` and ``<out>/table.md``)."""
     from examples.libero.evaluate import evaluate
@@ -158,6 +160,7 @@ def run(
                 workers=workers,
                 instruction=instruction,
                 seed=seed,
+                allow_trained_states=allow_trained_states,
             )
     summary = summarize(reports.pop("clean"), reports)
     summary["seed"], summary["trials_per_task"] = seed, trials
@@ -180,6 +183,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--seed", type=int, default=0, help="seeds each trial with (seed, task, init)")
     p.add_argument("--out", required=True)
+    p.add_argument(
+        "--allow-trained-states",
+        action="store_true",
+        help="as examples.libero.evaluate's (a figure reported as measured on training states)",
+    )
     args = p.parse_args(argv)
     summary = run(
         args.policy,
@@ -190,6 +198,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         workers=args.workers,
         tasks=args.tasks,
         seed=args.seed,
+        allow_trained_states=args.allow_trained_states,
     )
     print(format_table(summary))
     return summary

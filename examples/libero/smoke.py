@@ -38,6 +38,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--task", type=int, default=0)
     p.add_argument("--init", type=int, default=0)
+    p.add_argument(
+        "--placement",
+        type=int,
+        default=None,
+        help="start from this fresh placement seed instead of init state --init",
+    )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--frame-stride", type=int, default=10)
     p.add_argument("--out", default=None, help="also write the report to this JSON file")
@@ -74,13 +80,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             shapes.update({k: list(v.shape) for k, v in images.items()})
 
     t0 = time.perf_counter()
-    result = run_expert(env, args.init, on_step=on_step)
+    if args.placement is None:
+        start, reset = f"init:{args.init}", lambda: env.reset(args.init)
+        result = run_expert(env, args.init, on_step=on_step)
+    else:
+        start, reset = f"placement:{args.placement}", lambda: env.reset_placement(args.placement)
+        result = run_expert(env, placement_seed=args.placement, on_step=on_step)
     episode = time.perf_counter() - t0
     moved = moved_objects(settled, env.object_centres())
     body_pos = env.model.body_pos.copy()  # where the episode's reset put the fixtures
-    # the same init state again, on the env that just ran an episode: the same scene and, under
+    # the same start again, on the env that just ran an episode: the same scene and, under
     # the same actions, the same states (a soft reset must not carry anything over)
-    env.reset(args.init)
+    reset()
     same = bool(np.array_equal(env.model.body_pos, body_pos))
     for qpos, action in zip(replay["qpos"], replay["action"], strict=True):
         same &= bool(np.array_equal(env.data.qpos, qpos))
@@ -88,7 +99,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     report = {
         "suite": args.suite,
         "task": env.instruction,
-        "init": args.init,
+        "start": start,
         "success": result["success"],
         "length": result["length"],
         "phases": result["phases"],

@@ -29,6 +29,7 @@ from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compu
 from examples.metaworld.env import VIEWS
 from examples.policy import MultiViewVLAPolicy, PolicyConfig
 from examples.run_inputs import save_training_set
+from examples.splits import episode_state
 from examples.synthesizer import encode_side_views, evaluate_synthesizer, train_synthesizer
 from geometry.io.atomic import read_json, write_json
 
@@ -117,6 +118,7 @@ def prepare(
     cfg = PolicyConfig(
         horizon=horizon,
         tasks=tuple(manifest["tasks"]),
+        trained_states=trained_states([manifest["episodes"][i] for i in good]),
         stats=stats,
         tokenizer=tokenizer.to_config(),
         vocab_size=tokenizer.vocab_size,
@@ -180,6 +182,18 @@ def prepare(
     write_json(run / "prepared.json", summary)  # last: the stage is done
     shutil.rmtree(run / PRETRAIN_STATE, ignore_errors=True)  # the priors are in init_policy
     return run
+
+
+def trained_states(entries: Sequence[dict[str, Any]]) -> dict[str, list[str]]:
+    """The states (:func:`examples.splits.episode_state`) the demonstrations ``entries`` start
+    from, per task; empty when an entry names none (data imported from elsewhere)."""
+    states: dict[str, list[str]] = {}
+    try:
+        for entry in entries:
+            states.setdefault(entry["task"], []).append(episode_state(entry))
+    except (KeyError, ValueError):
+        return {}
+    return {task: sorted(set(names)) for task, names in states.items()}
 
 
 def check_prepared(

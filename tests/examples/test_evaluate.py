@@ -100,3 +100,22 @@ def test_a_perturbed_rollout_sees_the_change_and_leaves_the_env_as_it_was(policy
         np.testing.assert_array_equal(env.model.light_diffuse, light)
         again = rollout(policy, "reach", 100_000, env=env, **kw)
     assert all((x == y).all() for x, y in zip(plain["frames"], again["frames"], strict=True))
+
+
+def test_layouts_a_demonstration_started_from_are_refused_and_counted(policy_and_tokenizer):
+    from examples.splits import TrainedStateError
+
+    _, tokenizer = policy_and_tokenizer
+    trained = {"reach": ["layout:3", "layout:100001"], "drawer-close": ["layout:0"]}
+    policy = tiny_policy(vocab_size=tokenizer.vocab_size, tasks=("reach",), trained_states=trained)
+    kw = _kw(tokenizer) | dict(episodes=2, max_steps=3, gifs=False, log=lambda m: None)
+    with pytest.raises(
+        TrainedStateError, match=r"1 evaluated state.*task reach: \['layout:100001'\]"
+    ):
+        evaluate(policy, ("reach",), **kw)  # test layouts 100000 and 100001
+    counted = evaluate(policy, ("reach",), allow_trained_states=True, **kw)
+    assert counted["trained_states_evaluated"] == 1 and counted["split"] == "test"
+    clean = evaluate(policy, ("reach",), seed_offset=50_000, **kw)
+    assert clean["trained_states_evaluated"] == 0 and clean["split"] == "validation"
+    unknown = tiny_policy(vocab_size=tokenizer.vocab_size, tasks=("reach",))
+    assert evaluate(unknown, ("reach",), **kw)["trained_states_evaluated"] is None

@@ -6,6 +6,8 @@ test is ``tests/examples/test_libero_sim.py``, skipped where LIBERO is not insta
 """
 
 import dataclasses
+import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -517,7 +519,8 @@ def test_perturbation_runs_accumulate_families_and_rerun_other_seeds(tmp_path, m
 
     calls = []
 
-    def fake_evaluate(policy, suite, *, out, tasks, trials, workers, instruction, seed):
+    def fake_evaluate(policy, suite, *, out, tasks, trials, workers, instruction, seed, **kw):
+        assert kw == {"allow_trained_states": False}
         calls.append((suite, seed))
         wins = [suite.endswith("_lan") or i % 2 == 0 for i in range(trials)]
         rows = [{"task": t, "inits": list(range(trials)), "successes": wins} for t in range(2)]
@@ -548,6 +551,10 @@ def test_perturbation_runs_accumulate_families_and_rerun_other_seeds(tmp_path, m
     assert calls == [("libero_object_lan", 1)]  # a report without a seed is never reused
 
 
+def _three_tasks(suite):
+    return [SimpleNamespace(name=f"t{i}") for i in range(3)]
+
+
 @pytest.mark.parametrize(("trials", "first"), [(0, 0), (51, 0), (10, 41), (10, -1)])
 def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, trials, first):
     from examples.libero.evaluate import evaluate
@@ -562,7 +569,9 @@ def test_a_stopped_evaluation_resumes_from_its_finished_tasks_and_only_with_its_
     import examples.libero.env as env
     import examples.libero.evaluate as ev
 
-    monkeypatch.setattr(env, "suite_tasks", lambda suite: [None] * 3)
+    monkeypatch.setattr(
+        env, "suite_tasks", lambda suite: [SimpleNamespace(name=f"t{i}") for i in range(3)]
+    )
     ran, stop = [], {"at": 2}
 
     def fake_run_task(job):
@@ -578,6 +587,7 @@ def test_a_stopped_evaluation_resumes_from_its_finished_tasks_and_only_with_its_
     policy = tmp_path / "policy"
     policy.mkdir()
     (policy / "model.safetensors").write_bytes(b"weights")
+    (policy / "config.json").write_text('{"trained_states": {"t0": ["placement:3"]}}')
     out = tmp_path / "eval"
     with pytest.raises(KeyboardInterrupt):
         ev.evaluate(policy, "libero_object", out=out, tasks=[0, 2, 1], trials=4)
@@ -694,3 +704,65 @@ def test_an_episode_depends_only_on_its_seed_not_on_what_ran_before():
     a, b = run(7, 3), run(7, 11)
     assert a == b
     assert {run(s, 0)["steps"] for s in range(6)} != {a["steps"]}  # the seed matters
+
+
+@pytest.mark.parametrize(
+    ("trained", "count"),
+    [
+        ({"t0": ["placement:0", "placement:1"], "t1": ["placement:7"]}, 0),  # fresh placements
+        ({"t1": ["init:2", "init:9"], "t2": ["init:0"]}, 1),  # init 2 of t1 is evaluated
+        ({}, None),  # a policy that does not record its states
+    ],
+)
+def test_the_evaluation_counts_and_refuses_states_a_demonstration_started_from(
+    tmp_path, monkeypatch, trained, count
+):
+    import examples.libero.env as env
+    import examples.libero.evaluate as ev
+    from examples.splits import TrainedStateError
+
+    monkeypatch.setattr(
+        env, "suite_tasks", lambda suite: [SimpleNamespace(name=f"t{i}") for i in range(3)]
+    )
+    ran = []
+
+    def fake_run_task(job):
+        ran.append(job["task"])
+        n = len(job["inits"])
+        row = {"task": job["task"], "instruction": "x", "inits": job["inits"], "seconds": 1}
+        return row | {"successes": [True] * n, "steps": [1] * n, "success_rate": 1.0}
+
+    monkeypatch.setattr(ev, "run_task", fake_run_task)
+    policy = tmp_path / "policy"
+    policy.mkdir()
+    (policy / "model.safetensors").write_bytes(b"weights")
+    (policy / "config.json").write_text(json.dumps({"trained_states": trained}))
+    kw = dict(tasks=[0, 1], trials=4)
+    if count:
+        with pytest.raises(TrainedStateError, match=r"task t1: \['init:2'\]"):
+            ev.evaluate(policy, "libero_object", out=tmp_path / "refused", **kw)
+        assert ran == []  # refused before any trial ran
+        report = ev.evaluate(
+            policy, "libero_object", out=tmp_path / "e", allow_trained_states=True, **kw
+        )
+    else:
+        report = ev.evaluate(policy, "libero_object", out=tmp_path / "e", **kw)
+    assert report["trained_states_evaluated"] == count and report["split"] == "test"
+    saved = json.loads((tmp_path / "e" / "eval.json").read_text())
+    assert saved["trained_states_evaluated"] == count
+
+
+def test_placement_states_name_the_split_they_come_from():
+    from examples.splits import LIBERO_PLACEMENT_OFFSETS, episode_state, layout_split
+
+    assert (
+        episode_state({"placement_seed": 3, "init_index": None, "layout_seed": 3}) == "placement:3"
+    )
+    assert episode_state({"init_index": 4, "layout_seed": 4}) == "init:4"
+    assert episode_state({"layout_seed": 100_007}) == "layout:100007"
+    with pytest.raises(ValueError, match="names no starting state"):
+        episode_state({"task": "x"})
+    assert [layout_split(s) for s in (0, 49_999, 50_000, 99_999, 100_000)] == [
+        "train", "train", "validation", "validation", "test"
+    ]  # fmt: skip
+    assert LIBERO_PLACEMENT_OFFSETS == {"train": 0, "validation": 50_000}

@@ -19,25 +19,27 @@ PYTHON = ROOT / os.environ.get("LIBERO_VENV", ".venv-libero") / "bin" / "python"
 
 @pytest.mark.skipif(not PYTHON.exists(), reason="no LIBERO environment (scripts/setup_libero.sh)")
 @pytest.mark.parametrize(
-    ("suite", "task", "init", "instruction"),
+    ("suite", "task", "start", "text"),
     [
-        # the milk carton (task 7): the tallest object, grasped near its top
-        ("libero_object", 7, 3, "pick up the milk"),
+        # the milk carton (task 7): the tallest object, grasped near its top, from a fresh
+        # placement (where demonstrations start: examples.splits)
+        ("libero_object", 7, ["--placement", "3"], "pick up the milk"),
         # a bowl beside the cabinet and the stove: fixtures, which LIBERO moves at every reset
-        ("libero_spatial", 0, 1, "pick up the black bowl between the plate and the ramekin"),
+        ("libero_spatial", 0, ["--init", "1"], "pick up the black bowl between the plate and"),
     ],
 )
-def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task, init, instruction):
+def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task, start, text):
     out = tmp_path / "smoke.json"
     cmd = [str(PYTHON), "-m", "examples.libero.smoke", "--suite", suite]
-    cmd += ["--task", str(task), "--init", str(init), "--frame-stride", "20"]
+    cmd += ["--task", str(task), *start, "--frame-stride", "20"]
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
     (tmp_path / "cfg").mkdir()
     done = subprocess.run([*cmd, "--out", str(out)], cwd=ROOT, env=env, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()[-3000:] + done.stdout.decode()[-2000:]
     report = json.loads(out.read_text())
-    assert report["success"] and report["task"].startswith(instruction)
+    assert report["success"] and report["task"].startswith(text)
     assert report["reset_reproducible"]
+    assert report["start"] == f"{start[0].removeprefix('--')}:{start[1]}"
     # the placed object moved, and not every other object with it (evaluate's failure kinds)
     assert report["goal"][0][1] in report["moved"], report["moved"]
     assert len(report["moved"]) < len(report["objects"]) / 2, report["moved"]
@@ -69,7 +71,7 @@ def test_a_narrower_rim_opening_clears_the_drawer_wall_and_settings_must_match_t
     if subprocess.run([str(PYTHON), "-c", "import torch"], capture_output=True).returncode:
         pytest.skip("collect needs the full LIBERO environment (torch); this one is --sim-only")
     cmd = [str(PYTHON), "-m", "examples.libero.collect", "--suite", "libero_spatial", "--quiet"]
-    cmd += ["--tasks", "4", "--episodes", "1", "--no-images", "--out"]
+    cmd += ["--tasks", "4", "--episodes", "1", "--no-images", "--states", "init", "--out"]
     out = tmp_path / "rim"
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
     (tmp_path / "cfg").mkdir()

@@ -223,6 +223,8 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch, ca
     _assert_exported_ema(run / "policy", ckpt)
     policy = MultiViewVLAPolicy.from_pretrained(run / "policy")
     assert policy.cfg.tasks == ("drawer-close",)
+    # the states its demonstrations started from (examples.splits): layout 0 of the train split
+    assert policy.cfg.trained_states == {"drawer-close": ["layout:0"]}
     manifest = (ckpt / "manifest.json").stat().st_mtime_ns
     main(["export", *tiny])  # a restarted job redoes nothing
     assert (run / "prepared.json").stat().st_mtime_ns == prepared
