@@ -45,7 +45,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from examples.benchmarks.common import finish, parser, start, unit, weights_fingerprint
+from examples.benchmarks.common import finish, parser, start, unit
 from examples.benchmarks.stats import (
     difference_interval,
     difference_record,
@@ -57,11 +57,11 @@ from examples.evaluate import heldout_action_error
 from examples.metaworld.collect import collect
 from examples.metaworld.env import TASKS_MT10, MetaWorldCameras
 from examples.pipeline.prepare import (
-    FROZEN,
     add_pretrain_arguments,
     prepare,
     pretrain_budget_record,
     pretrain_budgets,
+    priors_fingerprint,
 )
 from examples.pipeline.stages import (
     collect_stage,
@@ -353,16 +353,6 @@ def check_donor_budgets(donor: Path, budgets: dict[str, Any]) -> None:
             f"{donor}: its frozen priors were pre-trained with budgets {have}, this study asks "
             f"for {want}; use another --work (or the same budgets)"
         )
-
-
-def priors_fingerprint(policy: MultiViewVLAPolicy) -> str | None:
-    """The fingerprint of the frozen pre-trained modules' weights (None: the policy has none).
-
-    The frozen encoders are pre-trained for a wall-clock budget, so a work folder rebuilt in
-    another session holds other priors; units with different fingerprints were trained on
-    different priors.
-    """
-    return weights_fingerprint({name: getattr(policy, name) for name in FROZEN})
 
 
 def stored_unit(out: Path, key: str, config: dict[str, Any]) -> dict[str, Any] | None:

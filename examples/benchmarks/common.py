@@ -15,7 +15,6 @@ in its units, where it records one (e.g. the ablation's ``train_seconds``).
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import platform
 import sys
@@ -169,23 +168,6 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_jsonable(v) for v in value]
     return value
-
-
-def weights_fingerprint(modules: dict[str, torch.nn.Module | None]) -> str | None:
-    """A SHA-256 (16 hex digits) over the named modules' state dicts (modules in the given
-    order, keys sorted); None when every module is None. It tells whether two results came
-    from the same weights (a unit keyed by a checkpoint's path alone would be reused after a
-    retraining)."""
-    digest, found = hashlib.sha256(), False
-    for name, module in modules.items():
-        if module is None:
-            continue
-        found = True
-        for key, tensor in sorted(module.state_dict().items()):
-            digest.update(f"{name}.{key}".encode())
-            flat = tensor.detach().cpu().contiguous().view(-1)
-            digest.update(flat.view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()[:16] if found else None
 
 
 def unit(out: Path, key: str, config: dict[str, Any], compute: Callable[[], dict]) -> dict:

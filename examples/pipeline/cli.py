@@ -16,6 +16,7 @@ from examples.devices import cpu_threads, default_device, device_arg
 from examples.lerobot import parse_cameras
 from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
 from examples.pipeline.prepare import (
+    MAIN_JOB_PRETRAIN_STEPS,
     add_pretrain_arguments,
     check_prepared,
     check_pretrain_arguments,
@@ -96,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         "projection each (the default) or a convolutional stem (PolicyConfig.semantic_stem)",
     )
     add("--seed", type=int, default=0, help="seed of the policy's initialisation and training")
-    add_pretrain_arguments(ap)
+    add_pretrain_arguments(ap, default_steps=MAIN_JOB_PRETRAIN_STEPS)
     add(
         "--lerobot",
         type=Path,

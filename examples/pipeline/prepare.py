@@ -32,6 +32,7 @@ from examples.run_inputs import save_training_set
 from examples.splits import episode_state
 from examples.synthesizer import encode_side_views, evaluate_synthesizer, train_synthesizer
 from geometry.io.atomic import read_json, write_json
+from geometry.io.digest import weights_fingerprint
 
 __all__ = ["copy_frozen_encoders", "prepare", "pretrain_frozen_encoders"]
 
@@ -177,6 +178,7 @@ def prepare(
     save_training_set(run / "training_set.safetensors", ts)
     policy.save_pretrained(run / "init_policy")
     summary = {"frames": len(ts), "seconds": time.perf_counter() - t0, "pretraining": pretraining}
+    summary["priors_fingerprint"] = priors_fingerprint(policy)
     summary["brightness_levels"] = list(ts.brightness_levels)
     summary["config"] = asdict(cfg) | {"stats": "...", "tokenizer": "..."}
     write_json(run / "prepared.json", summary)  # last: the stage is done
@@ -265,13 +267,30 @@ def reuse_conflicts(
 
 
 FROZEN = ("geometry_encoder", "view_encoder", "synthesizer")
+
+
+def priors_fingerprint(policy: MultiViewVLAPolicy) -> str | None:
+    """The fingerprint of the frozen pre-trained modules' weights (None: the policy has none):
+    two runs share their priors exactly when their fingerprints are equal."""
+    return weights_fingerprint({name: getattr(policy, name) for name in FROZEN})
+
+
 #: the pre-training loops' resumable state inside a run folder, until the run is prepared
 PRETRAIN_STATE = "pretrain_state"
 
 
-def add_pretrain_arguments(ap: argparse.ArgumentParser) -> None:
+#: The main job's step budgets of its frozen priors (depth encoder, autoencoder, synthesiser):
+#: the step counts its wall-clock budgets (90, 60, 120 s) reached in one rebuild, made exact, so
+#: that two runs of the main job train the same priors whatever the machine's load.
+MAIN_JOB_PRETRAIN_STEPS = (200, 80, 800)
+
+
+def add_pretrain_arguments(
+    ap: argparse.ArgumentParser, *, default_steps: tuple[int, int, int] | None = None
+) -> None:
     """The frozen priors' budget flags (``--encoder-seconds``, ``--autoencoder-seconds``,
-    ``--synthesizer-seconds``, ``--pretrain-steps``), shared by the pipeline and the studies."""
+    ``--synthesizer-seconds``, ``--pretrain-steps``; with ``default_steps`` also
+    ``--wall-clock-priors``), shared by the pipeline and the studies."""
     add = ap.add_argument
     add("--encoder-seconds", type=float, default=90.0, help="depth encoder pre-training")
     add("--autoencoder-seconds", type=float, default=60.0, help="autoencoder pre-training")
@@ -280,11 +299,18 @@ def add_pretrain_arguments(ap: argparse.ArgumentParser) -> None:
         "--pretrain-steps",
         type=int,
         nargs=3,
-        default=None,
+        default=default_steps,
         metavar=("ENCODER", "AUTOENCODER", "SYNTHESIZER"),
         help="step budgets of the three frozen priors instead of the seconds: a rebuilt run "
         "then holds the same priors whatever the machine's load; None: the seconds bind",
     )
+    if default_steps is not None:
+        add(
+            "--wall-clock-priors",
+            action="store_true",
+            help="pre-train the priors for the seconds budgets instead of --pretrain-steps "
+            "(not reproducible: the steps then depend on the machine's speed)",
+        )
 
 
 def check_pretrain_arguments(args: argparse.Namespace) -> None:
@@ -310,7 +336,8 @@ def pretrain_budget_record(
 
 def pretrain_budgets(args: argparse.Namespace) -> dict[str, Any]:
     """The keyword arguments of :func:`prepare` that :func:`add_pretrain_arguments` parsed."""
-    steps = None if args.pretrain_steps is None else tuple(args.pretrain_steps)
+    wall_clock = getattr(args, "wall_clock_priors", False)
+    steps = None if args.pretrain_steps is None or wall_clock else tuple(args.pretrain_steps)
     return {
         "encoder_seconds": args.encoder_seconds,
         "autoencoder_seconds": args.autoencoder_seconds,

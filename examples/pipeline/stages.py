@@ -197,11 +197,19 @@ def evaluate_stage(
 def report_stage(
     run: Path, *, evaluation: dict[str, Any], checkpoint: Path, extra: dict[str, Any]
 ) -> dict[str, Any]:
-    """``RUN/report.json``: success rates, training steps and ``extra`` (timings, options)."""
+    """``RUN/report.json``: success rates, the evaluated split and how many of its layouts a
+    demonstration started from, training steps, the frozen priors' budgets and fingerprint
+    (from ``RUN/prepared.json``) and ``extra`` (timings, options)."""
+    prepared = read_json(run / "prepared.json")
     summary = {
         "mean_success_rate": evaluation["mean_success_rate"],
         "per_task": {t: r["success_rate"] for t, r in evaluation["tasks"].items()},
+        "episodes_per_task": evaluation["episodes_per_task"],
+        "split": evaluation.get("split"),
+        "trained_states_evaluated": evaluation.get("trained_states_evaluated"),
         "train_steps": read_json(checkpoint / STATE_JSON)["step"],
+        "priors_budgets": prepared.get("pretraining", {}).get("budgets"),
+        "priors_fingerprint": prepared.get("priors_fingerprint"),
         **extra,
     }
     write_json(run / "report.json", summary)

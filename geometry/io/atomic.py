@@ -4,8 +4,8 @@ A crash never leaves a half-written file under the real name, and every rename i
 fsync of the folder that holds it, so a power loss cannot undo it. Temporaries are named
 ``.<name>.<pid>.<unix time>.<random>.tmp``. A writer removes its own temporary when it fails;
 :func:`remove_stale_temporaries` deletes those older than an hour, by age alone: a writer in
-another container (another pid namespace) sharing the folder looks dead to a pid check. Nothing is pickled:
-tensors go through safetensors, everything else through JSON.
+another container (another pid namespace) sharing the folder looks dead to a pid check. Nothing
+is pickled: tensors go through safetensors, everything else through JSON.
 """
 
 from __future__ import annotations

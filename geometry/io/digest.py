@@ -1,4 +1,4 @@
-"""Content digests: of a JSON-able source description and of a module's weights."""
+"""Content digests: of a JSON-able source description and of modules' weights."""
 
 from __future__ import annotations
 
@@ -28,3 +28,20 @@ def module_digest(module: nn.Module) -> str:
         h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
         h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
+
+
+def weights_fingerprint(modules: dict[str, nn.Module | None]) -> str | None:
+    """A SHA-256 (16 hex digits) over the named modules' state dicts (modules in the given
+    order, keys sorted); None when every module is None. It tells whether two results came
+    from the same weights (a unit keyed by a checkpoint's path alone would be reused after a
+    retraining)."""
+    digest, found = hashlib.sha256(), False
+    for name, module in modules.items():
+        if module is None:
+            continue
+        found = True
+        for key, tensor in sorted(module.state_dict().items()):
+            digest.update(f"{name}.{key}".encode())
+            flat = tensor.detach().cpu().contiguous().view(-1)
+            digest.update(flat.view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:16] if found else None

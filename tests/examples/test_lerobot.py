@@ -280,7 +280,7 @@ def test_the_pipeline_trains_from_an_exported_folder_and_evaluates_it(
     from examples.policy import MultiViewVLAPolicy
 
     tiny = ["--image-size", "32", "--workers", "1", "--nproc", "1", "--device", "cpu"]
-    tiny += ["--encoder-seconds", "0.5", "--autoencoder-seconds", "0.5", "--steps", "2"]
+    tiny += ["--pretrain-steps", "2", "2", "2", "--steps", "2"]
     tiny += ["--synthesizer-seconds", "0.5", "--batch-size", "2", "--ema", "0.0"]
     from examples.pipeline.prepare import prepare
 

@@ -213,7 +213,7 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch, ca
     data, run = tmp_path / "data", tmp_path / "run"
     tiny = ["--tasks", "drawer-close", "--episodes", "1", "--image-size", "32"]
     tiny += ["--data", str(data), "--run", str(run), "--workers", "1", "--nproc", "1"]
-    tiny += ["--encoder-seconds", "0.5", "--autoencoder-seconds", "0.5", "--steps", "2"]
+    tiny += ["--pretrain-steps", "2", "2", "2", "--steps", "2"]
     tiny += ["--synthesizer-seconds", "0.5", "--batch-size", "2", "--ema", "0.5", "--device", "cpu"]
     assert main(["export", *tiny]) == run / "policy"
     prepared = (run / "prepared.json").stat().st_mtime_ns
