@@ -47,7 +47,9 @@ from examples.metaworld.env import (
     MetaWorldCameras,
     MetaWorldEnv,
     check_task,
+    expand_tasks,
     expert_for,
+    task_instructions_of,
 )
 from examples.workers import spawn_pool
 from geometry.io.atomic import read_json, save_tensors, write_json
@@ -173,7 +175,7 @@ def _collect_job(job: dict[str, Any]) -> dict[str, Any]:
     )
     entry = {
         "task": job["task"],
-        "task_index": TASKS_MT10.index(job["task"]),
+        "task_index": job["task_index"],
         "layout_seed": job["layout_seed"],
         "length": info["length"],
         "num_frames": len(arrays["frame_index"]),
@@ -250,8 +252,10 @@ def collect(
         The manifest: ``{"format_version", "rig", "frame_stride", "max_steps",
         "steps_after_success", "tasks", "views", "episodes": [{"task", "task_index",
         "layout_seed", "length", "num_frames", "success", "first_success", "file",
-        "seconds", "render_seconds"}, ...]}``. ``task_index`` indexes ``TASKS_MT10``, so it
-        means the same task in every collection.
+        "seconds", "render_seconds"}, ...]}``. In a collection of MT10 tasks ``task_index``
+        indexes ``TASKS_MT10``, so it means the same task in every such collection; a
+        collection with any other task (a pre-training corpus, ``TASKS_OTHER``) holds
+        ``instructions`` per task and ``task_index`` indexes its own ``tasks``, as an import's.
     """
     tasks = [check_task(t) for t in tasks]
     if len(set(tasks)) != len(tasks):
@@ -279,11 +283,25 @@ def collect(
                     f"{manifest_path} was collected with {key}={manifest.get(key)!r}, not "
                     f"{settings[key]!r}; resume with the same settings or use a new out_dir"
                 )
+        other = [t for t in tasks if t not in TASKS_MT10]
+        if other and "instructions" not in manifest:
+            raise ValueError(
+                f"{manifest_path} is a collection of MT10 tasks (task_index into TASKS_MT10); "
+                f"tasks {other[:3]} outside MT10 need a collection of their own"
+            )
         manifest["tasks"] += [t for t in tasks if t not in manifest["tasks"]]
     else:
         manifest = {"format_version": FORMAT_VERSION, **settings, "tasks": list(tasks)}
         manifest["views"] = list(VIEWS)
         manifest["episodes"] = []
+        if any(t not in TASKS_MT10 for t in tasks):
+            manifest["instructions"] = {}
+    if "instructions" in manifest:  # a collection's own tasks: task_index into them
+        for t in manifest["tasks"]:
+            manifest["instructions"].setdefault(t, list(task_instructions_of(t)))
+        index = {t: i for i, t in enumerate(manifest["tasks"])}
+    else:
+        index = {t: TASKS_MT10.index(t) for t in manifest["tasks"]}
     done = {e["file"]: e for e in manifest["episodes"] if (out / e["file"]).exists()}
 
     jobs = []
@@ -297,7 +315,7 @@ def collect(
                     done[file] = entry
             if file not in done:
                 job = {"task": task, "layout_seed": seed, "file": file, "out_dir": str(out)}
-                jobs.append({**job, **settings})
+                jobs.append({**job, "task_index": index[task], **settings})
 
     order = {t: i for i, t in enumerate(manifest["tasks"])}
     run_jobs(
@@ -417,7 +435,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="MT10 task names")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=list(DEFAULT_TASKS),
+        help="Meta-World task names, or the groups mt10 and other40 (the 40 tasks outside MT10)",
+    )
     p.add_argument("--episodes", type=int, required=True, help="episodes per task")
     p.add_argument("--out", required=True, help="collection folder")
     p.add_argument("--frame-stride", type=int, default=1)
@@ -429,7 +452,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     manifest = collect(
-        args.tasks,
+        expand_tasks(args.tasks),
         args.episodes,
         args.out,
         rig=MetaWorldCameras(image_size=args.image_size),

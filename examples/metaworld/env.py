@@ -47,15 +47,20 @@ __all__ = [
     "INSTRUCTIONS",
     "OBS_DIM",
     "PROPRIO_DIM",
+    "TASKS_ALL",
     "TASKS_MT10",
+    "TASKS_OTHER",
+    "TASK_GROUPS",
     "VIEWS",
     "MetaWorldCameras",
     "MetaWorldEnv",
     "check_task",
+    "expand_tasks",
     "expert_for",
     "import_mujoco",
     "make_env",
     "proprio",
+    "task_instructions_of",
 ]
 
 OBS_DIM = 39
@@ -84,6 +89,25 @@ TASKS_MT10: tuple[str, ...] = (
 # of the expert episodes of every MT10 task stay at least 10% of the image side inside the
 # border (``python -m examples.benchmarks.target_visibility``; docs/results/target_visibility).
 DEFAULT_TASKS: tuple[str, ...] = TASKS_MT10
+#: Meta-World's 50 v3 tasks (metaworld 3.1.1's ``ALL_V3_ENVIRONMENTS``, ``-v3`` dropped); they
+#: share MT10's robot, table and cameras.
+TASKS_ALL: tuple[str, ...] = (
+    "assembly", "basketball", "bin-picking", "box-close", "button-press-topdown",
+    "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button",
+    "coffee-pull", "coffee-push", "dial-turn", "disassemble", "door-close", "door-lock",
+    "door-open", "door-unlock", "hand-insert", "drawer-close", "drawer-open", "faucet-open",
+    "faucet-close", "hammer", "handle-press-side", "handle-press", "handle-pull-side",
+    "handle-pull", "lever-pull", "pick-place-wall", "pick-out-of-hole", "pick-place",
+    "plate-slide", "plate-slide-side", "plate-slide-back", "plate-slide-back-side",
+    "peg-insert-side", "peg-unplug-side", "soccer", "stick-push", "stick-pull", "push",
+    "push-wall", "push-back", "reach", "reach-wall", "shelf-place", "sweep-into", "sweep",
+    "window-open", "window-close",
+)  # fmt: skip
+#: The 40 tasks outside MT10: a pre-training corpus for the frozen priors that no MT10
+#: evaluation shares a task with.
+TASKS_OTHER: tuple[str, ...] = tuple(t for t in TASKS_ALL if t not in TASKS_MT10)
+#: Names for groups of tasks wherever a list of tasks is asked for (``--tasks other40``).
+TASK_GROUPS: dict[str, tuple[str, ...]] = {"mt10": TASKS_MT10, "other40": TASKS_OTHER}
 
 INSTRUCTIONS: dict[str, tuple[str, ...]] = {
     "reach": (
@@ -145,13 +169,27 @@ _EXPERT_NAMES = {"peg-insert-side": "SawyerPegInsertionSideV3Policy"}
 
 
 def check_task(task: str) -> str:
-    """Return ``task`` if it is an MT10 task name, else raise a ValueError listing valid ones."""
-    if task not in TASKS_MT10:
-        hint = " (drop the '-v3' suffix)" if task.removesuffix("-v3") in TASKS_MT10 else ""
+    """Return ``task`` if it is a Meta-World task name (one of :data:`TASKS_ALL`), else raise a
+    ValueError listing valid ones."""
+    if task not in TASKS_ALL:
+        hint = " (drop the '-v3' suffix)" if task.removesuffix("-v3") in TASKS_ALL else ""
         raise ValueError(
-            f"unknown Meta-World task {task!r}{hint}; valid names: {', '.join(TASKS_MT10)}"
+            f"unknown Meta-World task {task!r}{hint}; valid names: {', '.join(TASKS_ALL)}"
         )
     return task
+
+
+def expand_tasks(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """Task names with the groups of :data:`TASK_GROUPS` (``mt10``, ``other40``) expanded."""
+    out: list[str] = []
+    for name in names:
+        out += TASK_GROUPS.get(name, (name,))
+    return tuple(out)
+
+
+def task_instructions_of(task: str) -> tuple[str, ...]:
+    """The phrasings of ``task``: MT10's own (:data:`INSTRUCTIONS`), else its name in words."""
+    return INSTRUCTIONS.get(check_task(task), (task.replace("-", " "),))
 
 
 def expert_for(task: str) -> Any:
@@ -418,7 +456,7 @@ class MetaWorldEnv:
 def make_env(
     task: str, *, seed: int = 0, rig: MetaWorldCameras = MetaWorldCameras()
 ) -> MetaWorldEnv:
-    """A :class:`MetaWorldEnv` for ``task`` (an MT10 name such as "drawer-open")."""
+    """A :class:`MetaWorldEnv` for ``task`` (a Meta-World name such as "drawer-open")."""
     return MetaWorldEnv(task, seed=seed, rig=rig)
 
 

@@ -14,7 +14,7 @@ import torch
 
 from examples.devices import cpu_threads, default_device, device_arg
 from examples.lerobot import parse_cameras
-from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
+from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10, expand_tasks
 from examples.pipeline.prepare import (
     MAIN_JOB_PRETRAIN_STEPS,
     add_pretrain_arguments,
@@ -52,7 +52,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add = ap.add_argument
     add("stage", nargs="?", default="all", choices=STAGES, help="the last stage to run")
-    add("--tasks", nargs="+", default=list(DEFAULT_TASKS), help="Meta-World tasks")
+    add(
+        "--tasks",
+        nargs="+",
+        default=list(DEFAULT_TASKS),
+        help="Meta-World tasks, or the groups mt10 and other40 (the 40 tasks outside MT10: a "
+        "pre-training corpus for --frozen-from)",
+    )
     add("--episodes", type=int, default=20, help="demonstrations per task")
     add("--data", type=Path, default=Path("outputs/metaworld/data"), help="demonstrations folder")
     add("--run", type=Path, default=Path("outputs/metaworld/run"), help="run folder")
@@ -244,7 +250,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "collect",
             collect_stage,
             args.data,
-            tasks=tuple(args.tasks),
+            tasks=expand_tasks(args.tasks),
             episodes=args.episodes,
             image_size=args.image_size,
             frame_stride=args.frame_stride,

@@ -325,7 +325,7 @@ def test_tokenizer_round_trip_padding_and_config():
 def test_unknown_task_and_bad_horizon_raise(collection):
     root, _ = collection
     for call in (lambda: make_env("open-drawer"), lambda: expert_for("open-drawer")):
-        with pytest.raises(ValueError, match=r"'open-drawer'.*valid names: reach, push"):
+        with pytest.raises(ValueError, match=r"'open-drawer'.*valid names: assembly, basketball"):
             call()
     with pytest.raises(ValueError, match="drop the '-v3' suffix"):
         make_env("drawer-open-v3")
@@ -402,3 +402,31 @@ def test_the_normaliser_takes_the_widths_of_its_statistics():
         norm.normalize_proprio(torch.zeros(2, 8))
     with pytest.raises(ValueError, match="equal-length"):
         Normalizer({**stats, "action": {"q01": [0.0, 1.0], "q99": [1.0]}})
+
+
+def test_a_corpus_of_the_other_40_tasks_indexes_its_own_tasks(collection, tmp_path):
+    """Tasks outside MT10 (the priors' pre-training corpus): the collection carries their
+    instructions, task_index indexes its own task list, and the data set reads it; an MT10
+    collection refuses them rather than mixing two meanings of task_index."""
+    from examples.metaworld.dataset import task_instructions
+    from examples.metaworld.env import TASKS_ALL, TASKS_OTHER, expand_tasks
+
+    assert (
+        len(TASKS_ALL) == 50 and len(TASKS_OTHER) == 40 and not set(TASKS_OTHER) & set(TASKS_MT10)
+    )
+    assert expand_tasks(["other40", "reach"]) == (*TASKS_OTHER, "reach")
+    root = tmp_path / "corpus"
+    kw = dict(rig=RIG, frame_stride=8, progress=False, max_steps=40)
+    manifest = collect(["plate-slide", "door-close"], 1, root, **kw)
+    manifest = collect(["plate-slide", "door-close", "drawer-close"], 1, root, **kw)  # resumed
+    assert manifest["tasks"] == ["plate-slide", "door-close", "drawer-close"]
+    assert [e["task_index"] for e in manifest["episodes"]] == [0, 1, 2]
+    assert manifest["instructions"]["plate-slide"] == ["plate slide"]
+    assert manifest["instructions"]["drawer-close"][0] == "close the drawer"
+    tasks, phrasings = task_instructions(manifest)
+    assert tasks == ("plate-slide", "door-close", "drawer-close")
+    item = ChunkDataset(root, horizon=4)[0]
+    assert item["task_index"] == 0 and item["instruction"] == "plate slide"
+    mt10_root, _ = collection
+    with pytest.raises(ValueError, match="collection of MT10 tasks"):
+        collect(["plate-slide"], 1, mt10_root, rig=RIG, frame_stride=STRIDE, progress=False)
