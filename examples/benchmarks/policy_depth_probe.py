@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from examples.benchmarks.common import finish, parser, start, unit, weights_fingerprint
+from examples.benchmarks.common import finish, parser, start, unit
 from examples.benchmarks.depth_probe import _fit, log_l1, probe_head
 from examples.encoders import MAX_DEPTH, to_float_image
 from examples.features import resize_images
@@ -43,6 +43,7 @@ from examples.metaworld.dataset import ChunkDataset
 from examples.policy import MultiViewVLAPolicy
 from examples.synthesizer import encode_side_views
 from geometry.depth.metrics import depth_metrics
+from geometry.io.digest import weights_fingerprint
 
 __all__ = ["PROBES", "build_parser", "features", "main"]
 
@@ -69,7 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _frames(data: Path, size: int, max_frames: int) -> dict[str, Tensor]:
+def load_frames(data: Path, size: int, max_frames: int) -> dict[str, Tensor]:
+    """Main, left and right views and main-view depth of up to ``max_frames`` frames of the
+    collection ``data`` (evenly strided), at ``size`` px; depth outside the valid range is 0."""
     ds = ChunkDataset(data, horizon=1, include_depth=True, clip=False)
     stride = max(1, -(-len(ds) // max_frames))
     items = [ds[i] for i in range(0, len(ds), stride)]
@@ -232,14 +235,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     policy = MultiViewVLAPolicy.from_pretrained(args.policy).eval()
     size = policy.cfg.image_size
     weights = weights_fingerprint({"policy": policy})
-    test = _frames(args.test_data, size, args.max_frames)
+    test = load_frames(args.test_data, size, args.max_frames)
     if args.diagnostics_only:
         diagnostics = features(policy, test)["diagnostics"]
         results = {"diagnostics": diagnostics, "test_frames": len(test["depth"])}
         results["policy_weights"] = weights
         table = format_diagnostics(diagnostics)
         return finish("policy_depth_probe", args, argv, results, table=table, started=started)
-    train = _frames(args.data, size, args.max_frames)
+    train = load_frames(args.data, size, args.max_frames)
     train |= features(policy, train)
     test |= features(policy, test)
     grid = policy.geometry_encoder.grid

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from examples.benchmarks import policy_depth_probe as pdp
-from examples.benchmarks.common import weights_fingerprint
 from examples.policy import MultiViewVLAPolicy
+from geometry.io.digest import weights_fingerprint
 from tests.benchmarks._schema import check_document
 
 
