@@ -45,11 +45,14 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from examples.benchmarks.common import finish, parser, start, unit
 from examples.benchmarks.stats import (
     difference_interval,
     difference_record,
     drop_difference_interval,
+    seed_layout_bootstrap,
     wilson_interval,
 )
 from examples.checkpoint import STATE_JSON, latest_checkpoint
@@ -391,12 +394,45 @@ def _pool(outcomes: list[dict[str, list[bool]]]) -> dict[str, Any]:
     }
 
 
-def _compare(a: str, b: str, ra: dict[str, Any], rb: dict[str, Any]) -> dict[str, Any]:
-    return {
+def _outcomes(outcomes: list[dict[str, list[bool]]]) -> list[list[bool]] | None:
+    """``[seed][task x layout]`` outcomes in one order for every seed (None: the seeds do not
+    share their tasks and layout counts)."""
+    tasks = sorted(outcomes[0], key=_task_order)
+    if any(sorted(u, key=_task_order) != tasks for u in outcomes):
+        return None
+    if any(len(u[t]) != len(outcomes[0][t]) for u in outcomes for t in tasks):
+        return None
+    return [[bool(x) for t in tasks for x in u[t]] for u in outcomes]
+
+
+def _seed_interval(outcomes: list[dict[str, list[bool]]]) -> list[float] | None:
+    """The seed-and-layout bootstrap interval of a row with two or more seeds (else None)."""
+    flat = _outcomes(outcomes) if len(outcomes) >= 2 else None
+    return None if flat is None else list(seed_layout_bootstrap(flat)[1:])
+
+
+def _compare(
+    a: str,
+    b: str,
+    ra: dict[str, Any],
+    rb: dict[str, Any],
+    oa: list[dict[str, list[bool]]] | None = None,
+    ob: list[dict[str, list[bool]]] | None = None,
+) -> dict[str, Any]:
+    """Newcombe's interval of ``a - b`` over pooled episodes and, for two rows with the same
+    two or more seeds on the same layouts (``oa``, ``ob``: their per-seed outcomes), the paired
+    seed-and-layout bootstrap interval beside it (``ci95_seeds``, ``resolved_seeds``)."""
+    out = {
         "a": a,
         "b": b,
         **difference_record(*difference_interval(ra["k"], ra["n"], rb["k"], rb["n"])),
     }
+    if oa is not None and ob is not None and len(oa) == len(ob) >= 2:
+        fa, fb = _outcomes(oa), _outcomes(ob)
+        if fa is not None and fb is not None and np.shape(fa) == np.shape(fb):
+            _, low, high = seed_layout_bootstrap(fa, fb)
+            out |= {"ci95_seeds": [low, high], "resolved_seeds": low > 0 or high < 0}
+    return out
 
 
 def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> dict[str, Any]:
@@ -406,6 +442,9 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
     rows = {
         name: {**CONFIGS[name], **_pool([u["tasks"] for u in us])} for name, us in units.items()
     }
+    outcomes = {name: [u["tasks"] for u in us] for name, us in units.items()}
+    for name, outcome in outcomes.items():  # seeds as clusters, beside the pooled Wilson
+        rows[name]["ci95_seeds"] = _seed_interval(outcome)
     for name, us in units.items():  # the held-out action error at the row's own steps
         own = [u.get("by_steps", {}).get(str(u.get("inference_steps", 4))) for u in us]
         mses = [b["heldout"]["mse"] for b in own if b is not None]
@@ -426,7 +465,11 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
     )
     pairs += [(x, "full") for x in (*extras, *variants)]
     pairs += [("full_aux_conv", "full_aux"), ("full_aux_conv", "full_conv")]
-    comparisons = [_compare(a, b, rows[a], rows[b]) for a, b in pairs if a in rows and b in rows]
+    comparisons = [
+        _compare(a, b, rows[a], rows[b], outcomes[a], outcomes[b])
+        for a, b in pairs
+        if a in rows and b in rows
+    ]
     out: dict[str, Any] = {"rows": rows, "comparisons": comparisons}
     cells: dict[str, Any] = {}
     for (pred, chunk), name in GRID.items() if grid else ():
@@ -492,8 +535,9 @@ def format_table(summary: dict[str, Any]) -> str:
     rows = summary["rows"]
     tasks = sorted({t for r in rows.values() for t in r["per_task"]}, key=_task_order)
     head = "| row | inputs | views | fuser | prediction | seeds | episodes | mean [95% CI] |"
-    head += " per seed | held-out action MSE |" + "".join(f" {t} |" for t in tasks)
-    lines = [head, "|" + "---|" * (10 + len(tasks))]
+    head += " seed-aware 95% CI | per seed | held-out action MSE |"
+    head += "".join(f" {t} |" for t in tasks)
+    lines = [head, "|" + "---|" * (11 + len(tasks))]
     for name, r in rows.items():
         views = r.get("view_source", "learned") if r["geometry"] == "g3t" else "-"
         fuser = r.get("fuser", "g3t") if r["geometry"] == "g3t" else "-"
@@ -503,18 +547,29 @@ def format_table(summary: dict[str, Any]) -> str:
         cells = "".join(
             f" {v['k'] / v['n'] * 100:.0f}% |" for v in (r["per_task"][t] for t in tasks)
         )
+        boot = r.get("ci95_seeds")
+        boot = "-" if boot is None else f"[{boot[0] * 100:.1f}, {boot[1] * 100:.1f}]"
         lines.append(
             f"| {name} | {_INPUTS[r['geometry']]} | {views} | {fuser} | {r['prediction']} | "
             f"{len(r['per_seed'])} | {r['n']} | **{r['rate'] * 100:.1f}%** "
-            f"[{lo * 100:.1f}, {hi * 100:.1f}] | {seeds} | {mse} |{cells}"
+            f"[{lo * 100:.1f}, {hi * 100:.1f}] | {boot} | {seeds} | {mse} |{cells}"
         )
     if summary["comparisons"]:  # none with a single row
-        lines += ["", "| comparison | difference [95% CI] | resolved |", "|---|---|---|"]
+        lines += [
+            "",
+            "| comparison | difference [95% CI] | resolved | seed-aware 95% CI | resolved |",
+            "|---|---|---|---|---|",
+        ]
     for c in summary["comparisons"]:
         lo, hi = c["ci95"]
+        seeds = c.get("ci95_seeds")
+        boot = "- | -" if seeds is None else (
+            f"[{seeds[0] * 100:+.1f}, {seeds[1] * 100:+.1f}] | "
+            f"{'yes' if c['resolved_seeds'] else 'no'}"
+        )  # fmt: skip
         lines.append(
             f"| {c['a']} - {c['b']} | {c['difference'] * 100:+.1f} [{lo * 100:+.1f}, "
-            f"{hi * 100:+.1f}] | {'yes' if c['resolved'] else 'no'} |"
+            f"{hi * 100:+.1f}] | {'yes' if c['resolved'] else 'no'} | {boot} |"
         )
     priors = {
         name: r["priors"] for name, r in rows.items() if any(p is not None for p in r["priors"])

@@ -5,12 +5,20 @@ the 95% Wilson score interval (good coverage at small ``n`` and near 0 or 1, unl
 approximation), and compare two rates with Newcombe's hybrid score interval for the
 difference (method 10 of Newcombe, 1998), built from the two Wilson intervals. A difference
 is called *resolved* when that interval excludes 0.
+
+Several training seeds evaluated on the same layouts are not independent episodes: the seed
+is a cluster (one trained policy), and so is the layout (every seed meets it).
+:func:`seed_layout_bootstrap` gives the interval that treats them so, a two-stage bootstrap
+over seeds and, within each, over layouts, paired when it compares two rows.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
+
+import numpy as np
 
 __all__ = [
     "Z95",
@@ -18,6 +26,7 @@ __all__ = [
     "difference_record",
     "drop_difference_interval",
     "is_resolved",
+    "seed_layout_bootstrap",
     "wilson_interval",
 ]
 
@@ -101,3 +110,51 @@ def difference_record(difference: float, low: float, high: float) -> dict[str, A
 def is_resolved(k1: int, n1: int, k2: int, n2: int) -> bool:
     """Whether the 95% interval of ``p1 - p2`` excludes 0."""
     return difference_record(*difference_interval(k1, n1, k2, n2))["resolved"]
+
+
+def seed_layout_bootstrap(
+    a: Sequence[Sequence[bool]],
+    b: Sequence[Sequence[bool]] | None = None,
+    *,
+    reps: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float, float]:
+    """The mean success of ``a`` (or the difference ``a - b``) and its 95% percentile interval
+    from a two-stage bootstrap: seeds drawn with replacement, then within each drawn seed its
+    layouts drawn with replacement.
+
+    Args:
+        a: ``[S][L]`` outcomes: seed ``s``'s success on layout ``l`` (every seed on the same
+            ``L`` layouts, in the same order: tasks x layouts flattened).
+        b: another row on the same seeds and layouts (paired: each draw takes the same seeds
+            and layouts for both); None for ``a``'s own interval.
+        reps: bootstrap draws.
+        seed: the draws' generator seed (the interval is a function of its inputs).
+
+    Returns:
+        ``(estimate, low, high)``.
+
+    Raises:
+        ValueError: ragged outcomes, or ``b`` of another shape.
+    """
+    try:
+        x = np.asarray(a, dtype=np.float64)
+    except ValueError:
+        raise ValueError("a must be [seeds][layouts] outcomes, every seed on as many") from None
+    if x.ndim != 2 or x.size == 0:
+        raise ValueError(f"a must be [seeds][layouts] outcomes; got shape {x.shape}")
+    if b is not None:
+        try:
+            y = np.asarray(b, dtype=np.float64)
+        except ValueError:
+            raise ValueError(f"b must have a's shape {x.shape} (paired); it is ragged") from None
+        if y.shape != x.shape:
+            raise ValueError(f"b must have a's shape {x.shape} (paired); got {y.shape}")
+        x = x - y
+    s, n = x.shape
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, s, size=(reps, s))
+    layouts = rng.integers(0, n, size=(reps, s, n))
+    draws = x[seeds[:, :, None], layouts].mean(axis=(1, 2))
+    low, high = np.quantile(draws, [0.025, 0.975])
+    return float(x.mean()), float(low), float(high)

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -75,3 +76,43 @@ def test_drop_difference_is_antisymmetric_and_covers_its_estimate():
     d, low, high = drop_difference_interval(a, b)
     assert d == pytest.approx(10 / 40 - 25 / 40) and low < d < high
     assert drop_difference_interval(b, a) == pytest.approx((-d, -high, -low))
+
+
+def test_seed_bootstrap_of_constant_outcomes_is_that_constant():
+    from examples.benchmarks.stats import seed_layout_bootstrap
+
+    assert seed_layout_bootstrap([[True] * 5, [True] * 5]) == (1.0, 1.0, 1.0)
+    same = [[True, False, True], [False, False, True]]
+    assert seed_layout_bootstrap(same, same) == (0.0, 0.0, 0.0)  # a row against itself
+
+
+def test_seed_bootstrap_is_a_function_of_its_inputs_and_contains_its_estimate():
+    from examples.benchmarks.stats import seed_layout_bootstrap
+
+    rng = np.random.default_rng(1)
+    a = rng.random((3, 40)) < 0.6
+    b = rng.random((3, 40)) < 0.4
+    one = seed_layout_bootstrap(a, b, reps=2000)
+    assert one == seed_layout_bootstrap(a, b, reps=2000)
+    est, low, high = one
+    assert est == pytest.approx(a.mean() - b.mean()) and low <= est <= high
+
+
+def test_seeds_that_disagree_widen_the_interval_beyond_the_pooled_wilson_one():
+    """Two seeds, one that always succeeds and one that never does: 400 pooled episodes give a
+    narrow Wilson interval around 50%; the seeds as clusters say the rate is barely known."""
+    from examples.benchmarks.stats import seed_layout_bootstrap
+
+    outcomes = [[True] * 200, [False] * 200]
+    est, low, high = seed_layout_bootstrap(outcomes)
+    w_low, w_high = wilson_interval(200, 400)
+    assert est == 0.5 and high - low > 0.9 and w_high - w_low < 0.1
+
+
+def test_seed_bootstrap_refuses_ragged_or_unpaired_outcomes():
+    from examples.benchmarks.stats import seed_layout_bootstrap
+
+    with pytest.raises(ValueError, match="seeds"):
+        seed_layout_bootstrap([[True, False], [True]])
+    with pytest.raises(ValueError, match="paired"):
+        seed_layout_bootstrap([[True, False]], [[True, False, True]])
