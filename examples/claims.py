@@ -70,12 +70,9 @@ def _comparison(results: dict[str, Any], a: str, b: str) -> dict[str, Any]:
 
 
 def _kept_goal(results: dict[str, Any]) -> str:
-    """The robustness goal: at least ``keep_target`` of the clean success kept in every family
-    at severity 1."""
-    target = results["results"]["keep_target"]
-    rows = _rows(results)["full_prior_brightness"]
-    kept = [v["kept"] for k, v in rows.items() if k.endswith(":1")]
-    return "met" if min(kept) >= target else "not met"
+    """The robustness goal, as the study's own rule decides it
+    (:func:`examples.benchmarks.robustness.goal`)."""
+    return "met" if results["results"]["goals"]["full_prior_brightness"]["met"] else "not met"
 
 
 def _trained_states(report: dict[str, Any]) -> str:

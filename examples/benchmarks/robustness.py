@@ -34,12 +34,13 @@ from examples.benchmarks.stats import (
     difference_interval,
     difference_record,
     drop_difference_interval,
+    ratio_interval,
     wilson_interval,
 )
 from examples.evaluate import evaluate
 from examples.metaworld.dataset import InstructionTokenizer, Normalizer
 from examples.metaworld.env import MetaWorldCameras
-from examples.metaworld.perturb import FAMILIES, SEVERITIES, Perturbation
+from examples.metaworld.perturb import FAMILIES, LIGHT_SCALE, SEVERITIES, Perturbation
 from examples.pipeline.prepare import add_pretrain_arguments, pretrain_budget_record
 from examples.policy import MultiViewVLAPolicy
 
@@ -59,6 +60,11 @@ def build_parser() -> argparse.ArgumentParser:
     add("--nproc", type=int, default=2, help="evaluation workers")
     add("--work", type=Path, default=Path("outputs/ablation"), help="the ablation study's runs")
     add_pretrain_arguments(ap)  # how a row missing from --work is trained: its priors' budgets
+    add(
+        "--report-only",
+        action="store_true",
+        help="rebuild the report from the units stored under --out; train or evaluate nothing",
+    )
     return ap
 
 
@@ -105,8 +111,58 @@ def summarize(units: dict[str, dict[str, dict[str, list[bool]]]]) -> dict[str, A
                 *difference_interval(clean["k"], clean["n"], r["k"], r["n"])
             )
             r["kept"] = r["rate"] / clean["rate"] if clean["rate"] > 0 else None
+            r["kept_ci95"] = list(ratio_interval(r["k"], r["n"], clean["k"], clean["n"]))
+            r["in_distribution"] = in_distribution(row, key)
         out[row] = pooled
-    return {"rows": out, "comparisons": compare_rows(out), "keep_target": KEEP_TARGET}
+    goals = {row: goal(pooled) for row, pooled in out.items()}
+    return {
+        "rows": out,
+        "comparisons": compare_rows(out),
+        "keep_target": KEEP_TARGET,
+        "goals": goals,
+    }
+
+
+def training_brightness(row: str) -> tuple[float, float] | None:
+    """The range of brightness factors ``row`` was trained under (ablation's CONFIGS), or None
+    for a row trained without a brightness augmentation."""
+    cfg = ablation.CONFIGS.get(row, {})
+    spread = cfg.get("train", {}).get("image_brightness", 0.0)
+    levels = cfg.get("prepare", {}).get("brightness_levels", [])
+    if levels:
+        return (min(1.0, *levels), max(1.0, *levels))
+    return (1.0 - spread, 1.0 + spread) if spread > 0 else None
+
+
+def in_distribution(row: str, key: str) -> bool:
+    """Whether the perturbation ``key`` (``family:severity``) lies inside what ``row`` was
+    trained on: a lighting level inside its brightness augmentation's range (then its figure
+    is not zero-shot)."""
+    family, _, severity = key.partition(":")
+    trained = training_brightness(row)
+    if family != "lighting" or trained is None:
+        return False
+    return trained[0] <= LIGHT_SCALE[int(severity)] <= trained[1]
+
+
+def goal(pooled: dict[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """The zero-shot goal at severity 1: ``kept >= KEEP_TARGET`` in every family, none of them
+    in-distribution. ``met`` needs every figure at or above the target (not its interval); the
+    in-distribution families are listed and never count as met zero-shot."""
+    first = {k: r for k, r in pooled.items() if k.endswith(":1") and r.get("kept") is not None}
+    if not first:
+        return None
+    short = sorted(k for k, r in first.items() if r["kept"] < KEEP_TARGET)
+    inside = sorted(k for k, r in first.items() if r.get("in_distribution"))
+    missing = sorted(set(FAMILIES) - {k.split(":")[0] for k in first})
+    return {
+        "target": KEEP_TARGET,
+        "families": len(first),
+        "below_target": short,
+        "in_distribution": inside,
+        "not_evaluated": missing,
+        "met": not short and not inside and not missing,
+    }
 
 
 def compare_rows(rows: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
@@ -152,14 +208,41 @@ def format_table(summary: dict[str, Any]) -> str:
         "| row | perturbation | success [95% CI] | drop from clean [95% CI] | kept |",
         "|---|---|---|---|---|",
     ]
+    goals = []
     for row, pooled in summary["rows"].items():
         for key, r in pooled.items():
             lo, hi = r["ci95"]
-            kept = "-" if r.get("kept") is None else f"{r['kept'] * 100:.0f}%"
+            kept = "-"
+            if r.get("kept") is not None:
+                k_lo, k_hi = r.get("kept_ci95", [None, None])
+                kept = f"{r['kept'] * 100:.0f}%"
+                if k_lo is not None:
+                    kept += f" [{k_lo * 100:.0f}, {k_hi * 100:.0f}]"
+                if r.get("in_distribution"):
+                    kept += " (in-distribution)"
             lines.append(
                 f"| {row} | {key} | {r['rate'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] | "
                 f"{_cell(r.get('drop'))} | {kept} |"
             )
+        g = summary.get("goals", {}).get(row)
+        if g is not None:
+            why = []
+            if g["below_target"]:
+                why.append(f"below {g['target'] * 100:.0f}%: {', '.join(g['below_target'])}")
+            if g["in_distribution"]:
+                why.append(f"in-distribution: {', '.join(g['in_distribution'])}")
+            if g.get("not_evaluated"):
+                why.append(f"not evaluated: {', '.join(g['not_evaluated'])}")
+            verdict = "met" if g["met"] else "not met (" + "; ".join(why) + ")"
+            goals.append(f"- {row}: {verdict}")
+    if goals:
+        lines += [
+            "",
+            f"Zero-shot goal, {summary['keep_target'] * 100:.0f}% of clean success kept at "
+            "severity 1 in every family (the figure itself, not its interval; a family the row "
+            "was trained to cover never counts):",
+            *goals,
+        ]
     if summary.get("comparisons"):
         lines += [
             "",
@@ -236,13 +319,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     units: dict[str, dict[str, Any]] = {}
     for row in args.rows:
-        policy_dir = _policy_dir(args, ab, row)
+        policy_dir = None if args.report_only else _policy_dir(args, ab, row)
         keys = [("clean", None)] + [
             (f"{f}:{s}", Perturbation(f, s)) for f in args.families for s in args.severities
         ]
         for key, p in keys:
             config = {**protocol, "row": row, "perturbation": key}
             name = f"{row}_seed{args.seed}_{key.replace(':', '_')}"
+            if args.report_only:
+                stored = ablation.stored_unit(args.out, name, config)
+                if stored is None:
+                    raise SystemExit(f"robustness: --report-only, but unit {name} is not stored")
+                units.setdefault(row, {})[key] = stored
+                continue
             units.setdefault(row, {})[key] = unit(
                 args.out, name, config, lambda d=policy_dir, p=p: _evaluate(args, d, p)
             )

@@ -26,6 +26,7 @@ __all__ = [
     "difference_record",
     "drop_difference_interval",
     "is_resolved",
+    "ratio_interval",
     "seed_layout_bootstrap",
     "wilson_interval",
 ]
@@ -158,3 +159,21 @@ def seed_layout_bootstrap(
     draws = x[seeds[:, :, None], layouts].mean(axis=(1, 2))
     low, high = np.quantile(draws, [0.025, 0.975])
     return float(x.mean()), float(low), float(high)
+
+
+def ratio_interval(k1: int, n1: int, k0: int, n0: int, *, z: float = Z95) -> tuple[float, float]:
+    """Katz's log interval for the ratio ``(k1/n1) / (k0/n0)`` of two independent rates (how
+    much of a clean success a perturbed one keeps); ``(0, inf)`` bounds where a count is 0.
+
+    Raises:
+        ValueError: counts outside ``0 <= k <= n``, ``n >= 1``.
+    """
+    _check(k1, n1, "ratio numerator")
+    _check(k0, n0, "ratio denominator")
+    if k0 == 0:
+        return (0.0, math.inf)
+    if k1 == 0:
+        return (0.0, 0.0)
+    ratio = (k1 / n1) / (k0 / n0)
+    se = math.sqrt((1 - k1 / n1) / k1 + (1 - k0 / n0) / k0)
+    return (ratio * math.exp(-z * se), ratio * math.exp(z * se))

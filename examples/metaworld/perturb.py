@@ -58,7 +58,8 @@ FAMILIES = (
 SEVERITIES = (1, 2, 3)
 
 _CAMERA_DEG = {1: 5.0, 2: 10.0, 3: 20.0}
-_LIGHT_SCALE = {1: 0.7, 2: 0.5, 3: 0.3}
+#: The lighting family's factor at each severity (every light's diffuse and ambient colour)
+LIGHT_SCALE = {1: 0.7, 2: 0.5, 3: 0.3}
 _COLOR_MIX = {1: 0.2, 2: 0.4, 3: 0.7}
 _NOISE_STD = {1: 4.0, 2: 8.0, 3: 16.0}
 _HAND_OFFSET_M = {1: 0.02, 2: 0.04, 3: 0.08}
@@ -177,7 +178,7 @@ class Perturbation:
         undo.append(restore)
 
     def _apply_lighting(self, env: MetaWorldEnv, undo: list) -> None:
-        m, s = env.model, _LIGHT_SCALE[self.severity]
+        m, s = env.model, LIGHT_SCALE[self.severity]
         saved = [m.light_diffuse.copy(), m.light_ambient.copy()]
         head = m.vis.headlight
         saved_head = (head.diffuse.copy(), head.ambient.copy())

@@ -83,3 +83,40 @@ def test_rows_missing_from_the_work_folder_train_with_its_priors_budgets(tmp_pat
     )
     with pytest.raises(ValueError, match="budgets"):
         ablation.check_donor_budgets(donor, plain)
+
+
+def _units(clean: int, perturbed: dict[str, int], n: int = 10) -> dict[str, dict[str, list[bool]]]:
+    outcome = lambda k: {"reach": [True] * k + [False] * (n - k)}
+    return {"clean": outcome(clean), **{key: outcome(k) for key, k in perturbed.items()}}
+
+
+def test_the_goal_needs_every_family_at_or_above_the_target_and_none_trained_on():
+    from examples.benchmarks.stats import ratio_interval
+    from examples.metaworld.perturb import FAMILIES
+
+    every = {f"{f}:1": 9 for f in FAMILIES}
+    summary = robustness.summarize({"full": _units(10, every)})
+    assert summary["goals"]["full"]["met"]  # 90% kept everywhere
+    kept = summary["rows"]["full"]["camera:1"]
+    assert kept["kept_ci95"] == list(ratio_interval(9, 10, 10, 10))
+    assert kept["kept_ci95"][0] < 0.9 < kept["kept_ci95"][1]
+    low = robustness.summarize({"full": _units(10, {**every, "layout:1": 7})})["goals"]["full"]
+    assert not low["met"] and low["below_target"] == ["layout:1"]
+    part = robustness.summarize({"full": _units(10, {"lighting:1": 9})})["goals"]["full"]
+    assert not part["met"] and "camera" in part["not_evaluated"]
+    # a brightness augmentation over 0.5-1.5x covers the lighting family's 0.7x: not zero-shot
+    trained = robustness.summarize({"full_prior_brightness": _units(10, every)})
+    goal = trained["goals"]["full_prior_brightness"]
+    assert goal["in_distribution"] == ["lighting:1"] and not goal["met"]
+    assert robustness.in_distribution("full_brightness", "lighting:2")  # 0.5x: inside
+    assert not robustness.in_distribution("full_brightness", "lighting:3")  # 0.3x: outside
+    assert not robustness.in_distribution("full", "lighting:1")
+
+
+def test_the_kept_ratio_interval_matches_katz():
+    from examples.benchmarks.stats import ratio_interval
+
+    low, high = ratio_interval(43, 100, 54, 100)
+    assert (round(low, 3), round(high, 3)) == (0.596, 1.063)
+    assert ratio_interval(0, 10, 5, 10) == (0.0, 0.0)
+    assert ratio_interval(3, 10, 0, 10) == (0.0, float("inf"))
