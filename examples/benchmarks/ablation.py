@@ -52,6 +52,7 @@ from examples.benchmarks.stats import (
     difference_interval,
     difference_record,
     drop_difference_interval,
+    holm,
     seed_layout_bootstrap,
     wilson_interval,
 )
@@ -470,7 +471,10 @@ def summarize(units: dict[str, list[dict[str, Any]]], *, grid: bool = True) -> d
         for a, b in pairs
         if a in rows and b in rows
     ]
-    out: dict[str, Any] = {"rows": rows, "comparisons": comparisons}
+    # read from one table: which comparisons survive Holm's rule over all of them
+    for c, kept in zip(comparisons, holm(comparisons), strict=True):
+        c["resolved_holm"] = kept
+    out: dict[str, Any] = {"rows": rows, "comparisons": comparisons, "rows_compared": len(rows)}
     cells: dict[str, Any] = {}
     for (pred, chunk), name in GRID.items() if grid else ():
         for k in sorted({k for u in units.get(name, []) for k in u.get("by_steps", {})}, key=int):
@@ -557,8 +561,12 @@ def format_table(summary: dict[str, Any]) -> str:
     if summary["comparisons"]:  # none with a single row
         lines += [
             "",
-            "| comparison | difference [95% CI] | resolved | seed-aware 95% CI | resolved |",
-            "|---|---|---|---|---|",
+            f"{summary.get('rows_compared', len(rows))} rows on the same test layouts; "
+            f"{len(summary['comparisons'])} comparisons, each also under Holm's rule over all "
+            "of them (5%).",
+            "",
+            "| comparison | difference [95% CI] | resolved | Holm | seed-aware 95% CI | resolved |",
+            "|---|---|---|---|---|---|",
         ]
     for c in summary["comparisons"]:
         lo, hi = c["ci95"]
@@ -567,9 +575,10 @@ def format_table(summary: dict[str, Any]) -> str:
             f"[{seeds[0] * 100:+.1f}, {seeds[1] * 100:+.1f}] | "
             f"{'yes' if c['resolved_seeds'] else 'no'}"
         )  # fmt: skip
+        holm_cell = {True: "yes", False: "no"}.get(c.get("resolved_holm"), "-")
         lines.append(
             f"| {c['a']} - {c['b']} | {c['difference'] * 100:+.1f} [{lo * 100:+.1f}, "
-            f"{hi * 100:+.1f}] | {'yes' if c['resolved'] else 'no'} | {boot} |"
+            f"{hi * 100:+.1f}] | {'yes' if c['resolved'] else 'no'} | {holm_cell} | {boot} |"
         )
     priors = {
         name: r["priors"] for name, r in rows.items() if any(p is not None for p in r["priors"])

@@ -25,6 +25,7 @@ __all__ = [
     "difference_interval",
     "difference_record",
     "drop_difference_interval",
+    "holm",
     "is_resolved",
     "ratio_interval",
     "seed_layout_bootstrap",
@@ -177,3 +178,26 @@ def ratio_interval(k1: int, n1: int, k0: int, n0: int, *, z: float = Z95) -> tup
     ratio = (k1 / n1) / (k0 / n0)
     se = math.sqrt((1 - k1 / n1) / k1 + (1 - k0 / n0) / k0)
     return (ratio * math.exp(-z * se), ratio * math.exp(z * se))
+
+
+def holm(differences: Sequence[dict[str, Any]], *, alpha: float = 0.05) -> list[bool]:
+    """Holm's step-down rule over several stored differences
+    (:func:`difference_record`): which stay resolved when all of them are read from one table.
+
+    Each difference's two-sided p-value comes from the normal approximation its 95% interval
+    implies (standard error: the interval's half-width / 1.96); sorted by p, the ``i``-th
+    smallest (from 0) is resolved while every smaller one was and ``p <= alpha / (m - i)``.
+    """
+    pvalues = []
+    for d in differences:
+        low, high = d["ci95"]
+        se = (high - low) / (2 * Z95)
+        z = abs(d["difference"]) / se if se > 0 else math.inf
+        pvalues.append(math.erfc(z / math.sqrt(2)))
+    m = len(pvalues)
+    resolved = [False] * m
+    for rank, i in enumerate(sorted(range(m), key=lambda j: pvalues[j])):
+        if pvalues[i] > alpha / (m - rank):
+            break
+        resolved[i] = True
+    return resolved

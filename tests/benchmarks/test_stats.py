@@ -116,3 +116,16 @@ def test_seed_bootstrap_refuses_ragged_or_unpaired_outcomes():
         seed_layout_bootstrap([[True, False], [True]])
     with pytest.raises(ValueError, match="paired"):
         seed_layout_bootstrap([[True, False]], [[True, False, True]])
+
+
+def test_holm_keeps_only_what_survives_the_step_down():
+    from examples.benchmarks.stats import difference_record, holm
+
+    def diff(d, half):  # a difference with a symmetric 95% interval of this half-width
+        return difference_record(d, d - half, d + half)
+
+    far, near, none = diff(0.30, 0.10), diff(0.11, 0.10), diff(0.0, 0.10)
+    assert [x["resolved"] for x in (far, near, none)] == [True, True, False]
+    assert holm([far, near, none]) == [True, False, False]  # near's p (0.03) > 0.05 / 2
+    assert holm([near]) == [True]  # alone it stays resolved
+    assert holm([]) == []
