@@ -41,6 +41,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from geometry.layers.masking import zero_masked
 from geometry.layers.shapes import check_shape
 
 __all__ = [
@@ -286,12 +287,10 @@ def expand_mask(mask: Tensor | None, like: Tensor, name: str = "mask") -> Tensor
 
 
 def _zero_masked(mask: Tensor | None, *xs: Tensor) -> tuple[Tensor, ...]:
-    """Replace padded entries by 0 *before* any arithmetic, so that inf/NaN there reach
-    neither the loss nor the gradient (``where`` after the arithmetic would still give
-    ``NaN * 0`` gradients)."""
-    if mask is None:
-        return xs
-    return tuple(torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device)) for x in xs)
+    """Replace padded entries by 0 *before* any arithmetic (:func:`geometry.layers.zero_masked`),
+    so that inf/NaN there reach neither the loss nor the gradient (``where`` after the
+    arithmetic would still give ``NaN * 0`` gradients)."""
+    return tuple(zero_masked(x, mask) for x in xs)
 
 
 def _reduce(err: Tensor, mask: Tensor | None, reduction: str) -> Tensor:

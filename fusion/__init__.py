@@ -4,7 +4,7 @@ Imports only torch, einops and the shared ``geometry`` helpers; Hugging Face mod
 caller's (see :func:`fusion.select_hidden_states`).
 """
 
-from fusion.baselines import ConcatFusion, QFormerFusion, concat_masks
+from fusion.baselines import ConcatFusion, QFormerFusion
 from fusion.cross_attention import CrossAttentionFusion
 from fusion.layers import ActionQueries, HiddenStateSelector, select_hidden_states
 
@@ -14,6 +14,5 @@ __all__ = [
     "CrossAttentionFusion",
     "HiddenStateSelector",
     "QFormerFusion",
-    "concat_masks",
     "select_hidden_states",
 ]

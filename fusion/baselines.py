@@ -24,10 +24,10 @@ import torch
 from torch import Tensor, nn
 
 from geometry.io.checkpoint import PretrainedMixin
-from geometry.layers import FeedForward, MultiHeadAttention, zero_masked
+from geometry.layers import FeedForward, MultiHeadAttention, concat_masks, zero_masked
 from geometry.layers.shapes import check_floating, check_mask, check_shape
 
-__all__ = ["ConcatFusion", "QFormerFusion", "concat_masks"]
+__all__ = ["ConcatFusion", "QFormerFusion"]
 
 
 def _check_inputs(
@@ -51,27 +51,13 @@ def _check_inputs(
     return zero_masked(semantic, semantic_mask), zero_masked(spatial, spatial_mask), dims
 
 
-def concat_masks(
+def _joined(
     semantic_mask: Tensor | None, spatial_mask: Tensor | None, length: int, size: int
 ) -> Tensor | None:
-    """Mask ``[B, L + S]`` of a token concatenation, or None when both masks are None.
-
-    Args:
-        semantic_mask: ``[B, L]`` bool or None (all valid).
-        spatial_mask: ``[B, S]`` bool or None (all valid).
-        length: ``L``, used when ``semantic_mask`` is None.
-        size: ``S``, used when ``spatial_mask`` is None.
-    """
-    if semantic_mask is None and spatial_mask is None:
-        return None
+    """``[B, L + S]`` mask of ``[semantic ; spatial]`` (:func:`geometry.layers.concat_masks`)."""
     ref = semantic_mask if semantic_mask is not None else spatial_mask
-    assert ref is not None
-    batch = ref.shape[0]
-    if semantic_mask is None:
-        semantic_mask = torch.ones(batch, length, dtype=torch.bool, device=ref.device)
-    if spatial_mask is None:
-        spatial_mask = torch.ones(batch, size, dtype=torch.bool, device=ref.device)
-    return torch.cat([semantic_mask, spatial_mask], dim=1)
+    batch, device = (0, None) if ref is None else (ref.shape[0], ref.device)
+    return concat_masks((semantic_mask, spatial_mask), (length, size), batch=batch, device=device)
 
 
 class ConcatFusion(PretrainedMixin, nn.Module):
@@ -103,7 +89,7 @@ class ConcatFusion(PretrainedMixin, nn.Module):
     ) -> Tensor:
         """The ``[B, L + S]`` bool mask of :meth:`forward`'s output (True = valid)."""
         batch, length, size = semantic.shape[0], semantic.shape[1], spatial.shape[1]
-        mask = concat_masks(semantic_mask, spatial_mask, length, size)
+        mask = _joined(semantic_mask, spatial_mask, length, size)
         if mask is None:
             return torch.ones(batch, length + size, dtype=torch.bool, device=semantic.device)
         return mask
@@ -136,7 +122,7 @@ class ConcatFusion(PretrainedMixin, nn.Module):
             spatial_proj=self.proj_spatial,
         )
         tokens = torch.cat([self.proj_semantic(semantic), self.proj_spatial(spatial)], dim=1)
-        mask = concat_masks(semantic_mask, spatial_mask, dims["L"], dims["S"])
+        mask = _joined(semantic_mask, spatial_mask, dims["L"], dims["S"])
         return zero_masked(tokens, mask)  # padded rows: zeros, not the projection bias
 
 
@@ -270,7 +256,7 @@ class QFormerFusion(PretrainedMixin, nn.Module):
             ],
             dim=1,
         )
-        mask = concat_masks(semantic_mask, spatial_mask, dims["L"], dims["S"])
+        mask = _joined(semantic_mask, spatial_mask, dims["L"], dims["S"])
         queries = self.queries.expand(dims["B"], -1, -1)
         for block in self.blocks:
             queries = block(queries, context, context_mask=mask)

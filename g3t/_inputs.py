@@ -16,7 +16,7 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor
 
-from geometry.layers.masking import zero_masked
+from geometry.layers.masking import concat_masks, zero_masked
 from geometry.layers.shapes import check_floating, check_mask, check_shape
 
 ViewLatents = Tensor | Sequence[Tensor]
@@ -107,7 +107,7 @@ def joint_mask(
     """
     tokens = None if view_mask is None else repeat(view_mask, "b v -> b (v m)", m=num_latent)
     sizes = (num_vggt, num_views * num_latent)
-    return concat_mask(vggt_mask, tokens, batch=batch, sizes=sizes, device=device)
+    return concat_masks((vggt_mask, tokens), sizes, batch=batch, device=device)
 
 
 def latent_mask(view_mask: Tensor | None, num_latent: int) -> Tensor | None:
@@ -115,19 +115,6 @@ def latent_mask(view_mask: Tensor | None, num_latent: int) -> Tensor | None:
     if view_mask is None:
         return None
     return repeat(view_mask.any(dim=1), "b -> b m", m=num_latent)
-
-
-def concat_mask(
-    first: Tensor | None, second: Tensor | None, *, batch: int, sizes: tuple[int, int], device
-) -> Tensor | None:
-    """``[B, n1 + n2]`` from two token masks ``[B, n1]``, ``[B, n2]`` (``None`` = all valid)."""
-    if first is None and second is None:
-        return None
-    first = torch.ones(batch, sizes[0], dtype=torch.bool, device=device) if first is None else first
-    second = (
-        torch.ones(batch, sizes[1], dtype=torch.bool, device=device) if second is None else second
-    )
-    return torch.cat([first, second], dim=1)
 
 
 def cat_tokens(vggt: Tensor, views: Tensor) -> Tensor:

@@ -30,7 +30,7 @@ import torch
 from einops import rearrange, repeat
 from torch import Tensor, nn
 
-from g3t._inputs import FuserInputs, ViewLatents, check_fuser_inputs, concat_mask, latent_mask
+from g3t._inputs import FuserInputs, ViewLatents, check_fuser_inputs, latent_mask
 from g3t.alignment import CrossViewAlignment
 from g3t.blocks import CrossAttentionBlock
 from g3t.embeddings import InputEmbedding
@@ -39,7 +39,7 @@ from g3t.model import G3TOutput
 from g3t.options import BlockOptions, EmbeddingOptions, upgrade_flat_options
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
-from geometry.layers.masking import zero_masked
+from geometry.layers.masking import concat_masks, zero_masked
 
 __all__ = [
     "BASELINES",
@@ -128,7 +128,7 @@ class _Fuser(PretrainedMixin, nn.Module):
         self, vggt: Tensor, fused: Tensor, vggt_mask: Tensor | None, z_mask: Tensor | None
     ) -> Tensor:
         b, n, m = vggt.shape[0], vggt.shape[1], fused.shape[1]
-        mask = concat_mask(vggt_mask, z_mask, batch=b, sizes=(n, m), device=vggt.device)
+        mask = concat_masks((vggt_mask, z_mask), batch=b, sizes=(n, m), device=vggt.device)
         return zero_masked(torch.cat([vggt, fused], dim=1), mask)
 
     def forward(
@@ -171,7 +171,7 @@ class _Fuser(PretrainedMixin, nn.Module):
         fused = mix_views(gate, z)
         z_mask = latent_mask(inp.view_mask, m)
         tokens = self._refine(v, fused, inp.vggt_mask, z_mask)
-        mask = concat_mask(inp.vggt_mask, z_mask, batch=b, sizes=(n, m), device=v.device)
+        mask = concat_masks((inp.vggt_mask, z_mask), batch=b, sizes=(n, m), device=v.device)
         return G3TOutput(tokens, gate, v, z, fused, mask)
 
 

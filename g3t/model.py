@@ -23,12 +23,13 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from g3t._inputs import ViewLatents, check_fuser_inputs, concat_mask, latent_mask
+from g3t._inputs import ViewLatents, check_fuser_inputs, latent_mask
 from g3t.alignment import CrossViewAlignment
 from g3t.gating import AdaptiveViewGate
 from g3t.options import BlockOptions, EmbeddingOptions, upgrade_flat_options
 from g3t.refinement import ConsistencyRefinement
 from geometry.io.checkpoint import PretrainedMixin
+from geometry.layers.masking import concat_masks
 
 __all__ = ["G3T", "G3TOutput"]
 
@@ -175,5 +176,5 @@ class G3T(PretrainedMixin, nn.Module):
         z_fused, gate = self.gate(z, view_mask=inp.view_mask)
         z_mask = latent_mask(inp.view_mask, m)
         tokens = self.refinement(phi_v, z_fused, vggt_mask=inp.vggt_mask, latent_mask=z_mask)
-        mask = concat_mask(inp.vggt_mask, z_mask, batch=b, sizes=(n, m), device=tokens.device)
+        mask = concat_masks((inp.vggt_mask, z_mask), batch=b, sizes=(n, m), device=tokens.device)
         return G3TOutput(tokens, gate, phi_v, z, z_fused, mask)

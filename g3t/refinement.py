@@ -17,10 +17,9 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from g3t._inputs import concat_mask
 from g3t.blocks import SelfAttentionBlock
 from g3t.options import BlockOptions
-from geometry.layers.masking import zero_masked
+from geometry.layers.masking import concat_masks, zero_masked
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = ["ConsistencyRefinement"]
@@ -74,9 +73,8 @@ class ConsistencyRefinement(nn.Module):
             check_mask("vggt_mask", vggt_mask, ("B", "N"), dims)
         if latent_mask is not None:
             check_mask("latent_mask", latent_mask, ("B", "M"), dims)
-        mask = concat_mask(
-            vggt_mask,
-            latent_mask,
+        mask = concat_masks(
+            (vggt_mask, latent_mask),
             batch=dims["B"],
             sizes=(dims["N"], dims["M"]),
             device=vggt_tokens.device,

@@ -3,7 +3,7 @@ the masking rule and shape checks."""
 
 from geometry.layers.attention import MultiHeadAttention, attention
 from geometry.layers.feedforward import FeedForward
-from geometry.layers.masking import zero_masked, zero_rows_without_keys
+from geometry.layers.masking import concat_masks, zero_masked, zero_rows_without_keys
 from geometry.layers.shapes import check_mask, check_shape
 
 __all__ = [
@@ -12,6 +12,7 @@ __all__ = [
     "attention",
     "check_mask",
     "check_shape",
+    "concat_masks",
     "zero_masked",
     "zero_rows_without_keys",
 ]

@@ -8,10 +8,12 @@ zeros (:func:`zero_rows_without_keys`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor
 
-__all__ = ["zero_masked", "zero_rows_without_keys"]
+__all__ = ["concat_masks", "zero_masked", "zero_rows_without_keys"]
 
 
 def zero_masked(x: Tensor, mask: Tensor | None) -> Tensor:
@@ -37,3 +39,32 @@ def zero_rows_without_keys(out: Tensor, key_mask: Tensor | None) -> Tensor:
     if key_mask is None:
         return out
     return zero_masked(out, key_mask.any(dim=-1))
+
+
+def concat_masks(
+    masks: Sequence[Tensor | None],
+    sizes: Sequence[int],
+    *,
+    batch: int,
+    device: torch.device | str | None = None,
+) -> Tensor | None:
+    """The mask ``[B, n_1 + ... + n_k]`` of a concatenation of token sequences along tokens.
+
+    Args:
+        masks: each ``[B, n_i]`` bool, or None for a sequence whose tokens are all valid.
+        sizes: ``n_i`` of each sequence (read for the None masks).
+        batch: ``B``.
+        device: where the all-valid parts are made.
+
+    Returns:
+        None when every mask is None (no masking), else the joined mask.
+    """
+    if len(masks) != len(sizes):
+        raise ValueError(f"concat_masks needs one size per mask; got {len(masks)} and {len(sizes)}")
+    if all(m is None for m in masks):
+        return None
+    parts = [
+        torch.ones(batch, n, dtype=torch.bool, device=device) if m is None else m
+        for m, n in zip(masks, sizes, strict=True)
+    ]
+    return torch.cat(parts, dim=1)

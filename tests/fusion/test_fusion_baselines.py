@@ -10,7 +10,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 from safetensors.torch import load_file
 
-from fusion import ConcatFusion, QFormerFusion, concat_masks
+from fusion import ConcatFusion, QFormerFusion
+from geometry.layers import concat_masks
 from tests.fusion._helpers import assert_masked_values_unseen, dtype_error
 
 
@@ -35,7 +36,7 @@ def test_concat_masks_padded_rows():
     assert mask.shape == (2, 7) and mask[:, :3].all()
     assert torch.equal(mask[:, 3:], spatial_mask)
     assert torch.equal(out[~mask], torch.zeros(2, 6))
-    assert concat_masks(None, None, 3, 4) is None
+    assert concat_masks((None, None), (3, 4), batch=2) is None
     with pytest.raises(ValueError, match="spatial must be"):
         module(semantic, torch.randn(2, 4, 5))
 

@@ -125,3 +125,17 @@ def test_multihead_cross_attention_parity_and_kv_reuse():
         mha(torch.randn(2, 3, 7), ctx)
     with pytest.raises(ValueError, match="either context or kv"):
         mha(x, ctx, kv=mha.project_kv(ctx))
+
+
+def test_concat_masks_joins_along_tokens_and_fills_missing_ones_as_valid():
+    from geometry.layers import concat_masks
+
+    first = torch.tensor([[True, False], [False, True]])
+    joined = concat_masks((first, None, first[:, :1]), (2, 3, 1), batch=2)
+    assert joined.tolist() == [
+        [True, False, True, True, True, True],
+        [False, True] + [True] * 3 + [False],
+    ]
+    assert concat_masks((None, None), (2, 3), batch=2) is None
+    with pytest.raises(ValueError, match="one size per mask"):
+        concat_masks((first,), (2, 3), batch=2)
