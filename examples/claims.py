@@ -85,12 +85,31 @@ def _trained_states(report: dict[str, Any]) -> str:
     return f"trained_states_evaluated {count} of {report['trials']}"
 
 
+_MAIN = "docs/results/metaworld/report.json"
+_MAIN_EVAL = "docs/results/metaworld/eval.json"
 _LADDER = "docs/results/ablation_priors_seeds/results.json"
 _ROBUST = "docs/results/robustness_prior_brightness/results.json"
 _LIBERO = "docs/results/libero_policy/steps8000_all50_eval_standard/eval.json"
 _LIBERO_HELDOUT = "docs/results/libero_policy/steps4000_eval_heldout_pooled/eval.json"
 
+
+def _wilson(report: dict[str, Any]) -> list[float]:
+    from examples.benchmarks.stats import wilson_interval
+
+    k = sum(sum(t["successes"]) for t in report["tasks"].values())
+    n = sum(len(t["successes"]) for t in report["tasks"].values())
+    return list(wilson_interval(k, n))
+
+
 CLAIMS: tuple[Claim, ...] = (
+    Claim("the full model on all of MT10", _MAIN, lambda r: r["mean_success_rate"]),
+    Claim("the full model on all of MT10", _MAIN_EVAL, _wilson, interval),
+    Claim(
+        "the full model on all of MT10",
+        _MAIN,
+        lambda r: r["trained_states_evaluated"],
+        lambda n: f"trained_states_evaluated {n}",
+    ),
     *(
         Claim("each rung of the paper's ladder", _LADDER, lambda r, n=name: _rows(r)[n]["rate"])
         for name in ("baseline", "tokens", "g3t_velocity", "full")
