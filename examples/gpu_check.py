@@ -33,8 +33,9 @@ import torch.distributed as dist
 
 from aml import AMLHead
 from examples.devices import autocast, ddp_backend, to_device
-from examples.features import TrainingSet, instruction_texts
-from examples.policy import TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
+from examples.policies.multiview.configuration import TINY_POLICY, PolicyConfig
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train.features import TrainingSet, instruction_texts
 from g3t import G3T
 from geometry.io.atomic import write_json
 
@@ -138,7 +139,7 @@ def g3t_parity(*, device: torch.device | str, seed: int = 0) -> dict[str, Any]:
 
 def tiny_run(run: Path, *, frames: int = 24, seed: int = 0) -> Path:
     """A prepared run folder (``init_policy``, ``training_set``) of a tiny random policy."""
-    from examples.run_inputs import save_training_set
+    from examples.train.run_inputs import save_training_set
 
     policy = MultiViewVLAPolicy(**asdict(PolicyConfig(**TINY_POLICY)))
     cfg = policy.cfg
@@ -175,8 +176,8 @@ def tiny_run(run: Path, *, frames: int = 24, seed: int = 0) -> Path:
 
 def train_check(*, device: torch.device | str, root: Path, steps: int = 3) -> dict[str, Any]:
     """``steps`` training steps of the tiny policy on ``device`` and on CPU; their losses."""
-    from examples.run_inputs import load_run_inputs
-    from examples.train import TrainConfig, Trainer
+    from examples.train.run_inputs import load_run_inputs
+    from examples.train.trainer import TrainConfig, Trainer
 
     losses = {}
     for name, where in (("cpu", "cpu"), ("device", device)):
@@ -214,7 +215,7 @@ def torchrun_check(*, nproc: int, root: Path, device: str = "cuda") -> dict[str,
     """``examples.train`` under ``torchrun --nproc_per_node nproc`` (skipped below 2)."""
     if nproc < 2:
         return {"skipped": f"{nproc} GPU: torchrun needs two or more", "ok": True}
-    from examples.checkpoint import latest_checkpoint
+    from examples.train.checkpoint import latest_checkpoint
     from geometry.io.atomic import read_json
 
     run = tiny_run(root / "torchrun")

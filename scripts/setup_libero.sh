@@ -35,7 +35,7 @@ fi
 "$venv/bin/python" -m pip check
 # robosuite compiles its controllers with numba on first use, into a cache in its package
 # folder: compile them now, once, rather than in the first episode of every new environment.
-PYTHONPATH=. "$venv/bin/python" -m examples.libero.smoke --warm-up
+PYTHONPATH=. "$venv/bin/python" -m examples.envs.libero.smoke --warm-up
 rm -f "$venv"/.installed-*
 touch "$stamp"
 echo "setup_libero: done in $SECONDS s"

@@ -1,7 +1,7 @@
 import os
 
 # MuJoCo picks its GL backend when it is first imported; a test that imports metaworld before
-# examples.metaworld.env.import_mujoco would otherwise leave the worker on a backend that
+# examples.envs.metaworld.env.import_mujoco would otherwise leave the worker on a backend that
 # cannot render headless. The suite renders through EGL, as scripts/main.sh does.
 os.environ.setdefault("MUJOCO_GL", "egl")
 

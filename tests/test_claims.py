@@ -1,10 +1,10 @@
-"""The README's headline figures agree with their results files (examples.claims)."""
+"""The README's headline figures agree with their results files (examples.studies.claims)."""
 
 from pathlib import Path
 
 import pytest
 
-from examples.claims import CLAIMS, check, readme_rows
+from examples.studies.claims import CLAIMS, check, readme_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()

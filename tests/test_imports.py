@@ -60,9 +60,9 @@ def loaded_by(targets) -> dict:
 
 def test_packages_import_light_and_only_geometry():
     # the last target is a control: the checker must see what a heavy import loads
-    found = loaded_by([*ALLOWED, "examples.encoders"])
+    found = loaded_by([*ALLOWED, "examples.policies.multiview.encoders"])
     for target, allowed in ALLOWED.items():
         assert found[target]["heavy"] == [], (target, found[target])
         assert set(found[target]["project"]) <= allowed, (target, found[target])
-    assert {"timm", "examples"} <= set(found["examples.encoders"]["heavy"])
-    assert {"examples", "geometry"} <= set(found["examples.encoders"]["project"])
+    assert {"timm", "examples"} <= set(found["examples.policies.multiview.encoders"]["heavy"])
+    assert {"examples", "geometry"} <= set(found["examples.policies.multiview.encoders"]["project"])

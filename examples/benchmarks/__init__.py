@@ -1,1 +1,2 @@
-"""Benchmarks and studies: each prints a table and writes JSON and a plot (see :mod:`.common`)."""
+"""Speed and memory benchmarks: each prints a table and writes JSON and a plot
+(:mod:`examples.harness`). The paper's claims are measured in :mod:`examples.studies`."""

@@ -28,7 +28,7 @@ import torch
 
 from aml import PRESETS, AMLHead
 from aml.sampling import euler_sample, time_grid
-from examples.benchmarks.common import finish, matmul_gflops, parser, start, synchronize
+from examples.harness import finish, matmul_gflops, parser, start, synchronize
 
 DTYPES = ("float32", "bfloat16")
 #: float32; bf16 autocast over float32 weights; bf16 weights (``head.to(torch.bfloat16)``)

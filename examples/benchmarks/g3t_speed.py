@@ -43,7 +43,7 @@ from pathlib import Path
 import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
-from examples.benchmarks.common import finish, matmul_gflops, parser, start, synchronize
+from examples.harness import finish, matmul_gflops, parser, start, synchronize
 from g3t import G3T
 
 DTYPES = ("float32", "bfloat16")

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from examples.benchmarks.common import finish, parser, start
+from examples.harness import finish, parser, start
 
 PACKAGES = ("aml", "g3t", "fusion", "geometry")
 

@@ -1,7 +1,7 @@
 """The LIBERO renderer: decimated render-only model against the simulator's full meshes.
 
 For a task's init state (after the expert's settling steps), renders the four views and the
-main depth with :class:`examples.libero.render.LiberoRenderer` at the decimation budget and
+main depth with :class:`examples.envs.libero.render.LiberoRenderer` at the decimation budget and
 with every mesh kept, and reports the milliseconds per frame (four views + depth, and main +
 wrist alone), the faces drawn and the mean absolute pixel difference per view (grey levels of
 255) and depth difference (mm). Runs in the LIBERO environment (``.venv-libero``).
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from examples.benchmarks.common import finish, parser, start
+from examples.harness import finish, parser, start
 
 VIEWS = ("main", "wrist", "left", "right")
 
@@ -41,8 +41,8 @@ def _time(renderer: Any, views: tuple[str, ...], frames: int) -> float:
 
 
 def measure(spec: str, frames: int, rig: Any) -> tuple[dict[str, Any], np.ndarray]:
-    from examples.libero.env import LiberoEnv
-    from examples.libero.render import LiberoCameras, LiberoRenderer
+    from examples.envs.libero.env import LiberoEnv
+    from examples.envs.libero.render import LiberoCameras, LiberoRenderer
 
     suite, task = spec.split(":")
     env = LiberoEnv(suite, int(task))
@@ -91,7 +91,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from examples.libero.render import LiberoCameras
+    from examples.envs.libero.render import LiberoCameras
 
     args = build_parser().parse_args(argv)
     if args.quick:

@@ -1,6 +1,6 @@
 """AdamW's step on the main job's policy: torch's three implementations, timed and compared.
 
-The training loop (:class:`examples.train.Trainer`) steps AdamW over the policy's trainable
+The training loop (:class:`examples.train.trainer.Trainer`) steps AdamW over the policy's trainable
 parameters (191 tensors, 2.9 M values at the main job's size) once per training step. torch
 has three implementations of that step: a Python loop over the tensors (its default on CPU),
 ``foreach`` (one multi-tensor call per operation) and ``fused`` (one kernel for the whole
@@ -24,9 +24,9 @@ from typing import Any
 
 import torch
 
-from examples.benchmarks.common import finish, parser, start
 from examples.benchmarks.policy_speed import policy_config, random_policy
-from examples.train import adamw_implementation
+from examples.harness import finish, parser, start
+from examples.train.trainer import adamw_implementation
 
 __all__ = ["IMPLEMENTATIONS", "main", "run"]
 

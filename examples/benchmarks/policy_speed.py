@@ -1,13 +1,14 @@
 """Policy speed: training throughput per path, the batch-1 action chunk by stage, step memory.
 
-The policy is the main job's: the :class:`~examples.policy.PolicyConfig` that
+The policy is the main job's: the :class:`~examples.policies.multiview.configuration.PolicyConfig`
+that
 ``examples.pipeline`` prepares by default (geometry ``"g3t"``, prediction ``"action"``,
 ``view_source="learned"`` (``--view-source rendered``: the oracle), horizon 16, the
 instruction tokenizer's vocabulary, the MT10 tasks,
 the config's image size), with random weights; the data are random tensors of the training
 set's shapes and dtypes (uint8 images, float16 cached frozen features), so no simulator runs.
 
-Training: ``examples.train.Trainer.train_step`` (batch drawing with augmentation, forward,
+Training: ``examples.train.trainer.Trainer.train_step`` (batch drawing with augmentation, forward,
 backward, gradient clipping, AdamW) at the pipeline's batch size, for each path in ``--paths``:
 ``float32`` (today's default), ``bf16`` (CPU autocast, the ``--bf16`` flag), ``bf16_math``
 (autocast with the math attention kernel instead of the fused one), ``compile``
@@ -22,7 +23,8 @@ rank, spawned fresh; compared with one process on ``--threads`` threads (samples
 count every rank's samples).
 
 Batch-1 action chunk (the control loop's budget): the stages of
-:meth:`~examples.policy.MultiViewVLAPolicy.predict_action_chunk` timed one after another with
+:meth:`~examples.policies.multiview.modeling.MultiViewVLAPolicy.predict_action_chunk` timed one
+after another with
 no cached features (as in closed loop): semantic encoder, frozen DepthViT, the view source
 (autoencoder of the rendered side views, or the synthesiser), G3T, fusion, then the AML head:
 its context projection (``head_setup``) and each denoising step (``step_k``, timed by hooks on
@@ -55,19 +57,19 @@ from typing import Any
 import torch
 import torch.multiprocessing as mp
 
-from examples.benchmarks.common import finish, parser, start
 from examples.benchmarks.g3t_speed import peak_step_memory
-from examples.features import TrainingSet, instruction_table
-from examples.metaworld.dataset import InstructionTokenizer
-from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10
-from examples.policy import (
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld.tasks import DEFAULT_TASKS, TASKS_MT10
+from examples.harness import finish, parser, start
+from examples.policies.multiview.configuration import (
     IMAGE_VIEWS,
     SIDE_VIEWS,
     TINY_POLICY,
-    MultiViewVLAPolicy,
     PolicyConfig,
 )
-from examples.train import TrainConfig, Trainer
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train.features import TrainingSet, instruction_table
+from examples.train.trainer import TrainConfig, Trainer
 
 PATHS = ("float32", "bf16", "bf16_math", "compile", "compile_bf16")
 STAGES = ("semantic", "geometry_encoder", "view_source", "g3t", "fusion", "head_setup")

@@ -4,7 +4,7 @@
 downloads, one stage after another:
 
 1. **collect**: scripted-expert demonstrations on the default tasks
-   (``examples.metaworld.collect``);
+   (``examples.envs.metaworld.collect``);
 2. **prepare**: normalisation statistics and tokenizer, the frozen encoders (the depth ViT as
    VGGT stand-in, the image autoencoder as VAE stand-in), their features cached per frame
    (:mod:`examples.pipeline.prepare`);
@@ -12,8 +12,9 @@ downloads, one stage after another:
    processes, one per GPU on CUDA) or a ``--minutes`` budget, resuming from the newest intact
    checkpoint;
 4. **export**: ``RUN/policy`` from the final checkpoint, EMA weights when EMA was on
-   (:func:`examples.export.export_policy`);
-5. **evaluate**: closed loop on layouts never seen in training (``examples.evaluate``), with the
+   (:func:`examples.train.export.export_policy`);
+5. **evaluate**: closed loop on layouts never seen in training (``examples.eval.metaworld``), with
+the
    per-task table, JSON and GIFs in ``RUN/eval``;
 6. **report**: ``RUN/report.json``.
 

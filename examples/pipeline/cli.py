@@ -12,9 +12,9 @@ from typing import Any
 
 import torch
 
+from examples.datasets.lerobot import parse_cameras
 from examples.devices import cpu_threads, default_device, device_arg
-from examples.lerobot import parse_cameras
-from examples.metaworld.env import DEFAULT_TASKS, TASKS_MT10, expand_tasks
+from examples.envs.metaworld.tasks import DEFAULT_TASKS, TASKS_MT10, expand_tasks
 from examples.pipeline.prepare import (
     MAIN_JOB_PRETRAIN_STEPS,
     add_pretrain_arguments,
@@ -31,8 +31,8 @@ from examples.pipeline.stages import (
     report_stage,
     train_stage,
 )
-from examples.policy import FUSERS, OBJECT_GOAL_DIMS
-from examples.train import TrainConfig
+from examples.policies.multiview.configuration import FUSERS, OBJECT_GOAL_DIMS
+from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
 
 __all__ = ["STAGES", "build_parser", "main"]
@@ -109,13 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="train from this LeRobotDataset v3 folder instead of collecting: it is imported "
-        "into --data (examples.lerobot); its frozen priors come from --frozen-from",
+        "into --data (examples.datasets.lerobot); its frozen priors come from --frozen-from",
     )
     add(
         "--collected",
         action="store_true",
         help="--data already holds a finished collection (e.g. python -m "
-        "examples.libero.collect): train on it as it is, collect nothing",
+        "examples.envs.libero.collect): train on it as it is, collect nothing",
     )
     add(
         "--camera",
@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if last >= STAGES.index("evaluate") and not _simulated(args.data):
         _log(
             f"[evaluate] skipped: {args.data} holds no Meta-World tasks to run in the simulator"
-            " (LIBERO: python -m examples.libero.evaluate in .venv-libero)"
+            " (LIBERO: python -m examples.eval.libero in .venv-libero)"
         )
     elif last >= STAGES.index("evaluate"):
         episodes, out = args.eval_episodes, args.run / "eval"

@@ -1,7 +1,7 @@
 """The prepare stage: normalisation statistics, tokenizer, frozen encoders, feature cache.
 
 From the demonstrations in ``DATA`` it writes the run inputs that training reads
-(:mod:`examples.run_inputs`): ``RUN/init_policy`` with the pre-trained, frozen encoders,
+(:mod:`examples.train.run_inputs`): ``RUN/init_policy`` with the pre-trained, frozen encoders,
 ``RUN/training_set.safetensors`` with every frame's tensors and cached features, and last
 ``RUN/prepared.json``, whose presence marks the stage done. Until then ``RUN/pretrain_state``
 holds the frozen priors' training loops at their last saved step, so a prepare that was killed
@@ -23,14 +23,21 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from examples.encoders import train_autoencoder, train_depth_encoder
-from examples.features import build_training_set, resize_images
-from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer, compute_stats
-from examples.metaworld.env import VIEWS
-from examples.policy import MultiViewVLAPolicy, PolicyConfig
-from examples.run_inputs import save_training_set
-from examples.splits import episode_state
-from examples.synthesizer import encode_side_views, evaluate_synthesizer, train_synthesizer
+from examples.datasets.chunks import ChunkDataset, compute_stats
+from examples.datasets.splits import episode_state
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld.tasks import VIEWS
+from examples.policies.multiview.configuration import PolicyConfig
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.policies.multiview.synthesizer import encode_side_views
+from examples.train.features import build_training_set, resize_images
+from examples.train.pretrain import (
+    evaluate_synthesizer,
+    train_autoencoder,
+    train_depth_encoder,
+    train_synthesizer,
+)
+from examples.train.run_inputs import save_training_set
 from geometry.io.atomic import read_json, write_json
 from geometry.io.digest import weights_fingerprint
 
@@ -61,7 +68,8 @@ def prepare(
     Args:
         data: a collection folder (``manifest.json`` and episodes).
         run: the run folder.
-        overrides: :class:`~examples.policy.PolicyConfig` fields (geometry, prediction, ...).
+        overrides: :class:`~examples.policies.multiview.configuration.PolicyConfig` fields
+        (geometry, prediction, ...).
         horizon: the action chunk ``H``.
         encoder_seconds: the depth encoder's pre-training budget.
         autoencoder_seconds: the image autoencoder's.
@@ -75,8 +83,8 @@ def prepare(
             their trained parts share the same frozen priors. It must hold every frozen module
             this run's configuration needs, of the same shapes.
         brightness_levels: factors besides 1 at which the frozen features are cached as well
-            (:func:`examples.features.build_training_set`), for training with
-            :attr:`examples.train.TrainConfig.prior_brightness`.
+            (:func:`examples.train.features.build_training_set`), for training with
+            :attr:`examples.train.trainer.TrainConfig.prior_brightness`.
         log: progress lines.
 
     Raises:
@@ -187,7 +195,8 @@ def prepare(
 
 
 def trained_states(entries: Sequence[dict[str, Any]]) -> dict[str, list[str]]:
-    """The states (:func:`examples.splits.episode_state`) the demonstrations ``entries`` start
+    """The states (:func:`examples.datasets.splits.episode_state`) the demonstrations ``entries``
+    start
     from, per task; empty when an entry names none (data imported from elsewhere)."""
     states: dict[str, list[str]] = {}
     try:
@@ -393,7 +402,7 @@ def pretrain_frozen_encoders(
         steps: step budgets in the same order; when given they replace ``seconds`` (which
             are then unbounded), so the result does not depend on the machine's speed.
         state_dir: where each module's training loop keeps its resumable state
-            (``STATE_DIR/<module>``, :func:`examples.encoders.fit_with_budget`), so that a
+            (``STATE_DIR/<module>``, :func:`examples.train.pretrain.fit_with_budget`), so that a
             killed pre-training continues from its last saved step; ``None`` keeps nothing.
         log: progress lines.
 

@@ -15,14 +15,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from examples import train as tr
-from examples.checkpoint import STATE_JSON, latest_checkpoint
-from examples.evaluate import evaluate
-from examples.export import export_policy, is_current_export
-from examples.metaworld.collect import collect
-from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-from examples.metaworld.env import MetaWorldCameras
-from examples.policy import MultiViewVLAPolicy
+from examples.datasets.chunks import Normalizer
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld.collect import collect
+from examples.envs.metaworld.env import MetaWorldCameras
+from examples.eval.metaworld import evaluate
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train import trainer as tr
+from examples.train.checkpoint import STATE_JSON, latest_checkpoint
+from examples.train.export import export_policy, is_current_export
 from geometry.io.atomic import read_json, write_json
 from geometry.io.digest import module_digest
 
@@ -69,7 +70,7 @@ def import_stage(
 ) -> dict[str, Any]:
     """The LeRobot v3 folder ``lerobot`` imported into the collection ``data`` (kept when
     ``data`` already holds an import of the same folder with the same cameras); its manifest."""
-    from examples.lerobot import import_lerobot
+    from examples.datasets.lerobot import import_lerobot
 
     manifest_path = Path(data) / "manifest.json"
     if manifest_path.exists():
@@ -113,7 +114,7 @@ def train_stage(
 ) -> Path:
     """Train (or resume) the policy of a prepared ``run`` on ``device``; returns the final
     checkpoint (``image_brightness``, ``prior_brightness``: those of
-    :class:`examples.train.TrainConfig`).
+    :class:`examples.train.trainer.TrainConfig`).
 
     ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
     process; on CUDA one GPU per process, ``cuda:LOCAL_RANK``), 1 in this process.

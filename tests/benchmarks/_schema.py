@@ -1,4 +1,4 @@
-"""The results-file schema every benchmark shares (examples.benchmarks.common)."""
+"""The results-file schema every benchmark shares (examples.harness)."""
 
 import json
 from pathlib import Path

@@ -18,7 +18,7 @@ import pytest
 @pytest.fixture(scope="session")
 def _quick_demonstrations(tmp_path_factory) -> Path:
     pytest.importorskip("metaworld")
-    from examples.benchmarks import ablation
+    from examples.studies import ablation
 
     out = tmp_path_factory.mktemp("quick_demonstrations")
     args = ablation.build_parser().parse_args(["--quick", "--out", str(out)])

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from examples.benchmarks import ablation
-from examples.benchmarks.stats import wilson_interval
+from examples.studies import ablation
+from examples.studies.stats import wilson_interval
 from tests.benchmarks._schema import check_document
 
 
@@ -27,7 +27,7 @@ def test_quick_run_and_resume(tmp_path, monkeypatch, quick_work):
         assert row["prediction"] == ablation.CONFIGS[name]["prediction"]
     # the frozen encoders are the donor's in every run
     runs = tmp_path / "work" / "runs"
-    from examples.policy import MultiViewVLAPolicy
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     full = MultiViewVLAPolicy.from_pretrained(runs / "full" / "seed0" / "policy")
     base = MultiViewVLAPolicy.from_pretrained(runs / "baseline" / "seed0" / "policy")
@@ -86,7 +86,7 @@ def test_quick_grid_evaluates_each_row_at_each_step_count(tmp_path, monkeypatch,
             for c in cell.values():
                 assert c["n"] == 2 and c["heldout_mse"] >= 0
     # the chunk-8 run really predicts 8 actions and executes 4
-    from examples.policy import MultiViewVLAPolicy
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     run = tmp_path / "work" / "runs" / "velocity_h8" / "seed0" / "policy"
     cfg = MultiViewVLAPolicy.from_pretrained(run).cfg
@@ -143,7 +143,7 @@ def test_grid_summary_reports_the_chunk_drop_per_prediction():
     # the velocity head loses 75 points more than AML; its interval is the MOVER one
     (contrast,) = s["drop_contrasts"]
     assert contrast["prediction"] == "velocity" and contrast["difference"] == pytest.approx(0.75)
-    from examples.benchmarks.stats import drop_difference_interval
+    from examples.studies.stats import drop_difference_interval
 
     ref = drop_difference_interval(((4, 4), (0, 4)), ((4, 4), (3, 4)))
     assert contrast["ci95"] == pytest.approx(list(ref[1:]))
@@ -198,9 +198,9 @@ def test_rows_name_real_prepare_and_training_options():
     (a misspelt one would fail only after an hour of study)."""
     import inspect
 
-    from examples.features import check_brightness_levels
     from examples.pipeline.prepare import prepare
     from examples.pipeline.stages import train_stage
+    from examples.train.features import check_brightness_levels
 
     for name, config in ablation.CONFIGS.items():
         for key, stage in (("prepare", prepare), ("train", train_stage)):
@@ -212,7 +212,7 @@ def test_rows_name_real_prepare_and_training_options():
 
 def test_every_ablation_fuser_has_a_row_that_builds_it():
     import g3t
-    from examples.policy import MultiViewVLAPolicy
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     assert set(ablation.FUSER_ROWS) == set(g3t.BASELINES)
     for name in ablation.FUSER_ROWS:
@@ -227,7 +227,7 @@ def test_every_rows_policy_options_make_a_valid_policy_config():
     with the auxiliary targets needs the data's state statistics: fields only)."""
     import dataclasses
 
-    from examples.policy import PolicyConfig
+    from examples.policies.multiview.configuration import PolicyConfig
 
     fields = {f.name for f in dataclasses.fields(PolicyConfig)}
     for name in ablation.CONFIGS:

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from examples.benchmarks import common
+from examples import harness as common
 
 
 def test_parser_shares_flag_names_and_the_output_folder():

@@ -1,7 +1,7 @@
 import pytest
 
-from examples.benchmarks import depth_probe
-from examples.encoders import DepthViT, ImageAutoencoder
+from examples.policies.multiview.encoders import DepthViT, ImageAutoencoder
+from examples.studies import depth_probe
 from tests.benchmarks._schema import check_document
 
 METRICS = ("abs_rel", "rmse", "delta1", "silog")

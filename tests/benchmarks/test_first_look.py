@@ -4,7 +4,7 @@ one a rollout takes."""
 import numpy as np
 import pytest
 
-from examples.benchmarks import first_look as fl
+from examples.studies import first_look as fl
 from tests.benchmarks._schema import check_document
 
 pytest.importorskip("metaworld")
@@ -45,10 +45,11 @@ def test_summarise_probe_errors_against_the_blind_guess():
 
 
 def test_the_first_action_is_the_rollouts(tmp_path):
-    from examples.evaluate import rollout
-    from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-    from examples.metaworld.env import MetaWorldCameras, make_env
-    from examples.policy import MultiViewVLAPolicy
+    from examples.datasets.chunks import Normalizer
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.envs.metaworld.env import MetaWorldCameras, make_env
+    from examples.eval.metaworld import rollout
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     policy = MultiViewVLAPolicy.from_pretrained(fl._quick_policy(tmp_path)).eval()
     looks = fl.first_looks(policy, "reach", [3, 4])

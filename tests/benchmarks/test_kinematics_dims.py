@@ -6,7 +6,7 @@ from einops import rearrange
 
 pytest.importorskip("pytorch_kinematics")
 
-from examples.benchmarks import kinematics_dims as kd
+from examples.studies import kinematics_dims as kd
 from tests.benchmarks._schema import check_document
 
 

@@ -1,6 +1,6 @@
 import torch
 
-from examples.benchmarks import manifold
+from examples.studies import manifold
 from tests.benchmarks._schema import check_document
 
 PREDICTIONS = ("action", "velocity", "noise")

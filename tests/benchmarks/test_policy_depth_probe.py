@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from examples.benchmarks import policy_depth_probe as pdp
-from examples.policy import MultiViewVLAPolicy
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.studies import policy_depth_probe as pdp
 from geometry.io.digest import weights_fingerprint
 from tests.benchmarks._schema import check_document
 
@@ -12,8 +12,8 @@ from tests.benchmarks._schema import check_document
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
     pytest.importorskip("metaworld")
-    from examples.metaworld.collect import collect
-    from examples.metaworld.env import MetaWorldCameras
+    from examples.envs.metaworld.collect import collect
+    from examples.envs.metaworld.env import MetaWorldCameras
     from tests.examples._tiny import tiny_policy
 
     root = tmp_path_factory.mktemp("pdp")
@@ -38,7 +38,7 @@ def inputs(tmp_path_factory):
 
 def test_masked_views_leave_the_tokens_that_views_would_move(inputs):
     root, policy = inputs
-    frames = pdp._frames(root / "test", policy.cfg.image_size, 8)
+    frames = pdp.load_frames(root / "test", policy.cfg.image_size, 8)
     f = pdp.features(policy.eval(), frames)
     tok, d = f["tokens"], f["diagnostics"]
     assert set(tok) == set(pdp.PROBES)
@@ -83,7 +83,7 @@ def test_diagnostics_only(inputs, tmp_path):
     argv += [str(root / "policy"), "--test-data", str(root / "test")]
     doc = pdp.main(argv)
     d = doc["results"]["diagnostics"]
-    want = pdp.features(policy.eval(), pdp._frames(root / "test", policy.cfg.image_size, 16))
+    want = pdp.features(policy.eval(), pdp.load_frames(root / "test", policy.cfg.image_size, 16))
     assert d == pytest.approx(want["diagnostics"])
     assert not (tmp_path / "units").exists()  # no probe trained
     assert "gate mean" in (tmp_path / "table.md").read_text()

@@ -2,9 +2,9 @@ import pytest
 import torch
 
 from examples.benchmarks import policy_speed as ps
-from examples.metaworld.dataset import InstructionTokenizer
+from examples.datasets.tokenizer import InstructionTokenizer
 from examples.pipeline.cli import build_parser
-from examples.policy import PolicyConfig
+from examples.policies.multiview.configuration import PolicyConfig
 from tests.benchmarks._schema import check_document
 
 

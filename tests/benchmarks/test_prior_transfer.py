@@ -4,17 +4,17 @@ import math
 
 import pytest
 
-from examples.benchmarks import prior_transfer as pt
-from examples.synthesizer import encode_side_views
+from examples.policies.multiview.synthesizer import encode_side_views
+from examples.studies import prior_transfer as pt
 from tests.benchmarks._schema import check_document
 
 
 @pytest.fixture(scope="module")
 def frames(tmp_path_factory):
     pytest.importorskip("metaworld")
-    from examples.benchmarks.policy_depth_probe import load_frames
-    from examples.metaworld.collect import collect
-    from examples.metaworld.env import MetaWorldCameras
+    from examples.envs.metaworld.collect import collect
+    from examples.envs.metaworld.env import MetaWorldCameras
+    from examples.studies.policy_depth_probe import load_frames
 
     root = tmp_path_factory.mktemp("pt")
     rig = MetaWorldCameras(image_size=64)

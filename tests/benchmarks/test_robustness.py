@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from examples.benchmarks import ablation, robustness, stats
 from examples.pipeline.prepare import pretrain_budgets
+from examples.studies import ablation, robustness, stats
 from tests.benchmarks._schema import check_document
 
 
@@ -91,8 +91,8 @@ def _units(clean: int, perturbed: dict[str, int], n: int = 10) -> dict[str, dict
 
 
 def test_the_goal_needs_every_family_at_or_above_the_target_and_none_trained_on():
-    from examples.benchmarks.stats import ratio_interval
-    from examples.metaworld.perturb import FAMILIES
+    from examples.envs.metaworld.perturb import FAMILIES
+    from examples.studies.stats import ratio_interval
 
     every = {f"{f}:1": 9 for f in FAMILIES}
     summary = robustness.summarize({"full": _units(10, every)})
@@ -114,7 +114,7 @@ def test_the_goal_needs_every_family_at_or_above_the_target_and_none_trained_on(
 
 
 def test_the_kept_ratio_interval_matches_katz():
-    from examples.benchmarks.stats import ratio_interval
+    from examples.studies.stats import ratio_interval
 
     low, high = ratio_interval(43, 100, 54, 100)
     assert (round(low, 3), round(high, 3)) == (0.596, 1.063)

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from examples.benchmarks.stats import (
+from examples.studies.stats import (
     difference_interval,
     drop_difference_interval,
     is_resolved,
@@ -79,7 +79,7 @@ def test_drop_difference_is_antisymmetric_and_covers_its_estimate():
 
 
 def test_seed_bootstrap_of_constant_outcomes_is_that_constant():
-    from examples.benchmarks.stats import seed_layout_bootstrap
+    from examples.studies.stats import seed_layout_bootstrap
 
     assert seed_layout_bootstrap([[True] * 5, [True] * 5]) == (1.0, 1.0, 1.0)
     same = [[True, False, True], [False, False, True]]
@@ -87,7 +87,7 @@ def test_seed_bootstrap_of_constant_outcomes_is_that_constant():
 
 
 def test_seed_bootstrap_is_a_function_of_its_inputs_and_contains_its_estimate():
-    from examples.benchmarks.stats import seed_layout_bootstrap
+    from examples.studies.stats import seed_layout_bootstrap
 
     rng = np.random.default_rng(1)
     a = rng.random((3, 40)) < 0.6
@@ -101,7 +101,7 @@ def test_seed_bootstrap_is_a_function_of_its_inputs_and_contains_its_estimate():
 def test_seeds_that_disagree_widen_the_interval_beyond_the_pooled_wilson_one():
     """Two seeds, one that always succeeds and one that never does: 400 pooled episodes give a
     narrow Wilson interval around 50%; the seeds as clusters say the rate is barely known."""
-    from examples.benchmarks.stats import seed_layout_bootstrap
+    from examples.studies.stats import seed_layout_bootstrap
 
     outcomes = [[True] * 200, [False] * 200]
     est, low, high = seed_layout_bootstrap(outcomes)
@@ -110,7 +110,7 @@ def test_seeds_that_disagree_widen_the_interval_beyond_the_pooled_wilson_one():
 
 
 def test_seed_bootstrap_refuses_ragged_or_unpaired_outcomes():
-    from examples.benchmarks.stats import seed_layout_bootstrap
+    from examples.studies.stats import seed_layout_bootstrap
 
     with pytest.raises(ValueError, match="seeds"):
         seed_layout_bootstrap([[True, False], [True]])
@@ -119,7 +119,7 @@ def test_seed_bootstrap_refuses_ragged_or_unpaired_outcomes():
 
 
 def test_holm_keeps_only_what_survives_the_step_down():
-    from examples.benchmarks.stats import difference_record, holm
+    from examples.studies.stats import difference_record, holm
 
     def diff(d, half):  # a difference with a symmetric 95% interval of this half-width
         return difference_record(d, d - half, d + half)

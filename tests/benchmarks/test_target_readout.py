@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from examples.benchmarks import target_readout as tr
+from examples.studies import target_readout as tr
 from tests.benchmarks._schema import check_document
 
 pytest.importorskip("metaworld")

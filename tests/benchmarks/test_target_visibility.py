@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from examples.benchmarks import target_visibility as tv
-from examples.metaworld.env import MetaWorldCameras, import_mujoco, make_env
+from examples.envs.metaworld.env import MetaWorldCameras, import_mujoco, make_env
+from examples.studies import target_visibility as tv
 from tests.benchmarks._schema import check_document
 
 pytest.importorskip("metaworld")

@@ -7,8 +7,9 @@ from pathlib import Path
 
 import torch
 
-from examples.features import TrainingSet
-from examples.policy import TINY_POLICY, MultiViewVLAPolicy, PolicyConfig
+from examples.policies.multiview.configuration import TINY_POLICY, PolicyConfig
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train.features import TrainingSet
 from geometry.io.atomic import write_json
 
 TINY = TINY_POLICY
@@ -65,7 +66,7 @@ def tiny_training_set(policy: MultiViewVLAPolicy, frames: int = 24) -> TrainingS
 
 def tiny_run(run: Path) -> Path:
     """A prepared run folder, as ``examples.pipeline.prepare`` writes it."""
-    from examples.run_inputs import save_training_set
+    from examples.train.run_inputs import save_training_set
 
     policy = tiny_policy()
     save_training_set(run / "training_set.safetensors", tiny_training_set(policy))

@@ -7,10 +7,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from examples.features import TrainingSet
-from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
-from examples.run_inputs import load_training_set, save_training_set
-from examples.train import TrainConfig, Trainer
+from examples.policies.multiview.configuration import OBJECT_GOAL_DIMS
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train.features import TrainingSet
+from examples.train.run_inputs import load_training_set, save_training_set
+from examples.train.trainer import TrainConfig, Trainer
 
 from ._tiny import tiny_batch, tiny_policy, tiny_training_set
 
@@ -213,7 +214,8 @@ def _tiny_collection(root, frames=6, size=32, tasks=("reach",)):
 
 def _collection_policy(data) -> MultiViewVLAPolicy:
     """A tiny probe policy with unit action statistics and the collection's tokenizer."""
-    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+    from examples.datasets.chunks import load_manifest
+    from examples.datasets.tokenizer import InstructionTokenizer
 
     tokenizer = InstructionTokenizer.for_collection(load_manifest(data))
     return _aux_policy(
@@ -228,8 +230,9 @@ def _collection_policy(data) -> MultiViewVLAPolicy:
 
 
 def test_the_heldout_error_reports_the_probe_in_metres(tmp_path):
-    from examples.evaluate import heldout_action_error
-    from examples.metaworld.dataset import InstructionTokenizer, load_manifest
+    from examples.datasets.chunks import load_manifest
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.eval.metaworld import heldout_action_error
 
     episode = _tiny_collection(tmp_path / "data")
     tokenizer = InstructionTokenizer.for_collection(load_manifest(tmp_path / "data"))
@@ -275,7 +278,7 @@ def test_the_probe_error_is_split_by_task_beside_a_blind_guess(tmp_path):
     """Two tasks whose states lie in different regions: the split must use each task's own
     frames (a mix-up of the task index would average the two), and a probe that answers one
     constant has an error at or above each task's blind reference."""
-    from examples.evaluate import heldout_action_error
+    from examples.eval.metaworld import heldout_action_error
 
     episodes = _tiny_collection(tmp_path / "data", tasks=("reach", "push"))
     policy = _collection_policy(tmp_path / "data")
@@ -306,10 +309,11 @@ def test_the_probe_error_is_split_by_task_beside_a_blind_guess(tmp_path):
 
 
 def test_the_evaluate_command_reports_the_heldout_error(tmp_path):
-    """``python -m examples.evaluate --heldout DATA`` writes what heldout_action_error returns."""
+    """``python -m examples.eval.metaworld --heldout DATA`` writes what heldout_action_error
+    returns."""
     import json
 
-    from examples import evaluate
+    from examples.eval import metaworld as evaluate
 
     _tiny_collection(tmp_path / "data")
     policy = _collection_policy(tmp_path / "data")

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-import examples.train as train
+import examples.train.trainer as train
 from examples.devices import (
     autocast,
     available_cores,
@@ -18,8 +18,8 @@ from examples.devices import (
     resolve_device,
     to_device,
 )
-from examples.run_inputs import load_run_inputs
-from examples.train import TrainConfig, Trainer, setup_device
+from examples.train.run_inputs import load_run_inputs
+from examples.train.trainer import TrainConfig, Trainer, setup_device
 
 from ._tiny import tiny_run
 
@@ -110,8 +110,8 @@ def test_unknown_devices_are_refused(name):
 @pytest.mark.parametrize(
     ("module", "required"),
     [
-        ("examples.train", ["--run-dir", "r"]),
-        ("examples.evaluate", ["--policy", "p"]),
+        ("examples.train.trainer", ["--run-dir", "r"]),
+        ("examples.eval.metaworld", ["--policy", "p"]),
         ("examples.pipeline", []),
     ],
 )

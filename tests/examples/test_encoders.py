@@ -5,15 +5,9 @@ import math
 import pytest
 import torch
 
-from examples.encoders import (
-    DepthViT,
-    ImageAutoencoder,
-    fit_with_budget,
-    to_float_image,
-    train_autoencoder,
-    train_depth_encoder,
-)
-from examples.synthesizer import LatentViewSynthesizer
+from examples.policies.multiview.encoders import DepthViT, ImageAutoencoder, to_float_image
+from examples.policies.multiview.synthesizer import LatentViewSynthesizer
+from examples.train.pretrain import fit_with_budget, train_autoencoder, train_depth_encoder
 
 ENCODERS = [
     (DepthViT, dict(image_size=32, patch_size=8, dim=16, depth=1, num_heads=2)),

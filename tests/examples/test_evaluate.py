@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from examples.evaluate import evaluate, rollout
-from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-from examples.metaworld.env import MetaWorldCameras, make_env
+from examples.datasets.chunks import Normalizer
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld.env import MetaWorldCameras, make_env
+from examples.eval.metaworld import evaluate, rollout
 
 from ._tiny import tiny_policy
 
@@ -86,7 +87,7 @@ def test_the_first_image_shows_the_goal_where_the_episode_puts_it():
 
 
 def test_a_perturbed_rollout_sees_the_change_and_leaves_the_env_as_it_was(policy_and_tokenizer):
-    from examples.metaworld.perturb import Perturbation
+    from examples.envs.metaworld.perturb import Perturbation
 
     policy, tokenizer = policy_and_tokenizer
     kw = _kw(tokenizer) | dict(max_steps=3, record=True)
@@ -103,7 +104,7 @@ def test_a_perturbed_rollout_sees_the_change_and_leaves_the_env_as_it_was(policy
 
 
 def test_layouts_a_demonstration_started_from_are_refused_and_counted(policy_and_tokenizer):
-    from examples.splits import TrainedStateError
+    from examples.datasets.splits import TrainedStateError
 
     _, tokenizer = policy_and_tokenizer
     trained = {"reach": ["layout:3", "layout:100001"], "drawer-close": ["layout:0"]}

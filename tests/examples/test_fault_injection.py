@@ -1,7 +1,8 @@
 """Fault injection: a 2-process DDP training run SIGKILLed at random points, during steps and
 during checkpoint saves, then resumed, ends bit-for-bit where an uninterrupted run ends.
 
-Run as a script (under torchrun) this file is the worker: ``examples.train.main`` with a fault
+Run as a script (under torchrun) this file is the worker: ``examples.train.trainer.main`` with a
+fault
 armed by ``FAULT_KIND`` ("step": the process kills itself right after training step
 ``FAULT_AT``; "save": rank 0 kills itself half-way through writing the training-state file of
 the checkpoint at step ``FAULT_AT``) on rank ``FAULT_RANK``.
@@ -25,8 +26,8 @@ TRAIN_ARGS += ["--device", "cpu"]  # two processes, also on a machine with one G
 
 
 def _arm_fault() -> None:
-    import examples.checkpoint as checkpoint
-    from examples.train import Trainer
+    import examples.train.checkpoint as checkpoint
+    from examples.train.trainer import Trainer
 
     kind, at = os.environ.get("FAULT_KIND"), int(os.environ.get("FAULT_AT", "-1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -64,7 +65,7 @@ def _launch(run: Path, fault: dict[str, str] | None = None) -> subprocess.Comple
 
 
 def _final(run: Path) -> dict:
-    from examples.checkpoint import latest_checkpoint
+    from examples.train.checkpoint import latest_checkpoint
     from geometry.io.atomic import load_tensors
 
     ckpt = latest_checkpoint(run)
@@ -93,7 +94,7 @@ def _assert_same(a: dict, b: dict, schedule) -> None:
 
 @pytest.mark.slow  # four 2-process launches; FAULT_ROUNDS=2 kills by default
 def test_killed_and_resumed_ddp_run_matches_an_uninterrupted_one(tmp_path):
-    from examples.checkpoint import latest_checkpoint
+    from examples.train.checkpoint import latest_checkpoint
 
     from ._tiny import tiny_run
 
@@ -130,6 +131,6 @@ def test_killed_and_resumed_ddp_run_matches_an_uninterrupted_one(tmp_path):
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
     _arm_fault()
-    from examples.train import main
+    from examples.train.trainer import main
 
     main(sys.argv[1:])

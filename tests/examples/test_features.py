@@ -2,7 +2,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from examples.features import random_brightness, random_shift
+from examples.train.features import random_brightness, random_shift
 
 
 def padded_crop(images, pad, generator):
@@ -71,7 +71,7 @@ def test_a_training_batch_without_brightness_is_the_one_before_the_option():
 
 
 def test_scale_brightness_is_the_rounded_clipped_product():
-    from examples.features import scale_brightness
+    from examples.train.features import scale_brightness
 
     x = torch.tensor([0, 10, 101, 200, 255], dtype=torch.uint8).reshape(1, 1, 1, 5)
     x = x.repeat(2, 3, 5, 1)
@@ -85,7 +85,7 @@ def test_scale_brightness_is_the_rounded_clipped_product():
 
 
 def test_bad_brightness_levels_are_named():
-    from examples.features import check_brightness_levels
+    from examples.train.features import check_brightness_levels
 
     assert check_brightness_levels([0.5, 1.5]) == (0.5, 1.5)
     for bad in ([1.0], [0.0], [-0.5], [0.5, 0.5]):
@@ -111,7 +111,7 @@ def lit_training_set(levels=(0.5, 1.5)):
 def test_relight_lights_images_and_frozen_features_alike():
     """Each sample draws one factor of (1, *levels): its images are the shifted images scaled by
     that factor, and its frozen features are the ones cached for that factor."""
-    from examples.features import scale_brightness
+    from examples.train.features import scale_brightness
 
     plain, data = lit_training_set()
     idx = torch.arange(16) % len(data)

@@ -15,10 +15,12 @@ pq = pytest.importorskip("pyarrow.parquet")
 
 from safetensors.numpy import load_file  # noqa: E402
 
-from examples import lerobot  # noqa: E402
-from examples.metaworld.dataset import ChunkDataset, InstructionTokenizer  # noqa: E402
-from examples.metaworld.env import INSTRUCTIONS, MetaWorldCameras  # noqa: E402
-from examples.policy import TINY_POLICY  # noqa: E402
+from examples.datasets import lerobot  # noqa: E402
+from examples.datasets.chunks import ChunkDataset  # noqa: E402
+from examples.datasets.tokenizer import InstructionTokenizer  # noqa: E402
+from examples.envs.metaworld.env import MetaWorldCameras  # noqa: E402
+from examples.envs.metaworld.tasks import INSTRUCTIONS  # noqa: E402
+from examples.policies.multiview.configuration import TINY_POLICY  # noqa: E402
 from geometry.io.atomic import read_json, write_json  # noqa: E402
 
 TASKS = ("drawer-close", "reach")
@@ -28,7 +30,7 @@ LOSSLESS = {"crf": 0, "pix_fmt": "yuv444p"}
 @pytest.fixture(scope="module")
 def collection(tmp_path_factory):
     pytest.importorskip("metaworld")
-    from examples.metaworld.collect import collect
+    from examples.envs.metaworld.collect import collect
 
     root = tmp_path_factory.mktemp("lerobot") / "data"
     collect(TASKS, 1, root, rig=MetaWorldCameras(image_size=32), max_steps=150, progress=False)
@@ -177,7 +179,7 @@ def _foreign(root, *, episodes=((12, 0), (9, 1)), size=32, state=9, action=7):
 def test_a_foreign_data_set_with_other_widths_trains_the_policy(tmp_path):
     from examples.pipeline.prepare import prepare
     from examples.pipeline.stages import train_stage
-    from examples.policy import MultiViewVLAPolicy
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     src, texts, front = _foreign(tmp_path / "ds")
     cams = {"main": "observation.images.front", "wrist": "observation.images.hand"}
@@ -231,7 +233,7 @@ def test_a_foreign_data_set_with_other_widths_trains_the_policy(tmp_path):
 
 
 def test_bad_folders_and_arguments_are_named(collection, exported, tmp_path):
-    from examples.metaworld.collect import collect
+    from examples.envs.metaworld.collect import collect
 
     sparse = tmp_path / "sparse"
     collect(
@@ -277,7 +279,7 @@ def test_the_pipeline_trains_from_an_exported_folder_and_evaluates_it(
     priors of a prepared run, evaluated in closed loop."""
     from examples.pipeline import main
     from examples.pipeline.prepare import FROZEN
-    from examples.policy import MultiViewVLAPolicy
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     tiny = ["--image-size", "32", "--workers", "1", "--nproc", "1", "--device", "cpu"]
     tiny += ["--pretrain-steps", "2", "2", "2", "--steps", "2"]

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from examples.libero import expert as E
+from examples.envs.libero import expert as E
 
 
 def _rotation(rv: np.ndarray) -> np.ndarray:
@@ -72,7 +72,7 @@ def _box_points(centre, size, yaw=0.0):
 
 
 class KinematicEnv:
-    """A stand-in for :class:`examples.libero.env.LiberoEnv`: the hand moves exactly by the
+    """A stand-in for :class:`examples.envs.libero.env.LiberoEnv`: the hand moves exactly by the
     commanded deltas; a closed hand around the object carries it; an opened hand drops it onto
     whatever lies below. Success: the object rests inside the target's footprint."""
 
@@ -358,7 +358,7 @@ def test_the_place_tolerance_holds_the_release_until_the_object_is_over_the_cent
 
 
 def test_expert_settings_parse_and_round_trip_through_the_manifest():
-    from examples.libero.collect import expert_overrides, parse_expert
+    from examples.envs.libero.collect import expert_overrides, parse_expert
 
     cfg = parse_expert(["rim_opening=0.065", "close_steps=14", "integral_gain=1"])
     assert cfg == E.ExpertConfig(rim_opening=0.065, close_steps=14, integral_gain=1.0)
@@ -404,7 +404,7 @@ def test_decimation_keeps_the_surface_and_shrinks_only_big_meshes():
     mujoco = pytest.importorskip("mujoco")
     pytest.importorskip("fast_simplification")
     trimesh = pytest.importorskip("trimesh")
-    from examples.libero.render import decimate_meshes
+    from examples.envs.libero.render import decimate_meshes
 
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.1)  # 5,120 faces
     small = trimesh.creation.box(extents=(0.1, 0.1, 0.1))  # 12 faces
@@ -443,8 +443,8 @@ def test_decimation_keeps_the_surface_and_shrinks_only_big_meshes():
 
 
 def test_the_expert_table_counts_each_task_and_pools_a_wilson_interval(tmp_path):
-    from examples.benchmarks.stats import wilson_interval
-    from examples.libero.collect import write_summary
+    from examples.envs.libero.collect import write_summary
+    from examples.studies.stats import wilson_interval
 
     def ep(task, ok, length):
         return {
@@ -475,8 +475,8 @@ def test_the_expert_table_counts_each_task_and_pools_a_wilson_interval(tmp_path)
 
 
 def test_the_perturbation_table_reports_the_drop_and_the_fraction_kept():
-    from examples.benchmarks.stats import difference_interval
-    from examples.libero.perturbations import FAMILIES, format_table, summarize
+    from examples.envs.libero.perturbations import FAMILIES, format_table, summarize
+    from examples.studies.stats import difference_interval
 
     def report(suite, wins, instruction="benchmark"):
         tasks = [{"successes": wins[:5]}, {"successes": wins[5:]}]
@@ -495,7 +495,7 @@ def test_the_perturbation_table_reports_the_drop_and_the_fraction_kept():
 
 
 def test_a_stored_family_report_is_reused_only_for_the_same_trials():
-    from examples.libero.perturbations import reusable
+    from examples.envs.libero.perturbations import reusable
 
     want = {"suite": "libero_object_lan", "policy": "p", "instruction": "bddl"}
     rows = [{"task": t, "inits": list(range(10))} for t in range(2)]
@@ -512,9 +512,9 @@ def test_a_stored_family_report_is_reused_only_for_the_same_trials():
 def test_perturbation_runs_accumulate_families_and_rerun_other_seeds(tmp_path, monkeypatch):
     from pathlib import Path
 
-    import examples.libero.env as env
-    import examples.libero.evaluate as ev
-    from examples.libero.perturbations import run
+    import examples.envs.libero.env as env
+    import examples.eval.libero as ev
+    from examples.envs.libero.perturbations import run
     from geometry.io.atomic import read_json, write_json
 
     calls = []
@@ -557,7 +557,7 @@ def _three_tasks(suite):
 
 @pytest.mark.parametrize(("trials", "first"), [(0, 0), (51, 0), (10, 41), (10, -1)])
 def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, trials, first):
-    from examples.libero.evaluate import evaluate
+    from examples.eval.libero import evaluate
 
     with pytest.raises(ValueError, match=r"trials|first_init"):
         evaluate(tmp_path, "libero_object", out=tmp_path, trials=trials, first_init=first)
@@ -566,8 +566,8 @@ def test_the_evaluation_refuses_trials_outside_the_50_init_states(tmp_path, tria
 def test_a_stopped_evaluation_resumes_from_its_finished_tasks_and_only_with_its_settings(
     tmp_path, monkeypatch
 ):
-    import examples.libero.env as env
-    import examples.libero.evaluate as ev
+    import examples.envs.libero.env as env
+    import examples.eval.libero as ev
 
     monkeypatch.setattr(
         env, "suite_tasks", lambda suite: [SimpleNamespace(name=f"t{i}") for i in range(3)]
@@ -610,7 +610,7 @@ def test_a_stopped_evaluation_resumes_from_its_finished_tasks_and_only_with_its_
 
 
 def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
-    from examples.libero.evaluate import pool
+    from examples.eval.libero import pool
 
     def report(inits, successes):
         row = {"task": 0, "instruction": "x", "inits": inits, "successes": successes}
@@ -633,7 +633,7 @@ def test_pooling_two_reports_adds_their_trials_per_task(tmp_path):
 
 
 def test_failures_are_told_apart_by_what_they_moved_and_pool_keeps_the_movements(tmp_path):
-    from examples.libero.evaluate import failure_kinds, format_table, pool
+    from examples.eval.libero import failure_kinds, format_table, pool
 
     goal = [["on", "bowl_1", "plate_1"]]
     row = {"task": 0, "instruction": "x", "inits": [0, 1, 2, 3, 4], "goal": goal}
@@ -654,7 +654,7 @@ def test_failures_are_told_apart_by_what_they_moved_and_pool_keeps_the_movements
 
 
 def test_trial_seeds_are_distinct_and_validated():
-    from examples.libero.evaluate import trial_seed
+    from examples.eval.libero import trial_seed
 
     seeds = {trial_seed(s, t, i) for s in range(3) for t in range(10) for i in range(50)}
     assert len(seeds) == 3 * 10 * 50
@@ -666,7 +666,7 @@ def test_trial_seeds_are_distinct_and_validated():
 def test_an_episode_depends_only_on_its_seed_not_on_what_ran_before():
     import torch
 
-    from examples.libero.evaluate import _episode
+    from examples.eval.libero import _episode
 
     obs = {
         "robot0_eef_pos": np.zeros(3),
@@ -717,9 +717,9 @@ def test_an_episode_depends_only_on_its_seed_not_on_what_ran_before():
 def test_the_evaluation_counts_and_refuses_states_a_demonstration_started_from(
     tmp_path, monkeypatch, trained, count
 ):
-    import examples.libero.env as env
-    import examples.libero.evaluate as ev
-    from examples.splits import TrainedStateError
+    import examples.envs.libero.env as env
+    import examples.eval.libero as ev
+    from examples.datasets.splits import TrainedStateError
 
     monkeypatch.setattr(
         env, "suite_tasks", lambda suite: [SimpleNamespace(name=f"t{i}") for i in range(3)]
@@ -753,7 +753,7 @@ def test_the_evaluation_counts_and_refuses_states_a_demonstration_started_from(
 
 
 def test_placement_states_name_the_split_they_come_from():
-    from examples.splits import LIBERO_PLACEMENT_OFFSETS, episode_state, layout_split
+    from examples.datasets.splits import LIBERO_PLACEMENT_OFFSETS, episode_state, layout_split
 
     assert (
         episode_state({"placement_seed": 3, "init_index": None, "layout_seed": 3}) == "placement:3"

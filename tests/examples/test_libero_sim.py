@@ -22,7 +22,7 @@ PYTHON = ROOT / os.environ.get("LIBERO_VENV", ".venv-libero") / "bin" / "python"
     ("suite", "task", "start", "text"),
     [
         # the milk carton (task 7): the tallest object, grasped near its top, from a fresh
-        # placement (where demonstrations start: examples.splits)
+        # placement (where demonstrations start: examples.datasets.splits)
         ("libero_object", 7, ["--placement", "3"], "pick up the milk"),
         # a bowl beside the cabinet and the stove: fixtures, which LIBERO moves at every reset
         ("libero_spatial", 0, ["--init", "1"], "pick up the black bowl between the plate and"),
@@ -30,7 +30,7 @@ PYTHON = ROOT / os.environ.get("LIBERO_VENV", ".venv-libero") / "bin" / "python"
 )
 def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task, start, text):
     out = tmp_path / "smoke.json"
-    cmd = [str(PYTHON), "-m", "examples.libero.smoke", "--suite", suite]
+    cmd = [str(PYTHON), "-m", "examples.envs.libero.smoke", "--suite", suite]
     cmd += ["--task", str(task), *start, "--frame-stride", "20"]
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}
     (tmp_path / "cfg").mkdir()
@@ -70,7 +70,14 @@ def test_a_narrower_rim_opening_clears_the_drawer_wall_and_settings_must_match_t
     # it reaches the rim. Recorded without images: a measurement of the expert.
     if subprocess.run([str(PYTHON), "-c", "import torch"], capture_output=True).returncode:
         pytest.skip("collect needs the full LIBERO environment (torch); this one is --sim-only")
-    cmd = [str(PYTHON), "-m", "examples.libero.collect", "--suite", "libero_spatial", "--quiet"]
+    cmd = [
+        str(PYTHON),
+        "-m",
+        "examples.envs.libero.collect",
+        "--suite",
+        "libero_spatial",
+        "--quiet",
+    ]
     cmd += ["--tasks", "4", "--episodes", "1", "--no-images", "--states", "init", "--out"]
     out = tmp_path / "rim"
     env = {**os.environ, "MUJOCO_GL": "egl", "LIBERO_CONFIG_PATH": str(tmp_path / "cfg")}

@@ -7,8 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from examples.run_inputs import load_run_inputs
-from examples.train import TrainConfig, Trainer, latest_checkpoint, main, tensorboard_writer_class
+from examples.train.run_inputs import load_run_inputs
+from examples.train.trainer import (
+    TrainConfig,
+    Trainer,
+    latest_checkpoint,
+    main,
+    tensorboard_writer_class,
+)
 
 from ._tiny import tiny_run
 
@@ -102,7 +108,7 @@ def test_missing_tensorboard_is_named(monkeypatch, tmp_path):
 
 def test_importing_the_scripts_loads_no_tensorboard_or_imageio():
     code = (
-        "import sys, aml, examples.train, examples.evaluate; "
+        "import sys, aml, examples.train.trainer, examples.eval.metaworld; "
         "bad = [m for m in ('tensorboard', 'imageio', 'imageio_ffmpeg') if m in sys.modules]; "
         "assert not bad, bad"
     )
@@ -135,7 +141,7 @@ def test_mp4_round_trip_keeps_frames_shape_and_colours(tmp_path):
     pytest.importorskip("imageio_ffmpeg")
     import numpy as np
 
-    from examples.evaluate import FRAME_SECONDS, write_mp4
+    from examples.eval.metaworld import FRAME_SECONDS, write_mp4
 
     frames = _known_frames()
     path = write_mp4(tmp_path / "videos" / "task.mp4", frames)
@@ -152,7 +158,7 @@ def test_mp4_round_trip_keeps_frames_shape_and_colours(tmp_path):
 
 def test_mp4_of_odd_sized_frames_pads_one_edge_row_and_column(tmp_path):
     pytest.importorskip("imageio_ffmpeg")
-    from examples.evaluate import write_mp4
+    from examples.eval.metaworld import write_mp4
 
     got, _ = _read_video(write_mp4(tmp_path / "odd.mp4", _known_frames(3, 45, 63)))
     assert got.shape == (3, 46, 64, 3)
@@ -163,7 +169,7 @@ def test_mp4_and_gif_hold_the_same_frames(tmp_path):
     import imageio.v2 as imageio
     import numpy as np
 
-    from examples.evaluate import _clip_frames, _write_gif, write_mp4
+    from examples.eval.metaworld import _clip_frames, _write_gif, write_mp4
 
     frames = _known_frames(9)
     _write_gif(tmp_path / "t.gif", frames, success=True)
@@ -182,7 +188,7 @@ def test_mp4_and_gif_hold_the_same_frames(tmp_path):
 def test_bad_frames_and_a_missing_plugin_are_named(tmp_path, monkeypatch):
     import numpy as np
 
-    from examples.evaluate import main, write_mp4
+    from examples.eval.metaworld import main, write_mp4
 
     with pytest.raises(ValueError, match="at least one"):
         write_mp4(tmp_path / "x.mp4", [])
@@ -204,9 +210,10 @@ def test_evaluate_writes_an_mp4_beside_each_gif(tmp_path):
     pytest.importorskip("imageio_ffmpeg")
     import imageio.v2 as imageio
 
-    from examples.evaluate import evaluate
-    from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-    from examples.metaworld.env import MetaWorldCameras
+    from examples.datasets.chunks import Normalizer
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.envs.metaworld.env import MetaWorldCameras
+    from examples.eval.metaworld import evaluate
 
     from ._tiny import tiny_policy
 

@@ -18,23 +18,25 @@ from safetensors import safe_open
 
 pytest.importorskip("metaworld")
 
-from examples.metaworld import (
-    INSTRUCTIONS,
-    TASKS_MT10,
+from examples.datasets.chunks import (
     ChunkDataset,
-    InstructionTokenizer,
-    MetaWorldCameras,
     Normalizer,
     compute_stats,
     episode_split,
-    expert_for,
     load_stats,
-    make_env,
-    proprio,
     save_stats,
 )
-from examples.metaworld.collect import collect
-from examples.metaworld.collect import main as collect_main
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld import (
+    INSTRUCTIONS,
+    TASKS_MT10,
+    MetaWorldCameras,
+    expert_for,
+    make_env,
+    proprio,
+)
+from examples.envs.metaworld.collect import collect
+from examples.envs.metaworld.collect import main as collect_main
 
 TASK = "drawer-close"  # short expert episodes (about 88 steps)
 SIZE = 64
@@ -76,7 +78,7 @@ def test_an_env_made_from_the_reused_task_sampling_is_the_one_made_afresh(monkey
     NumPy's global generator as they were."""
     import metaworld
 
-    from examples.metaworld import env as env_module
+    from examples.envs.metaworld import env as env_module
 
     original = metaworld._make_tasks
     calls = []
@@ -359,7 +361,7 @@ def test_importing_the_env_module_changes_no_environment_variable():
     code = (
         "import os, sys\n"
         "before = dict(os.environ)\n"
-        "import examples.metaworld.env, examples.metaworld\n"
+        "import examples.envs.metaworld.env, examples.envs.metaworld\n"
         "assert dict(os.environ) == before, set(os.environ.items()) ^ set(before.items())\n"
         "assert 'mujoco' not in sys.modules  # so a caller can still pick the GL backend\n"
         "print('ok')\n"
@@ -371,7 +373,7 @@ def test_importing_the_env_module_changes_no_environment_variable():
 def test_making_an_env_defaults_the_gl_backend_only_when_unset(preset, expected):
     code = (
         "import os\n"
-        "from examples.metaworld import make_env\n"
+        "from examples.envs.metaworld import make_env\n"
         "make_env('drawer-close').close()\n"
         "import mujoco.gl_context as g\n"
         "print(os.environ.get('MUJOCO_GL'), g._MUJOCO_GL)\n"
@@ -408,8 +410,8 @@ def test_a_corpus_of_the_other_40_tasks_indexes_its_own_tasks(collection, tmp_pa
     """Tasks outside MT10 (the priors' pre-training corpus): the collection carries their
     instructions, task_index indexes its own task list, and the data set reads it; an MT10
     collection refuses them rather than mixing two meanings of task_index."""
-    from examples.metaworld.dataset import task_instructions
-    from examples.metaworld.env import TASKS_ALL, TASKS_OTHER, expand_tasks
+    from examples.datasets.chunks import task_instructions
+    from examples.envs.metaworld.tasks import TASKS_ALL, TASKS_OTHER, expand_tasks
 
     assert (
         len(TASKS_ALL) == 50 and len(TASKS_OTHER) == 40 and not set(TASKS_OTHER) & set(TASKS_MT10)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from examples.metaworld.dataset import InstructionTokenizer
-from examples.metaworld.env import INSTRUCTIONS, TASKS_MT10, MetaWorldCameras, make_env
-from examples.metaworld.perturb import FAMILIES, UNSEEN_INSTRUCTIONS, Perturbation
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.envs.metaworld.env import MetaWorldCameras, make_env
+from examples.envs.metaworld.perturb import FAMILIES, UNSEEN_INSTRUCTIONS, Perturbation
+from examples.envs.metaworld.tasks import INSTRUCTIONS, TASKS_MT10
 
 pytest.importorskip("metaworld")
 RIG = MetaWorldCameras(image_size=32)

@@ -13,10 +13,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from examples.checkpoint import latest_checkpoint
 from examples.pipeline.stages import evaluate_stage, export_stage, train_stage
-from examples.policy import OBJECT_GOAL_DIMS, MultiViewVLAPolicy
-from examples.train import main as train_main
+from examples.policies.multiview.configuration import OBJECT_GOAL_DIMS
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.train.checkpoint import latest_checkpoint
+from examples.train.trainer import main as train_main
 from geometry.io.atomic import load_tensors, write_json
 from geometry.io.digest import module_digest
 
@@ -90,12 +91,19 @@ def test_find_cycle_sees_a_lazy_cycle():
 
 def test_examples_import_graph_is_acyclic():
     graph = import_graph()
-    assert {"examples.policy", "examples.features"} <= graph["examples.evaluate"]
+    assert {"examples.policies.multiview.modeling", "examples.train.features"} <= graph[
+        "examples.eval.metaworld"
+    ]
     assert find_cycle(graph) is None, find_cycle(graph)
-    assert not any(m.startswith("examples.pipeline") for m in graph["examples.train"])
+    assert not any(m.startswith("examples.pipeline") for m in graph["examples.train.trainer"])
 
 
-CLIS = ("examples.train", "examples.evaluate", "examples.pipeline", "examples.lerobot")
+CLIS = (
+    "examples.train.trainer",
+    "examples.eval.metaworld",
+    "examples.pipeline",
+    "examples.datasets.lerobot",
+)
 
 
 @pytest.mark.parametrize("module", CLIS)
@@ -186,9 +194,10 @@ def test_finished_stages_are_skipped(tmp_path):
 
 
 def test_a_rollout_is_seeded_locally(tmp_path):
-    from examples.evaluate import rollout
-    from examples.metaworld.dataset import InstructionTokenizer, Normalizer
-    from examples.metaworld.env import MetaWorldCameras
+    from examples.datasets.chunks import Normalizer
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.envs.metaworld.env import MetaWorldCameras
+    from examples.eval.metaworld import rollout
 
     from ._tiny import tiny_policy
 
@@ -223,7 +232,8 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch, ca
     _assert_exported_ema(run / "policy", ckpt)
     policy = MultiViewVLAPolicy.from_pretrained(run / "policy")
     assert policy.cfg.tasks == ("drawer-close",)
-    # the states its demonstrations started from (examples.splits): layout 0 of the train split
+    # the states its demonstrations started from (examples.datasets.splits): layout 0 of the train
+    # split
     assert policy.cfg.trained_states == {"drawer-close": ["layout:0"]}
     manifest = (ckpt / "manifest.json").stat().st_mtime_ns
     main(["export", *tiny])  # a restarted job redoes nothing
@@ -252,7 +262,7 @@ def test_prepare_then_train_and_export_through_the_cli(tmp_path, monkeypatch, ca
     main(["prepare", "--collected", *other, "--device", "cpu", "--aux-state"])
     assert (tmp_path / "run2" / "prepared.json").exists()
     # --aux-state: the policy learns the object and goal positions; the set carries the state
-    from examples.run_inputs import load_run_inputs
+    from examples.train.run_inputs import load_run_inputs
 
     aux, ts = load_run_inputs(tmp_path / "run2")
     assert aux.cfg.aux_state_dims == OBJECT_GOAL_DIMS and aux.aux_head is not None

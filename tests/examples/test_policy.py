@@ -6,7 +6,8 @@ from dataclasses import asdict
 import pytest
 import torch
 
-from examples.policy import MultiViewVLAPolicy, PolicyConfig
+from examples.policies.multiview.configuration import PolicyConfig
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
 from ._tiny import TINY, tiny_batch, tiny_policy
 
@@ -307,8 +308,8 @@ def dataset_items(stored: dict, task_index: int) -> list[dict]:
 
 @pytest.mark.parametrize("view_source", ["rendered", "learned"])
 def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
-    from examples.features import build_training_set, resize_images
-    from examples.metaworld.dataset import InstructionTokenizer
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.train.features import build_training_set, resize_images
 
     policy = tiny_policy(view_source=view_source, synthesizer=SYN).eval()
     with torch.no_grad():  # weights that make every view and every encoder matter
@@ -332,9 +333,9 @@ def test_feature_cache_builder_uses_the_policy_path(tmp_path, view_source):
 def test_feature_cache_builder_lights_the_frozen_inputs_at_each_level(tmp_path):
     """brightness_levels: the frozen features of the images scaled by each factor, through the
     policy's own path, beside the unscaled ones; a run's training set keeps them on disk."""
-    from examples.features import build_training_set, resize_images, scale_brightness
-    from examples.metaworld.dataset import InstructionTokenizer
-    from examples.run_inputs import load_training_set, save_training_set
+    from examples.datasets.tokenizer import InstructionTokenizer
+    from examples.train.features import build_training_set, resize_images, scale_brightness
+    from examples.train.run_inputs import load_training_set, save_training_set
 
     policy = tiny_policy(synthesizer=SYN).eval()
     with torch.no_grad():
@@ -477,7 +478,7 @@ def test_step_budgeted_pretraining_gives_the_same_priors_on_every_rebuild(tmp_pa
 
 
 def _lerobot_policy():
-    from examples.metaworld.dataset import InstructionTokenizer
+    from examples.datasets.tokenizer import InstructionTokenizer
 
     tok = InstructionTokenizer()
     return tiny_policy(stats=_stats(), tokenizer=tok.to_config(), vocab_size=tok.vocab_size)

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from examples.policy import MultiViewVLAPolicy
+from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
 from ..hf_tiny import tiny_qwen_vl
 from ._tiny import tiny_batch, tiny_policy

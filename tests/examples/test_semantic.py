@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from examples.semantic import SemanticEncoder, build_semantic_encoder
+from examples.policies.multiview.semantic import SemanticEncoder, build_semantic_encoder
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = dict(
@@ -35,10 +35,19 @@ def imported_modules(module: str) -> set[str]:
 
 def test_semantic_imports_run_one_way():
     # policy -> semantic -> semantic_hf, and nothing back (not even a lazy import)
-    assert "examples.semantic" in imported_modules("examples.policy")
-    assert "examples.semantic_hf" in imported_modules("examples.semantic")
-    assert not {"examples.policy", "examples.semantic"} & imported_modules("examples.semantic_hf")
-    assert "examples.policy" not in imported_modules("examples.semantic")
+    assert "examples.policies.multiview.semantic" in imported_modules(
+        "examples.policies.multiview.modeling"
+    )
+    assert "examples.policies.multiview.semantic_hf" in imported_modules(
+        "examples.policies.multiview.semantic"
+    )
+    assert not {
+        "examples.policies.multiview.modeling",
+        "examples.policies.multiview.semantic",
+    } & imported_modules("examples.policies.multiview.semantic_hf")
+    assert "examples.policies.multiview.modeling" not in imported_modules(
+        "examples.policies.multiview.semantic"
+    )
 
 
 def test_builder_makes_the_small_encoder_and_refuses_unknown_kinds():
@@ -65,7 +74,7 @@ def test_builder_makes_the_small_encoder_and_refuses_unknown_kinds():
 def test_conv_stem_gives_patch_embeds_grid_in_row_major_order(patch):
     from timm.layers import PatchEmbed
 
-    from examples.semantic import ConvStem
+    from examples.policies.multiview.semantic import ConvStem
 
     torch.manual_seed(0)
     stem = ConvStem(64, patch, 32).eval()
@@ -90,7 +99,7 @@ def test_conv_stem_gives_patch_embeds_grid_in_row_major_order(patch):
 
 
 def test_conv_stem_in_the_encoder_and_its_errors():
-    from examples.semantic import ConvStem
+    from examples.policies.multiview.semantic import ConvStem
 
     torch.manual_seed(0)
     enc = SemanticEncoder(**SMALL, stem="conv").eval()

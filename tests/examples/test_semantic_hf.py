@@ -17,8 +17,8 @@ import torch
 pytest.importorskip("transformers")
 
 from aml import AMLHead
-from examples.semantic import build_semantic_encoder
-from examples.semantic_hf import QWEN_VL_CHAT_TEMPLATE, QwenVLSemanticEncoder
+from examples.policies.multiview.semantic import build_semantic_encoder
+from examples.policies.multiview.semantic_hf import QWEN_VL_CHAT_TEMPLATE, QwenVLSemanticEncoder
 from fusion import CrossAttentionFusion
 from tests.hf_tiny import QWEN_VL_KINDS, tiny_qwen_vl
 

@@ -7,13 +7,9 @@ import torch
 import torch.nn.functional as F
 from einops import rearrange
 
-from examples.encoders import ImageAutoencoder
-from examples.synthesizer import (
-    LatentViewSynthesizer,
-    encode_side_views,
-    evaluate_synthesizer,
-    train_synthesizer,
-)
+from examples.policies.multiview.encoders import ImageAutoencoder
+from examples.policies.multiview.synthesizer import LatentViewSynthesizer, encode_side_views
+from examples.train.pretrain import evaluate_synthesizer, train_synthesizer
 
 TINY = dict(image_size=32, num_views=2, width=8, dim=32, depth=1, num_heads=2)
 S, V, M, CZ = 32, 2, 4, 64  # M = (32 / 16)^2

@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from examples.checkpoint import CHECKPOINT_FILES, verify_checkpoint
-from examples.run_inputs import load_run_inputs
-from examples.schedule import cosine_with_warmup
-from examples.train import TrainConfig, Trainer, latest_checkpoint
+from examples.train.checkpoint import CHECKPOINT_FILES, verify_checkpoint
+from examples.train.run_inputs import load_run_inputs
+from examples.train.schedule import cosine_with_warmup
+from examples.train.trainer import TrainConfig, Trainer, latest_checkpoint
 
 from ._tiny import tiny_run
 
@@ -92,8 +92,8 @@ def test_bad_train_config():
 
 
 def test_the_brightness_flag_reaches_the_saved_training_config(tmp_path):
-    from examples import train
-    from examples.train import STATE_JSON
+    from examples.train import trainer as train
+    from examples.train.trainer import STATE_JSON
 
     run = tiny_run(tmp_path)
     train.main(
@@ -107,9 +107,9 @@ def test_the_brightness_flag_reaches_the_saved_training_config(tmp_path):
 def test_prior_brightness_trains_on_a_set_with_levels_and_refuses_one_without(tmp_path):
     from dataclasses import replace
 
-    from examples import train
-    from examples.run_inputs import load_training_set, save_training_set
-    from examples.train import STATE_JSON
+    from examples.train import trainer as train
+    from examples.train.run_inputs import load_training_set, save_training_set
+    from examples.train.trainer import STATE_JSON
 
     run = tiny_run(tmp_path / "plain")
     args = ["--steps", "2", "--prior-brightness", "--device", "cpu"]
@@ -267,7 +267,7 @@ def test_foreign_folders_beside_the_checkpoints_are_ignored(tmp_path):
 
 
 def test_adamw_is_fused_on_cpu_even_resuming_a_checkpoint_of_the_loop(tmp_path, monkeypatch):
-    import examples.train as train
+    import examples.train.trainer as train
 
     run = tiny_run(tmp_path)
     assert all(g["fused"] for g in _trainer(run).opt.param_groups)
@@ -305,7 +305,7 @@ def test_a_resumed_run_records_its_whole_training_time(tmp_path, monkeypatch):
     assert summary["seconds"] == last["seconds"]
 
     # a checkpoint from before the time was recorded: the total is unknown, not this call's part
-    import examples.train as train_module
+    import examples.train.trainer as train_module
 
     real = train_module.read_checkpoint
 
@@ -326,7 +326,7 @@ def test_a_resumed_run_records_its_whole_training_time(tmp_path, monkeypatch):
 
 
 def _cli(run: Path, *flags: str) -> dict:
-    from examples.train import main
+    from examples.train.trainer import main
 
     base = ["--run-dir", str(run), "--batch-size", "4", "--log-every", "2", "--device", "cpu"]
     return main([*base, *flags])
@@ -356,7 +356,7 @@ def test_a_rerun_without_resume_is_refused_and_loses_nothing(tmp_path, capsys):
 
 
 def test_a_second_trainer_on_a_held_run_folder_is_refused_by_name(tmp_path, capsys):
-    from examples.run_lock import RunLock
+    from examples.train.run_lock import RunLock
 
     run = tiny_run(tmp_path)
     with RunLock(run):  # another trainer holds the folder
@@ -415,14 +415,14 @@ def test_resume_refuses_a_policy_configured_otherwise_than_the_checkpoint(tmp_pa
 def test_bad_flags_are_one_line_errors_before_any_work(
     tmp_path, capsys, monkeypatch, flags, problem
 ):
-    import examples.train as train
+    import examples.train.trainer as train
 
     monkeypatch.setattr(train, "load_run_inputs", lambda run: pytest.fail("work started"))
     assert problem in _refused(capsys, tmp_path, *flags)
 
 
 def test_a_failed_checkpoint_write_leaves_no_partial_copy(tmp_path, monkeypatch):
-    import examples.checkpoint as checkpoint
+    import examples.train.checkpoint as checkpoint
 
     run = tiny_run(tmp_path)
     trainer = _trainer(run)

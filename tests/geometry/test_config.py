@@ -69,7 +69,7 @@ def test_decode_refuses_untrusted_modules():
         "geometry.io.atomic:os",  # a module re-exported by a trusted one
         "geometry.io.checkpoint:nn",
         "examples.pipeline.__main__:main",  # application code is not trusted
-        "examples.policy:MultiViewVLAPolicy",
+        "examples.policies.multiview.modeling:MultiViewVLAPolicy",
         "examplesX:Thing",  # a prefix, not a package boundary
         "geometryX.evil:Thing",
         "torch.nnx:Linear",
@@ -133,7 +133,8 @@ def test_an_unknown_key_is_refused_before_any_value_is_decoded(tmp_path):
 _NAMES = st.sampled_from(
     ["torch", "nn", "torch.nn", "torch.nn.modules", "torch.nn.modules.linear", "os", "sys",
      "system", "Linear", "LayerNorm", "geometry", "geometry.io", "geometry.io.atomic", "aml",
-     "aml.head", "AMLHead", "examples", "examples.policy", "builtins", "eval", "__class__",
+     "aml.head", "AMLHead", "examples", "examples.policies.multiview.modeling",
+     "builtins", "eval", "__class__",
      "__init__", "__globals__", "subprocess", "Popen", "import_module", "importlib", "", "."]
 )  # fmt: skip
 

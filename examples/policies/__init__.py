@@ -1,0 +1,1 @@
+"""Policies built from the library's layers; :mod:`examples.policies.multiview` is the paper's."""

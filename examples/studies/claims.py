@@ -1,0 +1,196 @@
+"""The registry of the README's headline claims: each figure read from its results file.
+
+A :class:`Claim` names the README claims-table row it belongs to, the results file and the
+value in it, how the value is written, and (where the claim has a goal) the rule that turns the
+value into the verdict the row must state. ``tests/test_claims.py`` fails when the README's row
+does not show the figure its file holds, or a verdict its rule does not give, so a figure is
+never typed by hand out of step with its file. ``python -m examples.studies.claims`` prints the
+table of
+what the files say.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["CLAIMS", "Claim", "check", "main", "percent", "points"]
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def percent(x: float) -> str:
+    """A rate as the docs write it: ``0.5725 -> "57.2%"`` (round half to even, as ``format``)."""
+    return f"{100 * x:.1f}%"
+
+
+def points(x: float) -> str:
+    """A difference of rates in signed points: ``0.0625 -> "+6.2"``."""
+    return f"{100 * x:+.1f}"
+
+
+def interval(ci: list[float]) -> str:
+    """A 95% interval in percent: ``[0.587, 0.681] -> "[58.7, 68.1]"``."""
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One figure of the README's claims table.
+
+    Args:
+        row: text that starts the row's first cell.
+        file: the results file, relative to the repository root.
+        value: the figure, read from the file's JSON.
+        text: how the README writes it.
+        verdict: the words the row's verdict must hold, from the file's JSON (None: no rule).
+    """
+
+    row: str
+    file: str
+    value: Callable[[dict[str, Any]], Any]
+    text: Callable[[Any], str] = percent
+    verdict: Callable[[dict[str, Any]], str] | None = None
+
+    def data(self) -> dict[str, Any]:
+        return json.loads((ROOT / self.file).read_text())
+
+    def figure(self) -> str:
+        return self.text(self.value(self.data()))
+
+
+def _rows(results: dict[str, Any]) -> dict[str, Any]:
+    return results["results"]["rows"]
+
+
+def _comparison(results: dict[str, Any], a: str, b: str) -> dict[str, Any]:
+    return next(c for c in results["results"]["comparisons"] if (c["a"], c["b"]) == (a, b))
+
+
+def _kept_goal(results: dict[str, Any]) -> str:
+    """The robustness goal, as the study's own rule decides it
+    (:func:`examples.studies.robustness.goal`)."""
+    return "met" if results["results"]["goals"]["full_prior_brightness"]["met"] else "not met"
+
+
+def _trained_states(report: dict[str, Any]) -> str:
+    """What a LIBERO figure was measured on: every trial on an init state a demonstration
+    started from (these reports predate ``trained_states_evaluated``; their first init and
+    the collection's 50 init states a task say so)."""
+    count = report.get("trained_states_evaluated")
+    if count is None:  # the policy was trained on init states 0-49 of every task
+        count = sum(len(t["inits"]) for t in report["tasks"])
+    return f"trained_states_evaluated {count} of {report['trials']}"
+
+
+_MAIN = "docs/results/metaworld/report.json"
+_MAIN_EVAL = "docs/results/metaworld/eval.json"
+_LADDER = "docs/results/ablation_priors_seeds/results.json"
+_ROBUST = "docs/results/robustness_prior_brightness/results.json"
+_LIBERO = "docs/results/libero_policy/steps8000_all50_eval_standard/eval.json"
+_LIBERO_HELDOUT = "docs/results/libero_policy/steps4000_eval_heldout_pooled/eval.json"
+
+
+def _wilson(report: dict[str, Any]) -> list[float]:
+    from examples.studies.stats import wilson_interval
+
+    k = sum(sum(t["successes"]) for t in report["tasks"].values())
+    n = sum(len(t["successes"]) for t in report["tasks"].values())
+    return list(wilson_interval(k, n))
+
+
+CLAIMS: tuple[Claim, ...] = (
+    Claim("the full model on all of MT10", _MAIN, lambda r: r["mean_success_rate"]),
+    Claim("the full model on all of MT10", _MAIN_EVAL, _wilson, interval),
+    Claim(
+        "the full model on all of MT10",
+        _MAIN,
+        lambda r: r["trained_states_evaluated"],
+        lambda n: f"trained_states_evaluated {n}",
+    ),
+    *(
+        Claim("each rung of the paper's ladder", _LADDER, lambda r, n=name: _rows(r)[n]["rate"])
+        for name in ("baseline", "tokens", "g3t_velocity", "full")
+    ),
+    Claim(
+        "each rung of the paper's ladder",
+        _LADDER,
+        lambda r: _comparison(r, "full", "baseline")["difference"],
+        points,
+    ),
+    Claim(
+        "(beyond the paper) both together",
+        _LADDER,
+        lambda r: _rows(r)["full_aux_conv"]["ci95"],
+        interval,
+    ),
+    Claim(
+        "(beyond the paper) both together",
+        _LADDER,
+        lambda r: _comparison(r, "full_aux_conv", "full")["difference"],
+        points,
+    ),
+    Claim(
+        "robustness",
+        _ROBUST,
+        lambda r: _rows(r)["full_prior_brightness"]["lighting:1"]["kept"],
+        verdict=_kept_goal,
+    ),
+    Claim("LIBERO-Object", _LIBERO, lambda r: r["mean_success_rate"]),
+    Claim("LIBERO-Object", _LIBERO, lambda r: r["ci95"], interval),
+    Claim("LIBERO-Object", _LIBERO, lambda r: r, _trained_states),
+    Claim("LIBERO-Object", _LIBERO_HELDOUT, lambda r: r["mean_success_rate"]),
+)
+
+
+def readme_rows(text: str) -> dict[str, list[str]]:
+    """The README claims table's rows by their first cell: ``{first cell: cells}``."""
+    rows = {}
+    lines = text.split("| claim tested |", 1)[1].splitlines()[2:]
+    for line in lines:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        rows[cells[0]] = cells
+    return rows
+
+
+def check(readme: str, claims: tuple[Claim, ...] = CLAIMS) -> list[str]:
+    """Each way ``readme``'s claims table disagrees with the files (empty when it agrees)."""
+    rows = readme_rows(readme)
+    problems = []
+    for claim in claims:
+        matches = [cells for first, cells in rows.items() if first.startswith(claim.row)]
+        if len(matches) != 1:
+            problems.append(f"{len(matches)} README rows start with {claim.row!r}")
+            continue
+        cells = matches[0]
+        if claim.figure() not in cells[1]:
+            problems.append(
+                f"README row {claim.row!r} does not show {claim.figure()} ({claim.file})"
+            )
+        if claim.verdict is not None:
+            verdict = claim.verdict(claim.data())
+            said = cells[-1].lower()
+            # "met" must not be read inside "not met"
+            if verdict == "met" and ("not met" in said or "met" not in said):
+                problems.append(f"README row {claim.row!r}: its file's verdict is 'met'")
+            if verdict != "met" and verdict not in said:
+                problems.append(f"README row {claim.row!r}: its file's verdict is {verdict!r}")
+    return problems
+
+
+def main() -> list[dict[str, str]]:
+    table = []
+    for claim in CLAIMS:
+        verdict = claim.verdict(claim.data()) if claim.verdict else ""
+        table.append({"row": claim.row, "figure": claim.figure(), "verdict": verdict})
+        print(f"{claim.row[:40]:40s}  {claim.figure():38s}  {verdict}  ({claim.file})")
+    return table
+
+
+if __name__ == "__main__":
+    main()
