@@ -50,7 +50,7 @@ __all__ = ["build_parser", "evaluate", "heldout_action_error", "main", "rollout"
 EVAL_SEED_OFFSET = METAWORLD_OFFSETS["test"]  # the test split (examples.datasets.splits)
 
 
-def _obs_batch(
+def obs_batch(
     policy: MultiViewVLAPolicy,
     views: dict[str, np.ndarray],
     state: np.ndarray,
@@ -137,7 +137,7 @@ def rollout(
                     if policy.needs_observation:
                         calls += 1
                         state = proprio(obs, prev if history else None)
-                        batch = _obs_batch(policy, views, state, normalizer, ids, mask, phrase)
+                        batch = obs_batch(policy, views, state, normalizer, ids, mask, phrase)
                         batch = to_device(batch, device)
                         batch["generator"] = generator
                 action = policy.select_action(batch)[0].cpu()

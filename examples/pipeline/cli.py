@@ -38,6 +38,7 @@ from geometry.io.atomic import read_json
 __all__ = ["STAGES", "build_parser", "main"]
 
 STAGES = ("collect", "prepare", "train", "export", "evaluate", "all")
+TRAIN = TrainConfig()  # the training flags' defaults are its fields'
 
 
 def _log(msg: str) -> None:
@@ -62,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--episodes", type=int, default=20, help="demonstrations per task")
     add("--data", type=Path, default=Path("outputs/metaworld/data"), help="demonstrations folder")
     add("--run", type=Path, default=Path("outputs/metaworld/run"), help="run folder")
-    add("--steps", type=int, default=2000, help="training steps")
+    add("--steps", type=int, default=TRAIN.steps, help="training steps")
     add("--minutes", type=float, default=None, help="a training time budget instead of --steps")
     add("--eval-episodes", type=int, default=20, help="evaluation layouts per task")
     add("--frame-stride", type=int, default=2, help="keep every k-th demonstration frame")
@@ -102,7 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="beyond the paper: how the semantic encoder embeds its image patches, one linear "
         "projection each (the default) or a convolutional stem (PolicyConfig.semantic_stem)",
     )
-    add("--seed", type=int, default=0, help="seed of the policy's initialisation and training")
+    add(
+        "--seed",
+        type=int,
+        default=TRAIN.seed,
+        help="seed of the policy's initialisation and training",
+    )
     add_pretrain_arguments(ap, default_steps=MAIN_JOB_PRETRAIN_STEPS)
     add(
         "--lerobot",
@@ -133,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="a prepared run whose frozen priors (depth encoder, autoencoder, synthesiser) "
         "this run copies instead of pre-training its own",
     )
-    add("--batch-size", type=int, default=32, help="batch size per training process")
+    add("--batch-size", type=int, default=TRAIN.batch_size, help="batch size per training process")
     add(
         "--nproc",
         type=int,
@@ -147,12 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=default_device(),
         help="cpu, cuda or cuda:N for training and evaluation (prepare runs on CPU)",
     )
-    add("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
+    add("--ema", type=float, default=TRAIN.ema_decay, help="EMA decay of the weights (0: off)")
     add("--bf16", action="store_true", help="bfloat16 autocast in training")
     add(
         "--image-brightness",
         type=float,
-        default=0.0,
+        default=TRAIN.image_brightness,
         help="photometric augmentation in training: each sample's images scaled by a factor "
         "from [1 - x, 1 + x] (0: off; the frozen features stay those of the unaugmented images)",
     )
@@ -261,12 +267,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         with cpu_threads():  # one process: every core, whatever OMP_NUM_THREADS says
             result = timed("prepare", prepare, args.data, args.run, overrides=overrides, **budgets)
     if last >= STAGES.index("train"):
-        train = dict(steps=args.steps, minutes=args.minutes, batch_size=args.batch_size)
-        train |= dict(ema=args.ema, bf16=args.bf16, nproc=nproc, device=args.device)
-        train["image_brightness"] = args.image_brightness
-        train["prior_brightness"] = bool(args.brightness_levels)
-        train["seed"] = args.seed
-        ckpt = result = timed("train", train_stage, args.run, **train, log=_log)
+        config = TrainConfig(
+            steps=args.steps,
+            batch_size=args.batch_size,
+            ema_decay=args.ema,
+            bf16=args.bf16,
+            image_brightness=args.image_brightness,
+            prior_brightness=bool(args.brightness_levels),
+            seed=args.seed,
+        )
+        train = dict(minutes=args.minutes, nproc=nproc, device=args.device)
+        ckpt = result = timed("train", train_stage, args.run, config, **train, log=_log)
     if last >= STAGES.index("export"):
         policy_dir = result = timed("export", export_stage, args.run, log=_log)
     if last >= STAGES.index("evaluate") and not _simulated(args.data):

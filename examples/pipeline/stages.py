@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.train import trainer as tr
 from examples.train.checkpoint import STATE_JSON, latest_checkpoint
 from examples.train.export import export_policy, is_current_export
+from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json, write_json
 from geometry.io.digest import module_digest
 
@@ -35,6 +37,9 @@ __all__ = [
     "train_stage",
     "training_finished",
 ]
+
+#: the training configuration a run was trained with, as the trainer's ``--config`` reads it
+TRAIN_CONFIG = "train_config.json"
 
 Log = Callable[[str], None]
 
@@ -99,35 +104,30 @@ def training_finished(ckpt: Path | None) -> bool:
 
 def train_stage(
     run: Path,
+    config: TrainConfig,
     *,
-    steps: int,
-    minutes: float | None,
-    batch_size: int,
-    ema: float,
-    bf16: bool,
-    nproc: int,
+    minutes: float | None = None,
+    nproc: int = 1,
     device: str = "cpu",
-    seed: int = 0,
-    image_brightness: float = 0.0,
-    prior_brightness: bool = False,
     log: Log,
 ) -> Path:
-    """Train (or resume) the policy of a prepared ``run`` on ``device``; returns the final
-    checkpoint (``image_brightness``, ``prior_brightness``: those of
-    :class:`examples.train.trainer.TrainConfig`).
+    """Train (or resume) the policy of a prepared ``run`` with ``config`` on ``device``;
+    returns the final checkpoint. ``minutes``: fit the steps to this time budget instead of
+    ``config.steps``.
 
-    ``nproc > 1`` runs ``examples.train`` under ``torch.distributed.run`` (DDP, one thread per
-    process; on CUDA one GPU per process, ``cuda:LOCAL_RANK``), 1 in this process.
+    The configuration reaches the trainer as one file, ``RUN/train_config.json`` (its
+    ``--config``), in this process (``nproc == 1``) or under ``torch.distributed.run``
+    (``nproc > 1``: DDP, one thread per process; on CUDA one GPU per process,
+    ``cuda:LOCAL_RANK``).
     """
     ckpt = latest_checkpoint(run, log=log)
     if training_finished(ckpt):
         log(f"[train] {ckpt} is the finished run; skipping")
         return ckpt
-    args = ["--run-dir", str(run), "--batch-size", str(batch_size), "--ema", str(ema)]
-    args += ["--minutes", str(minutes)] if minutes is not None else ["--steps", str(steps)]
-    args += ["--resume", "--device", device, "--seed", str(seed), *(["--bf16"] if bf16 else [])]
-    args += ["--image-brightness", str(image_brightness)]
-    args += ["--prior-brightness"] if prior_brightness else []
+    config_file = run / TRAIN_CONFIG
+    write_json(config_file, asdict(config))
+    args = ["--run-dir", str(run), "--config", str(config_file), "--resume", "--device", device]
+    args += ["--minutes", str(minutes)] if minutes is not None else []
     if nproc > 1:
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
         cmd += ["--nproc_per_node", str(nproc), "-m", "examples.train", *args]

@@ -76,6 +76,7 @@ from examples.studies.stats import (
     wilson_interval,
 )
 from examples.train.checkpoint import STATE_JSON, latest_checkpoint
+from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
 
 __all__ = ["CONFIGS", "GRID", "LADDER", "STUDIES", "build_parser", "main", "summarize"]
@@ -289,19 +290,8 @@ def run_one(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any]:
         **preparing,
         **seconds,
     )
-    ckpt = train_stage(
-        run,
-        steps=args.steps,
-        minutes=None,
-        batch_size=args.batch_size,
-        ema=0.0,
-        bf16=False,
-        nproc=args.nproc,
-        device="cpu",
-        seed=seed,
-        log=_log,
-        **training,
-    )
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, seed=seed, **training)
+    ckpt = train_stage(run, config, nproc=args.nproc, device="cpu", log=_log)
     policy_dir = export_stage(run, log=_log)
     by_steps = {}
     for k in args.inference_steps:

@@ -96,7 +96,7 @@ def first_looks(policy, task: str, seeds: list[int]) -> dict[str, Any]:
     from examples.datasets.chunks import Normalizer
     from examples.datasets.tokenizer import InstructionTokenizer
     from examples.envs.metaworld.tasks import INSTRUCTIONS
-    from examples.eval.metaworld import _obs_batch
+    from examples.eval.metaworld import obs_batch
 
     cfg = policy.cfg
     normalizer = Normalizer(cfg.stats, clip=False)
@@ -111,7 +111,7 @@ def first_looks(policy, task: str, seeds: list[int]) -> dict[str, Any]:
             obs = env.reset(seed)
             views = env.render_views(policy.required_views)
             state = proprio(obs, obs if cfg.proprio_history else None)
-            batch = _obs_batch(policy, views, state, normalizer, ids, mask, phrase)
+            batch = obs_batch(policy, views, state, normalizer, ids, mask, phrase)
             batch["generator"] = torch.Generator().manual_seed(0)  # as rollout's first chunk
             policy.reset()
             action = policy.select_action(batch)[0]

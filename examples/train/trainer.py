@@ -37,7 +37,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -504,6 +504,8 @@ def setup_device(name: str, *, env: dict[str, str] | None = None) -> torch.devic
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The trainer's flags; each default is :class:`TrainConfig`'s (one source of defaults)."""
+    d = TrainConfig()
     ap = argparse.ArgumentParser(
         prog="python -m examples.train",
         description="Train the multi-view VLA policy (DDP under torchrun).",
@@ -515,21 +517,26 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="run folder (from examples.pipeline prepare; required)",
     )
-    ap.add_argument("--steps", type=int, default=1000, help="training steps of a new run")
+    ap.add_argument("--steps", type=int, default=d.steps, help="training steps of a new run")
     ap.add_argument(
         "--minutes", type=float, default=None, help="set --steps to fit this time budget"
     )
-    ap.add_argument("--batch-size", type=int, default=32, help="batch size per process")
-    ap.add_argument("--lr", type=float, default=3e-4, help="learning rate of the action expert")
+    ap.add_argument("--batch-size", type=int, default=d.batch_size, help="batch size per process")
+    ap.add_argument("--lr", type=float, default=d.lr, help="learning rate of the action expert")
     ap.add_argument(
-        "--semantic-lr", type=float, default=3e-4, help="learning rate of the semantic encoder"
+        "--semantic-lr",
+        type=float,
+        default=d.semantic_lr,
+        help="learning rate of the semantic encoder",
     )
-    ap.add_argument("--ema", type=float, default=0.0, help="EMA decay of the weights (0: off)")
+    ap.add_argument(
+        "--ema", type=float, default=d.ema_decay, help="EMA decay of the weights (0: off)"
+    )
     ap.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
     ap.add_argument(
         "--image-brightness",
         type=float,
-        default=0.0,
+        default=d.image_brightness,
         help="photometric augmentation: each sample's images scaled by a factor drawn from "
         "[1 - x, 1 + x] (0: off)",
     )
@@ -546,9 +553,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=default_device(),
         help="cpu, cuda or cuda:N (under torchrun on CUDA each rank uses cuda:LOCAL_RANK)",
     )
-    ap.add_argument("--seed", type=int, default=0, help="seed of batches, noise and times")
-    ap.add_argument("--log-every", type=int, default=25, help="steps per logged metrics row")
-    ap.add_argument("--checkpoint-every", type=int, default=500, help="steps per checkpoint")
+    ap.add_argument("--seed", type=int, default=d.seed, help="seed of batches, noise and times")
+    ap.add_argument(
+        "--log-every", type=int, default=d.log_every, help="steps per logged metrics row"
+    )
+    ap.add_argument(
+        "--checkpoint-every", type=int, default=d.checkpoint_every, help="steps per checkpoint"
+    )
+    ap.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="a JSON file of TrainConfig fields (how examples.pipeline hands its settings over): "
+        "the new run's configuration, each field counted as a given flag; a flag given as well "
+        "must agree with it",
+    )
     ap.add_argument(
         "--resume",
         action="store_true",
@@ -603,11 +622,48 @@ def _given_flags(argv: list[str] | None) -> set[str]:
     return set(vars(ap.parse_args(argv)))
 
 
-def new_config(args: argparse.Namespace) -> TrainConfig:
-    """The :class:`TrainConfig` of a new run from the CLI's flags (validated: ``ValueError``)."""
+def read_config_file(path: Path) -> dict[str, Any]:
+    """The :class:`TrainConfig` fields in ``--config`` file ``path`` (``ValueError`` naming an
+    unknown field)."""
+    values = read_json(path)
+    if not isinstance(values, dict):
+        raise ValueError(f"--config {path} must hold a JSON object of TrainConfig fields")
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(
+            f"--config {path}: unknown TrainConfig fields {unknown}; known {sorted(known)}"
+        )
+    return values
+
+
+def new_config(args: argparse.Namespace, given: set[str] = frozenset()) -> TrainConfig:
+    """The :class:`TrainConfig` of a new run from the CLI's flags and its ``--config`` file
+    (validated: ``ValueError``); ``given`` names the flags the command line gave itself, which
+    must agree with the file."""
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise ValueError(f"--minutes must be a positive number of minutes; got {args.minutes}")
-    return TrainConfig(**{name: getattr(args, dest) for dest, name in _FLAG_FIELDS.items()})
+    values = {name: getattr(args, dest) for dest, name in _FLAG_FIELDS.items()}
+    if args.config is not None:
+        from_file = read_config_file(args.config)
+        for dest, name in _FLAG_FIELDS.items():
+            if dest in given and name in from_file and from_file[name] != values[name]:
+                raise ValueError(
+                    f"--{dest.replace('_', '-')} {values[name]} disagrees with --config "
+                    f"{args.config} ({name}={from_file[name]!r}); give one"
+                )
+        values |= from_file
+    return TrainConfig(**values)
+
+
+def given_flags(argv: list[str] | None, args: argparse.Namespace) -> set[str]:
+    """The flag destinations that ``argv`` gives, itself or through its ``--config`` file."""
+    given = _given_flags(argv)
+    if args.config is not None:
+        from_file = set(read_config_file(args.config))
+        given |= {dest for dest, name in _FLAG_FIELDS.items() if name in from_file}
+        given |= {f"config:{name}" for name in from_file if name not in _FLAG_FIELDS.values()}
+    return given
 
 
 def resume_conflicts(
@@ -622,6 +678,12 @@ def resume_conflicts(
         new, old = getattr(args, dest), getattr(saved, name)
         if new != old:
             problems.append(f"--{dest.replace('_', '-')} {new} (the run's is {old})")
+    from_file = read_config_file(args.config) if args.config is not None else {}
+    for name in sorted(g.removeprefix("config:") for g in given if g.startswith("config:")):
+        if from_file[name] != getattr(saved, name):
+            problems.append(
+                f"--config {name}={from_file[name]!r} (the run's is {getattr(saved, name)!r})"
+            )
     saved_policy = {
         k: v for k, v in read_json(ckpt / POLICY_DIR / "config.json").items() if k[0] != "_"
     }
@@ -663,9 +725,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
+        if args.config is not None:  # the file's values stand for the flags it sets
+            for dest, name in _FLAG_FIELDS.items():
+                if name in (values := read_config_file(args.config)):
+                    if dest not in _given_flags(argv):
+                        setattr(args, dest, values[name])
         if args.resume and args.overwrite:
             raise ValueError("--resume continues the run and --overwrite deletes it; pass one")
-        cfg = new_config(args)  # validated before any work, on resume as well
+        cfg = new_config(args, _given_flags(argv))  # validated before any work, on resume too
     except ValueError as err:
         ap.error(str(err))
     if args.tensorboard:
@@ -690,7 +757,7 @@ def _train(args, argv, ap, cfg: TrainConfig, device, rank: int, log) -> dict[str
     try:
         if ckpt is not None:
             saved = TrainConfig(**read_json(ckpt / STATE_JSON)["config"])
-            problems = resume_conflicts(args, _given_flags(argv), saved, policy, ckpt)
+            problems = resume_conflicts(args, given_flags(argv, args), saved, policy, ckpt)
             if problems:
                 raise ValueError(
                     f"cannot resume {ckpt} as asked: " + "; ".join(problems) + ". Resume with "

@@ -21,6 +21,7 @@ from examples.datasets.tokenizer import InstructionTokenizer  # noqa: E402
 from examples.envs.metaworld.env import MetaWorldCameras  # noqa: E402
 from examples.envs.metaworld.tasks import INSTRUCTIONS  # noqa: E402
 from examples.policies.multiview.configuration import TINY_POLICY  # noqa: E402
+from examples.train.trainer import TrainConfig  # noqa: E402
 from geometry.io.atomic import read_json, write_json  # noqa: E402
 
 TASKS = ("drawer-close", "reach")
@@ -213,18 +214,7 @@ def test_a_foreign_data_set_with_other_widths_trains_the_policy(tmp_path):
     )
     policy = MultiViewVLAPolicy.from_pretrained(run / "init_policy")
     assert (policy.cfg.action_dim, policy.cfg.proprio_dim) == (7, 9)
-    ckpt = train_stage(
-        run,
-        steps=2,
-        minutes=None,
-        batch_size=2,
-        ema=0.0,
-        bf16=False,
-        nproc=1,
-        device="cpu",
-        seed=0,
-        log=lambda m: None,
-    )
+    ckpt = train_stage(run, TrainConfig(steps=2, batch_size=2), log=lambda m: None)
     assert ckpt.name == "step-0000002"
     with pytest.raises(ValueError, match="pre-training the frozen priors needs"):
         prepare(

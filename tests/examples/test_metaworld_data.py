@@ -27,16 +27,10 @@ from examples.datasets.chunks import (
     save_stats,
 )
 from examples.datasets.tokenizer import InstructionTokenizer
-from examples.envs.metaworld import (
-    INSTRUCTIONS,
-    TASKS_MT10,
-    MetaWorldCameras,
-    expert_for,
-    make_env,
-    proprio,
-)
 from examples.envs.metaworld.collect import collect
 from examples.envs.metaworld.collect import main as collect_main
+from examples.envs.metaworld.env import MetaWorldCameras, expert_for, make_env, proprio
+from examples.envs.metaworld.tasks import INSTRUCTIONS, TASKS_MT10
 
 TASK = "drawer-close"  # short expert episodes (about 88 steps)
 SIZE = 64
@@ -373,7 +367,7 @@ def test_importing_the_env_module_changes_no_environment_variable():
 def test_making_an_env_defaults_the_gl_backend_only_when_unset(preset, expected):
     code = (
         "import os\n"
-        "from examples.envs.metaworld import make_env\n"
+        "from examples.envs.metaworld.env import make_env\n"
         "make_env('drawer-close').close()\n"
         "import mujoco.gl_context as g\n"
         "print(os.environ.get('MUJOCO_GL'), g._MUJOCO_GL)\n"

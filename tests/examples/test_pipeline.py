@@ -17,6 +17,7 @@ from examples.pipeline.stages import evaluate_stage, export_stage, train_stage
 from examples.policies.multiview.configuration import OBJECT_GOAL_DIMS
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.train.checkpoint import latest_checkpoint
+from examples.train.trainer import TrainConfig
 from examples.train.trainer import main as train_main
 from geometry.io.atomic import load_tensors, write_json
 from geometry.io.digest import module_digest
@@ -167,11 +168,11 @@ def test_export_without_ema_copies_the_trained_weights(tmp_path):
 def test_finished_stages_are_skipped(tmp_path):
     run = tiny_run(tmp_path)
     logs: list[str] = []
-    kw = dict(steps=2, minutes=None, batch_size=4, ema=0.0, bf16=False, nproc=1)
-    ckpt = train_stage(run, **kw, log=logs.append)
+    config = TrainConfig(steps=2, batch_size=4)
+    ckpt = train_stage(run, config, log=logs.append)
     assert ckpt.name == "step-0000002"
     manifest = (ckpt / "manifest.json").stat().st_mtime_ns
-    assert train_stage(run, **kw, log=logs.append) == ckpt
+    assert train_stage(run, config, log=logs.append) == ckpt
     assert (ckpt / "manifest.json").stat().st_mtime_ns == manifest
     assert any("skip" in m for m in logs)
 
@@ -298,17 +299,7 @@ def test_the_train_stage_passes_the_device_to_training(tmp_path, monkeypatch):
     monkeypatch.setattr(stages.tr, "main", seen.append)
     run = tiny_run(tmp_path)
     with pytest.raises(RuntimeError, match="without a final checkpoint"):
-        train_stage(
-            run,
-            steps=2,
-            minutes=None,
-            batch_size=4,
-            ema=0.0,
-            bf16=False,
-            nproc=1,
-            device="cuda:1",
-            log=lambda m: None,
-        )
+        train_stage(run, TrainConfig(steps=2, batch_size=4), device="cuda:1", log=lambda m: None)
     (args,) = seen
     assert args[args.index("--device") + 1] == "cuda:1"
 

@@ -434,3 +434,53 @@ def test_a_failed_checkpoint_write_leaves_no_partial_copy(tmp_path, monkeypatch)
     with pytest.raises(OSError, match="No space"):
         trainer.save()
     assert list((run / "checkpoints").iterdir()) == []
+
+
+def test_the_flags_defaults_are_the_train_configs():
+    from dataclasses import asdict
+
+    from examples.pipeline.cli import build_parser as pipeline_parser
+    from examples.train.trainer import _FLAG_FIELDS, build_parser
+
+    defaults, args = asdict(TrainConfig()), build_parser().parse_args(["--run-dir", "r"])
+    assert {name: getattr(args, dest) for dest, name in _FLAG_FIELDS.items()} == {
+        name: defaults[name] for name in _FLAG_FIELDS.values()
+    }
+    pipe = pipeline_parser().parse_args([])
+    assert (pipe.steps, pipe.batch_size, pipe.ema, pipe.seed, pipe.image_brightness) == (
+        defaults["steps"],
+        defaults["batch_size"],
+        defaults["ema_decay"],
+        defaults["seed"],
+        defaults["image_brightness"],
+    )
+
+
+def test_a_config_file_is_the_new_runs_configuration_and_is_checked(tmp_path, capsys):
+    from dataclasses import asdict
+
+    from examples.train import trainer as train
+    from examples.train.trainer import STATE_JSON
+
+    run = tiny_run(tmp_path)
+    want = TrainConfig(steps=2, batch_size=3, warmup_steps=1, lr=1e-4, seed=5)
+    config = tmp_path / "train_config.json"
+    config.write_text(json.dumps(asdict(want)))
+    train.main(["--run-dir", str(run), "--config", str(config), "--device", "cpu"])
+    saved = json.loads((latest_checkpoint(run) / STATE_JSON).read_text())["config"]
+    assert saved == asdict(want)  # every field, those without a flag too
+    # resuming with the same file is the same run; a changed field is refused by name
+    train.main(["--run-dir", str(run), "--config", str(config), "--resume", "--device", "cpu"])
+    config.write_text(json.dumps(asdict(want) | {"warmup_steps": 2}))
+    with pytest.raises(SystemExit):
+        train.main(["--run-dir", str(run), "--config", str(config), "--resume", "--device", "cpu"])
+    assert "--config warmup_steps=2 (the run's is 1)" in capsys.readouterr().err
+    # a flag that disagrees with the file, and a field TrainConfig does not have
+    config.write_text(json.dumps(asdict(want)))
+    with pytest.raises(SystemExit):
+        train.main(["--run-dir", str(tmp_path / "x"), "--config", str(config), "--steps", "9"])
+    assert "--steps 9 disagrees with --config" in capsys.readouterr().err
+    config.write_text(json.dumps({"steps": 2, "stepz": 3}))
+    with pytest.raises(SystemExit):
+        train.main(["--run-dir", str(tmp_path / "x"), "--config", str(config)])
+    assert "unknown TrainConfig fields ['stepz']" in capsys.readouterr().err

@@ -3,28 +3,8 @@
 Importing this package imports neither ``mujoco`` nor ``metaworld`` and sets no environment
 variable; making the first env does (``MUJOCO_GL`` defaults to ``egl``, see
 :mod:`examples.envs.metaworld.env`).
-The collection entry point is ``examples.envs.metaworld.collect.collect`` (and ``python -m
-examples.envs.metaworld.collect``); it is not re-exported here, so the function never shadows its
-module and running the module does not import it twice.
+Its modules: :mod:`.tasks` (the task catalogue, data only), :mod:`.env` (the env and its
+cameras, the scripted experts), :mod:`.collect` (``python -m examples.envs.metaworld.collect``)
+and :mod:`.perturb` (the perturbation families). Nothing is re-exported here, so importing the
+catalogue imports no env code.
 """
-
-from examples.envs.metaworld.env import (
-    MetaWorldCameras,
-    MetaWorldEnv,
-    expert_for,
-    make_env,
-    proprio,
-)
-from examples.envs.metaworld.tasks import DEFAULT_TASKS, INSTRUCTIONS, TASKS_MT10, VIEWS
-
-__all__ = [
-    "DEFAULT_TASKS",
-    "INSTRUCTIONS",
-    "TASKS_MT10",
-    "VIEWS",
-    "MetaWorldCameras",
-    "MetaWorldEnv",
-    "expert_for",
-    "make_env",
-    "proprio",
-]
