@@ -1,10 +1,9 @@
 """Where training and inference run: the device, its DDP backend, each rank's device, autocast.
 
 ``--device`` of ``examples.train``, ``examples.eval.metaworld`` and ``examples.pipeline`` goes
-through
-:func:`resolve_device`; under ``torchrun`` each rank trains on :func:`rank_device` (``cuda:k``
-for ``LOCAL_RANK`` k on GPUs) with the backend of :func:`ddp_backend` (nccl on CUDA, gloo on
-CPU), both chosen from the device, never from what the machine happens to have.
+through :func:`resolve_device`; under ``torchrun`` each rank trains on :func:`rank_device`
+(``cuda:k`` for ``LOCAL_RANK`` k on GPUs) with the backend of :func:`ddp_backend` (nccl on CUDA,
+gloo on CPU), both chosen from the device, never from what the machine happens to have.
 """
 
 from __future__ import annotations

@@ -1,12 +1,11 @@
 """Policy speed: training throughput per path, the batch-1 action chunk by stage, step memory.
 
 The policy is the main job's: the :class:`~examples.policies.multiview.configuration.PolicyConfig`
-that
-``examples.pipeline`` prepares by default (geometry ``"g3t"``, prediction ``"action"``,
-``view_source="learned"`` (``--view-source rendered``: the oracle), horizon 16, the
-instruction tokenizer's vocabulary, the MT10 tasks,
-the config's image size), with random weights; the data are random tensors of the training
-set's shapes and dtypes (uint8 images, float16 cached frozen features), so no simulator runs.
+that ``examples.pipeline`` prepares by default (geometry ``"g3t"``, prediction ``"action"``,
+``view_source="learned"`` (``--view-source rendered``: the oracle), horizon 16, the instruction
+tokenizer's vocabulary, the MT10 tasks, the config's image size), with random weights; the data are
+random tensors of the training set's shapes and dtypes (uint8 images, float16 cached frozen
+features), so no simulator runs.
 
 Training: ``examples.train.trainer.Trainer.train_step`` (batch drawing with augmentation, forward,
 backward, gradient clipping, AdamW) at the pipeline's batch size, for each path in ``--paths``:
@@ -24,10 +23,9 @@ count every rank's samples).
 
 Batch-1 action chunk (the control loop's budget): the stages of
 :meth:`~examples.policies.multiview.modeling.MultiViewVLAPolicy.predict_action_chunk` timed one
-after another with
-no cached features (as in closed loop): semantic encoder, frozen DepthViT, the view source
-(autoencoder of the rendered side views, or the synthesiser), G3T, fusion, then the AML head:
-its context projection (``head_setup``) and each denoising step (``step_k``, timed by hooks on
+after another with no cached features (as in closed loop): semantic encoder, frozen DepthViT, the
+view source (autoencoder of the rendered side views, or the synthesiser), G3T, fusion, then the AML
+head: its context projection (``head_setup``) and each denoising step (``step_k``, timed by hooks on
 the head's network). Median of ``--chunk-repeats`` rounds; ``total`` times the whole call.
 
 Peak memory of a training step (``--memory``): ``torch.profiler`` allocator events, as in

@@ -13,10 +13,9 @@ augmentation, expert settings) is made on *validation* states, and tables report
 
 A state is named by a string, ``"layout:<seed>"``, ``"placement:<seed>"`` or ``"init:<index>"``.
 A trained policy records the states its demonstrations started from
-(:attr:`examples.policies.multiview.configuration.PolicyConfig.trained_states`, per task), and
-every evaluation reports
-``trained_states_evaluated``: how many of its evaluated states a demonstration started from
-(0 for any figure the docs report; None when the policy does not record its states).
+(:attr:`examples.policies.multiview.configuration.PolicyConfig.trained_states`, per task), and every
+evaluation reports ``trained_states_evaluated``: how many of its evaluated states a demonstration
+started from (0 for any figure the docs report; None when the policy does not record its states).
 """
 
 from __future__ import annotations

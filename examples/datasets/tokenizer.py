@@ -3,9 +3,8 @@
 :class:`InstructionTokenizer` lower-cases, strips punctuation and maps words to ids
 (``pad = 0``, ``unk = 1``). Its default vocabulary is every word of Meta-World's instructions
 (``examples.envs.metaworld.tasks.INSTRUCTIONS``, data only);
-:meth:`InstructionTokenizer.for_collection`
-adds the words of a collection's own instructions, so a policy tokenises its tasks the same
-way in training and in deployment.
+:meth:`InstructionTokenizer.for_collection` adds the words of a collection's own instructions, so a
+policy tokenises its tasks the same way in training and in deployment.
 """
 
 from __future__ import annotations

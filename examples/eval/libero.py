@@ -5,9 +5,8 @@ scene is reset to the init state, the robot waits 10 no-op steps while the objec
 LIBERO's own evaluation does), then the policy acts until the environment's
 ``check_success()`` holds or the suite's step limit passes. The policy sees what it was trained
 on: the main (agentview) and wrist images from the same fast renderer as the demonstrations
-(:mod:`examples.envs.libero.render`), the robot state (:func:`examples.envs.libero.env.proprio`)
-and the
-task's instruction, through its LeRobot-batch interface, so its actions come back in the
+(:mod:`examples.envs.libero.render`), the robot state (:func:`examples.envs.libero.env.proprio`) and
+the task's instruction, through its LeRobot-batch interface, so its actions come back in the
 environment's units.
 
 Writes ``<out>/eval.json`` (per task: successes, steps, seconds; the mean), ``table.md`` and a

@@ -1,13 +1,11 @@
 """Closed-loop evaluation of a trained policy on Meta-World layouts never seen in training.
 
 ``python -m examples.eval.metaworld --policy DIR --episodes 10 [--tasks ...] [--out DIR] [--device
-D]``
-runs
-``episodes`` rollouts per task on layout seeds ``eval_seed_offset + k`` (training uses seeds
-from 0, evaluation from 100000 by default), counts an episode as a success when
-``info['success']`` is reached within ``max_steps``, and writes a per-task table
-(Markdown), JSON and a GIF of the first rollout of each task (with ``--mp4`` also an mp4 of
-the same frames, ``videos/TASK.mp4``, through imageio's ffmpeg plugin ``imageio-ffmpeg``).
+D]`` runs ``episodes`` rollouts per task on layout seeds ``eval_seed_offset + k`` (training uses
+seeds from 0, evaluation from 100000 by default), counts an episode as a success when
+``info['success']`` is reached within ``max_steps``, and writes a per-task table (Markdown), JSON
+and a GIF of the first rollout of each task (with ``--mp4`` also an mp4 of the same frames,
+``videos/TASK.mp4``, through imageio's ffmpeg plugin ``imageio-ffmpeg``).
 
 The policy sees what it was trained on: the rendered views (main, wrist, and the side views
 whose latents feed G3T), the instruction and the proprioception ``obs[:4]``; never the
@@ -365,10 +363,9 @@ def heldout_action_error(
         state, ``{"dims", "abs_error": [K] mean absolute errors (the state's units),
         "distance": mean Euclidean error of each consecutive (x, y, z) triple of dims}`` (on
         Meta-World's :data:`~examples.policies.multiview.configuration.OBJECT_GOAL_DIMS`: the
-        object's and the goal's
-        position error in metres), and ``"per_task"``: for each task, its frames, the same
-        ``distance`` and ``blind_distance``, the error of the best constant guess for that
-        task (the mean of its held-out truth), so a task the probe cannot see shows up even
+        object's and the goal's position error in metres), and ``"per_task"``: for each task, its
+        frames, the same ``distance`` and ``blind_distance``, the error of the best constant guess
+        for that task (the mean of its held-out truth), so a task the probe cannot see shows up even
         when the mean over all tasks is small).
     """
     from examples.datasets.chunks import ChunkDataset

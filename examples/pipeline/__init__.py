@@ -14,8 +14,7 @@ downloads, one stage after another:
 4. **export**: ``RUN/policy`` from the final checkpoint, EMA weights when EMA was on
    (:func:`examples.train.export.export_policy`);
 5. **evaluate**: closed loop on layouts never seen in training (``examples.eval.metaworld``), with
-the
-   per-task table, JSON and GIFs in ``RUN/eval``;
+   the per-task table, JSON and GIFs in ``RUN/eval``;
 6. **report**: ``RUN/report.json``.
 
 Every stage skips work already done in ``--data`` / ``--run``

@@ -69,7 +69,7 @@ def prepare(
         data: a collection folder (``manifest.json`` and episodes).
         run: the run folder.
         overrides: :class:`~examples.policies.multiview.configuration.PolicyConfig` fields
-        (geometry, prediction, ...).
+            (geometry, prediction, ...).
         horizon: the action chunk ``H``.
         encoder_seconds: the depth encoder's pre-training budget.
         autoencoder_seconds: the image autoencoder's.

@@ -5,8 +5,7 @@ value in it, how the value is written, and (where the claim has a goal) the rule
 value into the verdict the row must state. ``tests/test_claims.py`` fails when the README's row
 does not show the figure its file holds, or a verdict its rule does not give, so a figure is
 never typed by hand out of step with its file. ``python -m examples.studies.claims`` prints the
-table of
-what the files say.
+table of what the files say.
 """
 
 from __future__ import annotations

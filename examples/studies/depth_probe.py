@@ -10,18 +10,17 @@ about the scene centre, 64 px), a DPT probe (:class:`geometry.depth.dpt.DPTHead`
 and, as a control, ``g3t_no_views``: the same G3T with every view masked (G3T's geometry-only
 fallback), which has ``g3t``'s trainable parameters but none of its side-view information.
 
-Stand-ins, the policy's own (:mod:`examples.policies.multiview.encoders`), trained here from
-scratch for a fixed
-number of steps (:func:`examples.train.pretrain.fit_with_budget`, warm-up and cosine) and frozen:
+Stand-ins, the policy's own (:mod:`examples.policies.multiview.encoders`), trained here from scratch
+for a fixed number of steps (:func:`examples.train.pretrain.fit_with_budget`, warm-up and cosine)
+and frozen:
 
-* the monocular encoder (for VGGT) is :class:`~examples.policies.multiview.encoders.DepthViT`
-(patch 8, an 8 x 8
-  token grid) trained on monocular depth of every view of the training scenes through its own
-  DPT head, which the probes do not use;
+* the monocular encoder (for VGGT) is :class:`~examples.policies.multiview.encoders.DepthViT` (patch
+  8, an 8 x 8 token grid) trained on monocular depth of every view of the training scenes through
+  its own DPT head, which the probes do not use;
 * the view latents (for the diffusion VAE) come from
-  :class:`~examples.policies.multiview.encoders.ImageAutoencoder` (factor 8, 16 channels,
-  normalised per channel)
-  trained to reconstruct the training scenes' images, packed 2 x 2 like the Flux / LongCat
+  :class:`~examples.policies.multiview.encoders.ImageAutoencoder` (factor 8, 16 channels, normalised
+  per channel) trained to reconstruct the training scenes' images, packed 2 x 2 like the Flux /
+  LongCat
   latents: 16 tokens of 64 channels per view.
 
 The probes read one token map used at all four DPT levels (G3T returns one map). The ``g3t``

@@ -7,9 +7,8 @@ given resolution: the policy's own semantic encoder
 (:class:`examples.policies.multiview.semantic.SemanticEncoder`,
 a ViT trained from scratch, the policy's default width and depth) over the main image and the
 instruction, with a :class:`examples.policies.multiview.modeling.StateProbe` on its tokens, trained
-*only* to
-regress the object and goal positions (``obs[4:7]``, ``obs[36:39]``, standardised) on every
-frame of the collection's demonstrations of ``--tasks``, with the policy's image shift
+*only* to regress the object and goal positions (``obs[4:7]``, ``obs[36:39]``, standardised) on
+every frame of the collection's demonstrations of ``--tasks``, with the policy's image shift
 augmentation, AdamW and learning rate. One unit per (``--image-size``, ``--patch-size``,
 ``--stem``): ``patch`` is the policy's default linear patch embedding, ``conv``
 :class:`examples.policies.multiview.semantic.ConvStem` (``PolicyConfig.semantic_stem``).

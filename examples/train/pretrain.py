@@ -3,13 +3,11 @@
 * :func:`fit_with_budget` is the loop they share: seeded random batches, a step or wall-clock
   budget, resumable state written atomically, then the model frozen.
 * :func:`train_depth_encoder` fits :class:`examples.policies.multiview.encoders.DepthViT` (the VGGT
-stand-in) to
-  metric depth; :func:`train_autoencoder` fits
-  :class:`examples.policies.multiview.encoders.ImageAutoencoder`
-  (the VAE stand-in) to reconstruct scene images; :func:`train_synthesizer` fits
+  stand-in) to metric depth; :func:`train_autoencoder` fits
+  :class:`examples.policies.multiview.encoders.ImageAutoencoder` (the VAE stand-in) to reconstruct
+  scene images; :func:`train_synthesizer` fits
   :class:`examples.policies.multiview.synthesizer.LatentViewSynthesizer` (the image-edit stand-in)
-  to map the
-  main image to the side views' latents, and :func:`evaluate_synthesizer` scores it.
+  to map the main image to the side views' latents, and :func:`evaluate_synthesizer` scores it.
 """
 
 from __future__ import annotations
@@ -329,8 +327,8 @@ def train_synthesizer(
     ``resume`` is a folder for the loop's resumable state (:func:`fit_with_budget`).
 
     Returns:
-        ``steps``, ``loss`` (the last batch's MSE), ``loss_avg`` (mean of the last 50 steps'
-        MSE), ``seconds``.
+        ``steps``, ``loss`` (the last batch's MSE), ``loss_avg`` (mean of the last 50 steps' MSE),
+        ``seconds``.
     """
     _check_data(model, main_images, side_latents)
     n = len(side_latents)
@@ -376,8 +374,7 @@ def evaluate_synthesizer(
         model: the (trained) synthesiser.
         main_images: ``[N, 3, S, S]`` uint8, typically held-out frames.
         side_latents: ``[N, V, M, Cz]`` the rendered side views' latents.
-        autoencoder: the frozen autoencoder that made ``side_latents``; enables the copy
-            baseline.
+        autoencoder: the frozen autoencoder that made ``side_latents``; enables the copy baseline.
 
     Returns:
         ``mse``; ``mse_per_view`` (list of V); ``mse_mean_baseline`` (predicting

@@ -2,10 +2,9 @@
 during checkpoint saves, then resumed, ends bit-for-bit where an uninterrupted run ends.
 
 Run as a script (under torchrun) this file is the worker: ``examples.train.trainer.main`` with a
-fault
-armed by ``FAULT_KIND`` ("step": the process kills itself right after training step
-``FAULT_AT``; "save": rank 0 kills itself half-way through writing the training-state file of
-the checkpoint at step ``FAULT_AT``) on rank ``FAULT_RANK``.
+fault armed by ``FAULT_KIND`` ("step": the process kills itself right after training step
+``FAULT_AT``; "save": rank 0 kills itself half-way through writing the training-state file of the
+checkpoint at step ``FAULT_AT``) on rank ``FAULT_RANK``.
 """
 
 import json

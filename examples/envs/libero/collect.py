@@ -6,9 +6,8 @@ Glossary: ``T`` recorded steps, ``T'`` frames with images (``t % frame_stride ==
 One episode per (task, starting state), ``episodes/<task>_<seed:04d>.safetensors``. Episodes
 start from fresh placements of the train split by default (``--states train``: placement seeds
 ``0 ..``; ``validation``: seeds from 50000; :mod:`examples.datasets.splits`), never from the
-benchmark's
-50 init states, which are the test split; ``--states init`` starts from those (init state ``k``)
-to measure the expert, and a policy trained on such data is refused by the evaluation.
+benchmark's 50 init states, which are the test split; ``--states init`` starts from those (init
+state ``k``) to measure the expert, and a policy trained on such data is refused by the evaluation.
 
 =============== ===================== ==================================================
 ``state``       float32 [T, 9]        robot state before step t (:func:`proprio`)

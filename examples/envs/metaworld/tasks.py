@@ -62,8 +62,8 @@ TASKS_MT10: tuple[str, ...] = (
 DEFAULT_TASKS: tuple[str, ...] = TASKS_MT10
 
 
-#: Meta-World's 50 v3 tasks (metaworld 3.1.1's ``ALL_V3_ENVIRONMENTS``, ``-v3`` dropped); they
-#: share MT10's robot, table and cameras.
+#: Meta-World's 50 v3 tasks (metaworld 3.1.1's ``ALL_V3_ENVIRONMENTS``, ``-v3`` dropped); they :
+#:share MT10's robot, table and cameras.
 TASKS_ALL: tuple[str, ...] = (
     "assembly", "basketball", "bin-picking", "box-close", "button-press-topdown",
     "button-press-topdown-wall", "button-press", "button-press-wall", "coffee-button",
@@ -78,8 +78,8 @@ TASKS_ALL: tuple[str, ...] = (
 )  # fmt: skip
 
 
-#: The 40 tasks outside MT10: a pre-training corpus for the frozen priors that no MT10
-#: evaluation shares a task with.
+#: The 40 tasks outside MT10: a pre-training corpus for the frozen priors that no MT10 : evaluation
+#:shares a task with.
 TASKS_OTHER: tuple[str, ...] = tuple(t for t in TASKS_ALL if t not in TASKS_MT10)
 
 

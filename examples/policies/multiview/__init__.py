@@ -5,8 +5,8 @@
 * its encoders: :mod:`.semantic` (and :mod:`.semantic_hf`, Qwen-VL), :mod:`.encoders` (the
   frozen depth encoder and image autoencoder) and :mod:`.synthesizer` (the view synthesiser).
 
-Their training loops are in :mod:`examples.train` (:mod:`examples.train.pretrain` for the
-frozen priors).
+Their training loops are in :mod:`examples.train` (:mod:`examples.train.pretrain` for the frozen
+priors).
 """
 
 from examples.policies.multiview.configuration import TINY_POLICY, PolicyConfig

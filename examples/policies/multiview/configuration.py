@@ -48,8 +48,8 @@ SIDE_VIEWS = ("left", "right")  # the rendered side views (view_source="rendered
 FEATURE_NAMES = ("vggt_tokens", "view_latents")  # the frozen features, cacheable per frame
 
 
-# Options that were removed from PolicyConfig, with the one value the policy now builds. A
-# config saved before then still loads when it holds that value.
+# Options that were removed from PolicyConfig, with the one value the policy now builds. A config
+# saved before then still loads when it holds that value.
 _REMOVED = {"use_wrist": True, "fusion_variant": "paper", "num_views": 2}
 
 

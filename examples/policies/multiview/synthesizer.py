@@ -8,9 +8,8 @@ The paper's policy never sees its side views: a frozen multi-view image-editing 
 novel views from the main image, and G3T consumes those latents without decoding them.
 :class:`LatentViewSynthesizer` is this project's CPU-scale stand-in for that generator. It is
 trained on the simulator's data to map the main view to the latents that the frozen
-:class:`examples.policies.multiview.encoders.ImageAutoencoder` (the VAE stand-in) gives the
-rendered side views,
-then frozen, like the paper's frozen generator.
+:class:`examples.policies.multiview.encoders.ImageAutoencoder` (the VAE stand-in) gives the rendered
+side views, then frozen, like the paper's frozen generator.
 
 Deviation from the paper: the paper's generator is a *stochastic* diffusion editor (a sample
 of the side view given the main view). This is a *deterministic regressor* trained with an L2
