@@ -136,8 +136,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--frozen-from",
         type=Path,
         default=None,
-        help="a prepared run whose frozen priors (depth encoder, autoencoder, synthesiser) "
-        "this run copies instead of pre-training its own",
+        help="released priors (examples.train.priors: a folder with priors.json, checked "
+        "against its SHA-256) or a prepared run, whose frozen priors (depth encoder, autoencoder, "
+        "synthesiser) this run takes instead of pre-training its own",
     )
     add("--batch-size", type=int, default=TRAIN.batch_size, help="batch size per training process")
     add(

@@ -37,6 +37,7 @@ from examples.train.pretrain import (
     train_depth_encoder,
     train_synthesizer,
 )
+from examples.train.priors import is_release, load_priors
 from examples.train.run_inputs import save_training_set
 from geometry.io.atomic import read_json, write_json
 from geometry.io.digest import weights_fingerprint
@@ -78,7 +79,8 @@ def prepare(
             the wall-clock ones: the frozen priors are then the same on every rebuild of the
             run (same data, seed and thread count), however loaded the machine is. ``None``:
             the seconds bind.
-        frozen_from: a prepared run whose frozen encoders this run copies instead of
+        frozen_from: a release of priors (:mod:`examples.train.priors`, checked against its
+            SHA-256), or a prepared run whose frozen encoders this run copies instead of
             pre-training its own (the budgets are then unused), so that runs which differ in
             their trained parts share the same frozen priors. It must hold every frozen module
             this run's configuration needs, of the same shapes.
@@ -160,7 +162,11 @@ def prepare(
     )
     t0 = time.perf_counter()
     pretraining: dict[str, Any] = {"frozen_from": str(frozen_from)}
-    if frozen_from is not None:
+    if frozen_from is not None and is_release(Path(frozen_from)):
+        release = load_priors(policy, Path(frozen_from))
+        pretraining["release"] = {"sha256": release["sha256"], "card": release["card"]}
+        log(f"[prepare] priors loaded from the release {frozen_from} (SHA-256 {release['sha256']})")
+    elif frozen_from is not None:
         copy_frozen_encoders(policy, Path(frozen_from), log=log)
         # the donor's budgets, so that this run can itself be checked as a donor
         donor_summary = Path(frozen_from) / "prepared.json"

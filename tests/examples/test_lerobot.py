@@ -320,3 +320,27 @@ def test_the_command_line_exports_and_imports(collection, tmp_path):
     assert read_json(tmp_path / "back" / "manifest.json")["tasks"] == list(TASKS)
     with pytest.raises(ValueError, match="VIEW=FEATURE"):
         lerobot.parse_cameras(["main:observation.images.main"])
+
+
+def test_a_run_prepared_from_released_priors_holds_them(collection, tmp_path):
+    """prepare(frozen_from=RELEASE): the released float16 weights, no pre-training, recorded."""
+    from examples.pipeline.prepare import FROZEN, prepare
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
+    from examples.train.priors import release_priors
+
+    donor = prepare(collection, tmp_path / "donor", log=lambda m: None, pretrain_steps=(2, 2, 2))
+    source = MultiViewVLAPolicy.from_pretrained(donor / "init_policy")
+    card = {"name": "t", "corpus": "c", "steps": {}, "heldout": {}, "command": "x"}
+    release = release_priors(source, tmp_path / "release", card=card)
+    logs: list[str] = []
+    run = prepare(collection, tmp_path / "run", frozen_from=release, log=logs.append)
+    assert not any("steps" in line and "depth encoder" in line for line in logs)  # not trained
+    policy = MultiViewVLAPolicy.from_pretrained(run / "init_policy")
+    for name in FROZEN:
+        for k, v in getattr(source, name).state_dict().items():
+            want = v.half().to(v.dtype) if v.is_floating_point() else v
+            assert torch.equal(getattr(policy, name).state_dict()[k], want), (name, k)
+    pretraining = json.loads((run / "prepared.json").read_text())["pretraining"]
+    assert (
+        pretraining["frozen_from"] == str(release) and len(pretraining["release"]["sha256"]) == 64
+    )

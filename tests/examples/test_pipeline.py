@@ -104,6 +104,7 @@ CLIS = (
     "examples.eval.metaworld",
     "examples.pipeline",
     "examples.datasets.lerobot",
+    "examples.train.priors",
 )
 
 
