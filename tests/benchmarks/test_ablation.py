@@ -194,17 +194,19 @@ def test_a_work_folder_with_priors_of_other_budgets_is_refused(tmp_path):
 
 
 def test_rows_name_real_prepare_and_training_options():
-    """A row's "prepare" and "train" options are keyword arguments of the stages that take them
-    (a misspelt one would fail only after an hour of study)."""
+    """A row's "prepare" options are keyword arguments of prepare and its "train" options are
+    TrainConfig fields (a misspelt one would fail only after an hour of study)."""
+    import dataclasses
     import inspect
 
     from examples.pipeline.prepare import prepare
-    from examples.pipeline.stages import train_stage
     from examples.train.features import check_brightness_levels
+    from examples.train.trainer import TrainConfig
 
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
     for name, config in ablation.CONFIGS.items():
-        for key, stage in (("prepare", prepare), ("train", train_stage)):
-            assert set(config.get(key, {})) <= set(inspect.signature(stage).parameters), name
+        assert set(config.get("prepare", {})) <= set(inspect.signature(prepare).parameters), name
+        assert set(config.get("train", {})) <= fields, name
     row = ablation.CONFIGS["full_prior_brightness"]
     assert check_brightness_levels(row["prepare"]["brightness_levels"]) == (0.5, 0.75, 1.25, 1.5)
     assert row["train"] == {"prior_brightness": True}
