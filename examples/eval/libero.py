@@ -71,7 +71,7 @@ def _episode(
     obs = env.reset(init)
     policy.reset()
     for _ in range(WAIT_STEPS):
-        obs, _ = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        obs = env.step(np.array([0, 0, 0, 0, 0, 0, -1.0])).obs
     from examples.envs.libero.env import proprio
 
     history = proprio(obs)
@@ -100,7 +100,8 @@ def _episode(
         with torch.inference_mode():
             action = policy.select_action(batch)[0].float().numpy()
         history = state
-        obs, success = env.step(np.clip(action, -1.0, 1.0))
+        step = env.step(np.clip(action, -1.0, 1.0))
+        obs, success = step.obs, step.success
         if success:
             return outcome(True, t + 1)
     return outcome(False, env.max_steps)

@@ -141,11 +141,12 @@ def rollout(
                 action = policy.select_action(batch)[0].cpu()
                 action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
                 prev = obs
-                obs, _, terminated, truncated, info = env.step(action)
-                if info.get("success", 0.0) >= 1.0:
+                step = env.step(action)
+                obs = step.obs
+                if step.success:
                     success = True
                     break
-                if terminated or truncated:
+                if step.done:
                     break
     finally:
         if own_env:

@@ -119,8 +119,9 @@ def margins(task: str, rig: MetaWorldCameras, layouts: int, steps: int) -> float
             for _ in range(steps):
                 uv = project(camera, np.stack([obs[:3], obs[4:7], obs[36:39]]))
                 worst = min(worst, float(uv.min()), float((1 - uv).min()))
-                obs, _, _, _, info = env.step(np.clip(expert.get_action(obs), -1, 1))
-                if info["success"]:
+                step = env.step(np.clip(expert.get_action(obs), -1, 1))
+                obs = step.obs
+                if step.success:
                     break
     return worst
 

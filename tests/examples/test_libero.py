@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from examples.envs.base import Step
 from examples.envs.libero import expert as E
 
 
@@ -159,7 +160,7 @@ class KinematicEnv:
                 self.obj[2] = floor + self.obj_size[2] / 2
         if self.held:
             self.obj = self.eef + self.grip_offset
-        return self.obs, self.success()
+        return Step(self.obs, self.success())
 
     def _rest_height(self):
         """Where a dropped object's bottom comes to rest: in a basket, on a plate."""
@@ -245,7 +246,7 @@ def test_a_rim_grasp_approaches_with_the_hand_opened_to_rim_opening(opening):
     for _ in range(env.max_steps):
         action = ex.act(obs)
         ex_phases.append((ex.phase, float(action[6])))
-        obs, _ = env.step(action)
+        obs = env.step(action).obs
         if ex.phase == "close":
             break
     assert ex.plan["kind"] == "rim"
@@ -284,7 +285,7 @@ def test_a_stalled_rim_descent_reopens_the_hand_and_the_descend_integral_arrives
             action = ex.act(obs)
             if ex.phase == "descend":
                 grips.append(float(action[6]))
-            obs, _ = env.step(action)
+            obs = env.step(action).obs
         return ex, grips
 
     held = E.ExpertConfig(integral_gain=1.0, rim_opening=0.065)
@@ -322,7 +323,7 @@ def _at_release(env, cfg):
     obs = env.reset(0)
     ex = E.PickPlaceExpert(env, cfg)
     while ex.phase != "release":
-        obs, _ = env.step(ex.act(obs))
+        obs = env.step(ex.act(obs)).obs
     lo, _ = ex._box(ex.obj)
     return env.obj[:2] - env.target["centre"][:2], lo[2] - ex.plan["target_top"], ex.trace
 
@@ -681,7 +682,7 @@ def test_an_episode_depends_only_on_its_seed_not_on_what_ran_before():
             return obs
 
         def step(self, action):
-            return obs, bool(action[0] > 0.9)
+            return Step(obs, bool(action[0] > 0.9))
 
     class Renderer:
         def render(self, views):

@@ -38,7 +38,7 @@ def test_the_expert_places_an_object_and_the_views_render(tmp_path, suite, task,
     assert done.returncode == 0, done.stderr.decode()[-3000:] + done.stdout.decode()[-2000:]
     report = json.loads(out.read_text())
     assert report["success"] and report["task"].startswith(text)
-    assert report["reset_reproducible"]
+    assert report["reset_reproducible"] and report["env_protocol"]
     assert report["start"] == f"{start[0].removeprefix('--')}:{start[1]}"
     # the placed object moved, and not every other object with it (evaluate's failure kinds)
     assert report["goal"][0][1] in report["moved"], report["moved"]

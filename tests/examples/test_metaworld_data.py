@@ -89,7 +89,7 @@ def test_an_env_made_from_the_reused_task_sampling_is_the_one_made_afresh(monkey
         env = make_env(TASK, seed=2)
         try:
             tasks = [t.data for t in env._env.get_wrapper_attr("tasks")]
-            obs = [env.reset(5)] + [env.step(np.full(4, 0.3, np.float32))[0] for _ in range(3)]
+            obs = [env.reset(5)] + [env.step(np.full(4, 0.3, np.float32)).obs for _ in range(3)]
             draw = np.random.rand()  # noqa: NPY002
             runs.append((tasks, np.stack(obs), env.data.qpos.copy(), draw))
         finally:
@@ -426,3 +426,18 @@ def test_a_corpus_of_the_other_40_tasks_indexes_its_own_tasks(collection, tmp_pa
     mt10_root, _ = collection
     with pytest.raises(ValueError, match="collection of MT10 tasks"):
         collect(["plate-slide"], 1, mt10_root, rig=RIG, frame_stride=STRIDE, progress=False)
+
+
+def test_the_env_follows_the_env_protocol_and_ends_at_its_step_limit():
+    from examples.envs.base import SimEnv, Step
+
+    env = make_env(TASK, seed=0)
+    try:
+        assert isinstance(env, SimEnv)
+        env.reset(0)
+        steps = [env.step(np.zeros(4, np.float32)) for _ in range(env.max_steps)]
+        assert all(isinstance(s, Step) and s.obs.shape == (39,) for s in steps)
+        assert [s.success for s in steps] == [s.info["success"] for s in steps]
+        assert [s.done for s in steps] == [False] * (env.max_steps - 1) + [True]
+    finally:
+        env.close()

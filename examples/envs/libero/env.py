@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from examples.envs.base import Step
+
 __all__ = [
     "ACTION_DIM",
     "PROPRIO_DIM",
@@ -243,8 +245,9 @@ class LiberoEnv:
         self.data.qacc_warmstart[:] = 0.0
         return self.obs
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool]:
-        """One control step; ``(obs, success)``.
+    def step(self, action: np.ndarray) -> Step:
+        """One control step: a :class:`~examples.envs.base.Step` with the observation dict and
+        ``check_success()`` (LIBERO ends no episode itself: ``done`` stays False).
 
         Raises:
             ValueError: for an action that is not 7 finite numbers.
@@ -252,8 +255,8 @@ class LiberoEnv:
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (ACTION_DIM,) or not np.isfinite(action).all():
             raise ValueError(f"action must be {ACTION_DIM} finite numbers; got {action!r}")
-        self.obs, _, _, _ = self._env.step(np.clip(action, -1.0, 1.0))
-        return self.obs, bool(self._env.check_success())
+        self.obs, reward, _, info = self._env.step(np.clip(action, -1.0, 1.0))
+        return Step(self.obs, bool(self._env.check_success()), False, float(reward), dict(info))
 
     def success(self) -> bool:
         return bool(self._env.check_success())

@@ -406,7 +406,8 @@ def run_expert(
         action = expert.act(obs)
         if on_step is not None:
             on_step(t, obs, action)
-        obs, success = env.step(action)
+        step = env.step(action)
+        obs, success = step.obs, step.success
         successes.append(success)
         if success and first is None:
             first = t

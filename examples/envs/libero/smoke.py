@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from examples.envs.base import SimEnv, Step
 from examples.envs.libero.env import LiberoEnv
 from examples.envs.libero.expert import run_expert
 from examples.envs.libero.render import LiberoCameras, LiberoRenderer
@@ -95,7 +96,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     same = bool(np.array_equal(env.model.body_pos, body_pos))
     for qpos, action in zip(replay["qpos"], replay["action"], strict=True):
         same &= bool(np.array_equal(env.data.qpos, qpos))
-        env.step(action)
+        step = env.step(action)
+    # the env protocol every collector and evaluator relies on (examples.envs.base)
+    protocol = isinstance(env, SimEnv) and isinstance(step, Step) and not step.done
     report = {
         "suite": args.suite,
         "task": env.instruction,
@@ -113,6 +116,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "render_ms": round(1e3 * float(np.mean(render_s)), 2),
         "image_shapes": shapes,
         "reset_reproducible": same,
+        "env_protocol": protocol,
     }
     renderer.close()
     env.close()

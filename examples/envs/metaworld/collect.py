@@ -101,13 +101,14 @@ def run_episode(
             action = np.clip(expert.get_action(obs), -1.0, 1.0).astype(np.float32)
             states.append(obs)
             actions.append(action)
-            obs, _, terminated, truncated, info = env.step(action)
-            successes.append(info["success"])
-            if info["success"] and first_success is None:
+            step = env.step(action)
+            obs = step.obs
+            successes.append(step.success)
+            if step.success and first_success is None:
                 first_success = t
             if first_success is not None and t >= first_success + steps_after_success:
                 break
-            if terminated or truncated:
+            if step.done:
                 break
     arrays = {
         "state": np.stack(states).astype(np.float32),

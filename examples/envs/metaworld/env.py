@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from examples.envs.base import Step
 from examples.envs.metaworld.tasks import (
     ACTION_DIM,
     MAX_STEPS,
@@ -249,18 +250,19 @@ class MetaWorldEnv:
         self.layout_seed = int(layout_seed)
         return np.asarray(obs, dtype=np.float32)
 
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        """Apply ``action [4]`` (clipped to [-1, 1] by the env); ``truncated`` at ``max_steps``.
-
-        Returns ``(obs float32 [39], reward, terminated, truncated, info)``; ``info["success"]``
-        is the task's success flag (Meta-World never sets ``terminated``).
+    def step(self, action: np.ndarray) -> Step:
+        """Apply ``action [4]`` (clipped to [-1, 1] by the env): a :class:`~examples.envs.base.Step`
+        with ``obs float32 [39]``, the task's success flag (``info["success"]``), ``done`` at
+        ``max_steps`` (Meta-World's ``truncated``; it never sets ``terminated``), the reward and
+        the env's info.
         """
         action = np.asarray(action, dtype=np.float32)
         if action.shape != (ACTION_DIM,):
             raise ValueError(f"action must be [{ACTION_DIM}]; got {tuple(action.shape)}")
         obs, reward, terminated, truncated, info = self._env.step(action)
         info = {**info, "success": bool(info["success"])}
-        return np.asarray(obs, dtype=np.float32), float(reward), terminated, truncated, info
+        obs = np.asarray(obs, dtype=np.float32)
+        return Step(obs, info["success"], bool(terminated or truncated), float(reward), info)
 
     def _get_renderer(self) -> mujoco.Renderer:
         if self._renderer is None:
