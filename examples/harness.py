@@ -42,6 +42,15 @@ __all__ = [
 KEYS = ("command", "config", "environment", "results", "seconds")
 
 
+def module_of(name: str) -> str:
+    """The module of study or benchmark ``name``: ``examples.studies.<name>`` (the paper's
+    claims) or ``examples.benchmarks.<name>`` (speed and memory)."""
+    import importlib.util
+
+    study = f"examples.studies.{name}"
+    return study if importlib.util.find_spec(study) is not None else f"examples.benchmarks.{name}"
+
+
 def parser(
     name: str,
     doc: str,
@@ -63,7 +72,7 @@ def parser(
         threads: default torch threads; ``None`` keeps torch's.
         device: whether the benchmark runs on ``--device`` (default :func:`default_device`).
     """
-    ap = argparse.ArgumentParser(prog=f"python -m examples.benchmarks.{name}", description=doc)
+    ap = argparse.ArgumentParser(prog=f"python -m {module_of(name)}", description=doc)
     ap.add_argument("--out", type=Path, default=Path("outputs/benchmarks") / name)
     ap.add_argument("--quick", action="store_true", help="the tiny CI version (seconds)")
     ap.add_argument("--threads", type=int, default=threads, help="torch threads")
@@ -222,7 +231,7 @@ def finish(
     size = matmul_size or (256 if args.quick else 1024)
     seconds = time.perf_counter() - started  # the run itself, not the environment's matmuls
     doc = {
-        "command": ["python", "-m", f"examples.benchmarks.{name}", *argv],
+        "command": ["python", "-m", module_of(name), *argv],
         "config": _jsonable(vars(args)),
         "environment": environment(device=device, matmul_size=size),
         "results": _jsonable(results),

@@ -29,6 +29,7 @@ import torch
 from aml import PRESETS, AMLHead
 from aml.sampling import euler_sample, time_grid
 from examples.harness import finish, matmul_gflops, parser, start, synchronize
+from examples.tables import markdown_table
 
 DTYPES = ("float32", "bfloat16")
 #: float32; bf16 autocast over float32 weights; bf16 weights (``head.to(torch.bfloat16)``)
@@ -241,18 +242,16 @@ def format_sizing(doc: dict) -> str:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [
-        "| preset | parameters | fp32 cached ms | fp32 uncached ms | bf16 cached ms "
-        "| bf16 uncached ms |",
-        "|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['preset']} | {r['parameters'] / 1e6:.1f} M | {r['cached_ms_float32']:.1f} | "
-            f"{r['uncached_ms_float32']:.1f} | {r['cached_ms_bfloat16']:.1f} | "
-            f"{r['uncached_ms_bfloat16']:.1f} |"
-        )
-    return "\n".join(lines) + "\n"
+    header = ["preset", "parameters", "fp32 cached ms", "fp32 uncached ms", "bf16 cached ms"]
+    cells = [
+        [
+            r["preset"], f"{r['parameters'] / 1e6:.1f} M", f"{r['cached_ms_float32']:.1f}",
+            f"{r['uncached_ms_float32']:.1f}", f"{r['cached_ms_bfloat16']:.1f}",
+            f"{r['uncached_ms_bfloat16']:.1f}",
+        ]
+        for r in rows
+    ]  # fmt: skip
+    return markdown_table([*header, "bf16 uncached ms"], cells) + "\n"
 
 
 def plot(doc: dict, path: Path) -> None:

@@ -44,6 +44,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile, record_function
 
 from examples.harness import finish, matmul_gflops, parser, start, synchronize
+from examples.tables import markdown_table
 from g3t import G3T
 
 DTYPES = ("float32", "bfloat16")
@@ -244,19 +245,18 @@ def _key(row: dict) -> str:
 
 
 def format_table(result: dict) -> str:
-    head = (
-        "| C | B | dtype | mode | GFLOP | median ms | best ms | GFLOP/s (best) "
-        "| of matmul rate | of nearby matmul | peak MB |"
-    )
-    lines = [head, "|" + "---|" * 11]
-    for r in result["rows"]:
-        lines.append(
-            f"| {r['dim']} | {r['batch']} | {r['dtype']} | {r['mode']} | {r['gflop']:.1f} "
-            f"| {r['time_ms_median']:.1f} | {r['time_ms_best']:.1f} | {r['gflops_best']:.0f} "
-            f"| {100 * r['fraction_of_matmul']:.0f}% | {100 * r['fraction_of_nearby_matmul']:.0f}% "
-            f"| {r['peak_memory_mb']:.1f} |"
-        )
-    return "\n".join(lines)
+    header = ["C", "B", "dtype", "mode", "GFLOP", "median ms", "best ms", "GFLOP/s (best)"]
+    header += ["of matmul rate", "of nearby matmul", "peak MB"]
+    rows = [
+        [
+            r["dim"], r["batch"], r["dtype"], r["mode"], f"{r['gflop']:.1f}",
+            f"{r['time_ms_median']:.1f}", f"{r['time_ms_best']:.1f}", f"{r['gflops_best']:.0f}",
+            f"{100 * r['fraction_of_matmul']:.0f}%", f"{100 * r['fraction_of_nearby_matmul']:.0f}%",
+            f"{r['peak_memory_mb']:.1f}",
+        ]
+        for r in result["rows"]
+    ]  # fmt: skip
+    return markdown_table(header, rows)
 
 
 def plot(doc: dict, path: Path) -> None:

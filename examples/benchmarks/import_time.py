@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from examples.harness import finish, parser, start
+from examples.tables import markdown_table
 
 PACKAGES = ("aml", "g3t", "fusion", "geometry")
 
@@ -83,14 +84,16 @@ def run(runs: int, packages: tuple[str, ...] = PACKAGES) -> list[dict[str, Any]]
 
 
 def format_table(rows: list[dict[str, Any]], runs: int) -> str:
-    lines = [
-        f"| import | seconds (median of {runs} per package) | modules added |",
-        "|---|---|---|",
+    cells = [
+        [
+            f"`import {r['import']}`" + (" after torch" if "on_top_of" in r else ""),
+            f"{r['seconds']:.3f}",
+            f"{r['modules']:.0f}",
+        ]
+        for r in rows
     ]
-    for r in rows:
-        name = f"`import {r['import']}`" + (" after torch" if "on_top_of" in r else "")
-        lines.append(f"| {name} | {r['seconds']:.3f} | {r['modules']:.0f} |")
-    return "\n".join(lines) + "\n"
+    header = ["import", f"seconds (median of {runs} per package)", "modules added"]
+    return markdown_table(header, cells) + "\n"
 
 
 def plot(doc: dict, path: Path) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from examples.harness import finish, parser, start
+from examples.tables import markdown_table
 
 VIEWS = ("main", "wrist", "left", "right")
 
@@ -74,20 +75,22 @@ def measure(spec: str, frames: int, rig: Any) -> tuple[dict[str, Any], np.ndarra
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    lines = [
-        "| task | faces (fast / full) | 4 views + depth, ms (fast / full) | speed-up | "
-        "main + wrist, ms (fast / full) | pixel diff main / wrist / left / right | depth diff |",
-        "|---|---|---|---|---|---|---|",
+    header = ["task", "faces (fast / full)", "4 views + depth, ms (fast / full)", "speed-up"]
+    header += ["main + wrist, ms (fast / full)", "pixel diff main / wrist / left / right"]
+    header += ["depth diff"]
+    cells = [
+        [
+            r["task"],
+            f"{r['fast_faces']:,} / {r['full_faces']:,}",
+            f"{r['fast_ms_all']:.1f} / {r['full_ms_all']:.1f}",
+            f"{r['speedup_all']:.1f}x",
+            f"{r['fast_ms_main_wrist']:.1f} / {r['full_ms_main_wrist']:.1f}",
+            " / ".join(f"{r[f'diff_{v}']:.1f}" for v in VIEWS),
+            f"{r['diff_depth_mm']:.1f} mm",
+        ]
+        for r in rows
     ]
-    for r in rows:
-        diffs = " / ".join(f"{r[f'diff_{v}']:.1f}" for v in VIEWS)
-        lines.append(
-            f"| {r['task']} | {r['fast_faces']:,} / {r['full_faces']:,} | "
-            f"{r['fast_ms_all']:.1f} / {r['full_ms_all']:.1f} | {r['speedup_all']:.1f}x | "
-            f"{r['fast_ms_main_wrist']:.1f} / {r['full_ms_main_wrist']:.1f} | {diffs} | "
-            f"{r['diff_depth_mm']:.1f} mm |"
-        )
-    return "\n".join(lines) + "\n"
+    return markdown_table(header, cells) + "\n"
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

@@ -26,6 +26,7 @@ import torch
 
 from examples.benchmarks.policy_speed import policy_config, random_policy
 from examples.harness import finish, parser, start
+from examples.tables import markdown_table
 from examples.train.trainer import adamw_implementation
 
 __all__ = ["IMPLEMENTATIONS", "main", "run"]
@@ -107,18 +108,22 @@ def run(*, quick: bool, steps: int, repeats: int, seed: int = 0) -> dict[str, An
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [
-        f"| AdamW step ({results['tensors']} tensors, {results['parameters'] / 1e6:.2f} M "
-        f"values) | ms (median of {results['repeats']}) | speed-up | max param diff after "
-        f"{results['steps'] + 1} steps |",
-        "|---|---|---|---|",
+    header = [
+        f"AdamW step ({results['tensors']} tensors, {results['parameters'] / 1e6:.2f} M values)",
+        f"ms (median of {results['repeats']})",
+        "speed-up",
+        f"max param diff after {results['steps'] + 1} steps",
     ]
-    for r in results["rows"]:
-        lines.append(
-            f"| {r['implementation']} | {r['step_ms']:.2f} | {r['speedup']:.2f}x | "
-            f"{r['max_param_diff']:.1e} |"
-        )
-    return "\n".join(lines) + "\n"
+    rows = [
+        [
+            r["implementation"],
+            f"{r['step_ms']:.2f}",
+            f"{r['speedup']:.2f}x",
+            f"{r['max_param_diff']:.1e}",
+        ]
+        for r in results["rows"]
+    ]
+    return markdown_table(header, rows) + "\n"
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:

@@ -66,6 +66,7 @@ from examples.policies.multiview.configuration import (
     PolicyConfig,
 )
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.tables import markdown_table
 from examples.train.features import TrainingSet, instruction_table
 from examples.train.trainer import TrainConfig, Trainer
 
@@ -444,41 +445,31 @@ def profile_tables(
 
 def format_table(results: dict[str, Any]) -> str:
     cfg = results["setup"]
-    lines = [
-        f"| training path (batch {cfg['batch_size']}, {cfg['threads']} threads) | step ms "
-        "| steps/s | samples/s | speed-up | loss diff | chunk max diff |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    header = [f"training path (batch {cfg['batch_size']}, {cfg['threads']} threads)", "step ms"]
+    header += ["steps/s", "samples/s", "speed-up", "loss diff", "chunk max diff"]
+    rows = []
     for p, r in results["train"].items():
         n = results["numerics"].get(p, {})
         chunk = n.get("chunk_max_abs_diff")
-        lines.append(
-            f"| {p} | {1e3 * r['step_s']:.0f} | {r['steps_per_s']:.2f} | "
-            f"{r['samples_per_s']:.1f} | {r['speedup']:.2f}x | {n.get('loss_abs_diff', 0):.2e} | "
-            f"{'-' if chunk is None else f'{chunk:.2e}'} |"
-        )
+        rows.append([
+            p, f"{1e3 * r['step_s']:.0f}", f"{r['steps_per_s']:.2f}", f"{r['samples_per_s']:.1f}",
+            f"{r['speedup']:.2f}x", f"{n.get('loss_abs_diff', 0):.2e}",
+            "-" if chunk is None else f"{chunk:.2e}",
+        ])  # fmt: skip
     for key, d in results.get("ddp", {}).items():
-        lines.append(
-            f"| {key}, {d['world']} DDP procs x 1 thread | {1e3 * d['step_s']:.0f} | "
-            f"{d['steps_per_s']:.2f} | {d['samples_per_s']:.1f} | "
-            f"{d['ratio_to_one_process']:.2f}x its 1-proc path, timed next to it | - | - |"
-        )
+        rows.append([
+            f"{key}, {d['world']} DDP procs x 1 thread", f"{1e3 * d['step_s']:.0f}",
+            f"{d['steps_per_s']:.2f}", f"{d['samples_per_s']:.1f}",
+            f"{d['ratio_to_one_process']:.2f}x its 1-proc path, timed next to it", "-", "-",
+        ])  # fmt: skip
     chunk = results["chunk"]
     dtypes = list(chunk)
-    lines += [
-        "",
-        "| batch-1 chunk stage, ms | " + " | ".join(dtypes) + " |",
-        "|---" * (len(dtypes) + 1) + "|",
-    ]
-    for stage in chunk[dtypes[0]]:
-        lines.append(f"| {stage} | " + " | ".join(f"{chunk[d][stage]:.2f}" for d in dtypes) + " |")
+    stages = [[s, *(f"{chunk[d][s]:.2f}" for d in dtypes)] for s in chunk[dtypes[0]]]
+    lines = [markdown_table(header, rows), ""]
+    lines.append(markdown_table(["batch-1 chunk stage, ms", *dtypes], stages))
     if results.get("memory"):
-        lines += [
-            "",
-            "| training path | step peak MiB (allocator) |",
-            "|---|---|",
-        ]
-        lines += [f"| {p} | {m['step_peak_mib']:.1f} |" for p, m in results["memory"].items()]
+        memory = [[p, f"{m['step_peak_mib']:.1f}"] for p, m in results["memory"].items()]
+        lines += ["", markdown_table(["training path", "step peak MiB (allocator)"], memory)]
     return "\n".join(lines) + "\n"
 
 

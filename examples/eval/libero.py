@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from examples.datasets.splits import TrainedStateError, check_untrained
+from examples.tables import markdown_table
 from examples.workers import spawn_pool
 
 WAIT_STEPS = 10
@@ -224,26 +225,19 @@ def failure_kinds(row: dict[str, Any]) -> dict[str, int] | None:
 def format_table(report: dict[str, Any]) -> str:
     kinds = [failure_kinds(r) for r in report["tasks"]]
     detail = all(k is not None for k in kinds)
-    head = "| task | instruction | trials | success |"
-    lines = [head + (" failed: target moved / other moved / nothing moved |" if detail else "")]
-    lines.append("|---|---|---|---|" + ("---|" if detail else ""))
+    header = ["task", "instruction", "trials", "success"]
+    header += ["failed: target moved / other moved / nothing moved"] if detail else []
+    rows = []
     for r, k in zip(report["tasks"], kinds, strict=True):
-        line = (
-            f"| {r['task']} | {r['instruction']} | {len(r['successes'])} | "
-            f"{100 * r['success_rate']:.0f}% |"
-        )
-        lines.append(line + (f" {k['target']} / {k['other']} / {k['none']} |" if detail else ""))
+        row = [r["task"], r["instruction"], len(r["successes"]), f"{100 * r['success_rate']:.0f}%"]
+        rows.append(row + ([f"{k['target']} / {k['other']} / {k['none']}"] if detail else []))
     lo, hi = report["ci95"]
-    total = (
-        " " + " / ".join(str(sum(k[c] for k in kinds)) for c in ("target", "other", "none")) + " |"
-        if detail
-        else ""
-    )
-    lines.append(
-        f"| mean | | {report['trials']} | **{100 * report['mean_success_rate']:.1f}%** "
-        f"[{100 * lo:.1f}, {100 * hi:.1f}] |" + total
-    )
-    return "\n".join(lines) + "\n"
+    mean = f"**{100 * report['mean_success_rate']:.1f}%** [{100 * lo:.1f}, {100 * hi:.1f}]"
+    row = ["mean", "", report["trials"], mean]
+    if detail:  # the failures of every task, by kind
+        row.append(" / ".join(str(sum(k[c] for k in kinds)) for c in ("target", "other", "none")))
+    rows.append(row)
+    return markdown_table(header, rows) + "\n"
 
 
 def _summarise(report: dict[str, Any], out: Path) -> dict[str, Any]:

@@ -38,6 +38,7 @@ from examples.envs.metaworld.env import MetaWorldCameras, MetaWorldEnv, make_env
 from examples.envs.metaworld.perturb import Perturbation
 from examples.envs.metaworld.tasks import INSTRUCTIONS
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
+from examples.tables import markdown_table
 from examples.train.features import resize_images
 from examples.workers import spawn_executor
 from geometry.io.atomic import write_json
@@ -448,13 +449,12 @@ def _probe_per_task(
 
 
 def format_table(report: dict[str, Any]) -> str:
-    lines = ["| task | success | episodes | mean steps |", "|---|---|---|---|"]
-    for task, r in report["tasks"].items():
-        lines.append(
-            f"| {task} | {r['success_rate'] * 100:.0f}% | {r['episodes']} | {r['mean_steps']:.0f} |"
-        )
-    lines.append(f"| **mean** | **{report['mean_success_rate'] * 100:.1f}%** | | |")
-    return "\n".join(lines) + "\n"
+    rows = [
+        [task, f"{r['success_rate'] * 100:.0f}%", r["episodes"], f"{r['mean_steps']:.0f}"]
+        for task, r in report["tasks"].items()
+    ]
+    rows.append(["**mean**", f"**{report['mean_success_rate'] * 100:.1f}%**", "", ""])
+    return markdown_table(["task", "success", "episodes", "mean steps"], rows) + "\n"
 
 
 FRAME_SECONDS = 0.08  # per frame of a GIF or mp4 (every second environment step)

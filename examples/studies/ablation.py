@@ -75,6 +75,7 @@ from examples.studies.stats import (
     seed_layout_bootstrap,
     wilson_interval,
 )
+from examples.tables import markdown_table
 from examples.train.checkpoint import STATE_JSON, latest_checkpoint
 from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
@@ -530,48 +531,51 @@ def _task_order(task: str) -> int:
 def format_table(summary: dict[str, Any]) -> str:
     rows = summary["rows"]
     tasks = sorted({t for r in rows.values() for t in r["per_task"]}, key=_task_order)
-    head = "| row | inputs | views | fuser | prediction | seeds | episodes | mean [95% CI] |"
-    head += " seed-aware 95% CI | per seed | held-out action MSE |"
-    head += "".join(f" {t} |" for t in tasks)
-    lines = [head, "|" + "---|" * (11 + len(tasks))]
+    header = ["row", "inputs", "views", "fuser", "prediction", "seeds", "episodes"]
+    header += ["mean [95% CI]", "seed-aware 95% CI", "per seed", "held-out action MSE", *tasks]
+    table = []
     for name, r in rows.items():
         views = r.get("view_source", "learned") if r["geometry"] == "g3t" else "-"
         fuser = r.get("fuser", "g3t") if r["geometry"] == "g3t" else "-"
         lo, hi = r["ci95"]
         seeds = ", ".join(f"{p * 100:.1f}" for p in r["per_seed"])
         mse = "-" if r.get("heldout_mse") is None else f"{r['heldout_mse']:.4f}"
-        cells = "".join(
-            f" {v['k'] / v['n'] * 100:.0f}% |" for v in (r["per_task"][t] for t in tasks)
-        )
+        cells = [f"{v['k'] / v['n'] * 100:.0f}%" for v in (r["per_task"][t] for t in tasks)]
         boot = r.get("ci95_seeds")
         boot = "-" if boot is None else f"[{boot[0] * 100:.1f}, {boot[1] * 100:.1f}]"
-        lines.append(
-            f"| {name} | {_INPUTS[r['geometry']]} | {views} | {fuser} | {r['prediction']} | "
-            f"{len(r['per_seed'])} | {r['n']} | **{r['rate'] * 100:.1f}%** "
-            f"[{lo * 100:.1f}, {hi * 100:.1f}] | {boot} | {seeds} | {mse} |{cells}"
-        )
-    if summary["comparisons"]:  # none with a single row
+        mean = f"**{r['rate'] * 100:.1f}%** [{lo * 100:.1f}, {hi * 100:.1f}]"
+        table.append([
+            name, _INPUTS[r["geometry"]], views, fuser, r["prediction"], len(r["per_seed"]),
+            r["n"], mean, boot, seeds, mse, *cells,
+        ])  # fmt: skip
+    lines = [markdown_table(header, table)]
+    comparisons = []
+    for c in summary["comparisons"]:
+        lo, hi = c["ci95"]
+        seeds = c.get("ci95_seeds")
+        boot = ["-", "-"] if seeds is None else [
+            f"[{seeds[0] * 100:+.1f}, {seeds[1] * 100:+.1f}]",
+            "yes" if c["resolved_seeds"] else "no",
+        ]  # fmt: skip
+        holm_cell = {True: "yes", False: "no"}.get(c.get("resolved_holm"), "-")
+        comparisons.append([
+            f"{c['a']} - {c['b']}",
+            f"{c['difference'] * 100:+.1f} [{lo * 100:+.1f}, {hi * 100:+.1f}]",
+            "yes" if c["resolved"] else "no", holm_cell, *boot,
+        ])  # fmt: skip
+    if comparisons:  # none with a single row
         lines += [
             "",
             f"{summary.get('rows_compared', len(rows))} rows on the same test layouts; "
             f"{len(summary['comparisons'])} comparisons, each also under Holm's rule over all "
             "of them (5%).",
             "",
-            "| comparison | difference [95% CI] | resolved | Holm | seed-aware 95% CI | resolved |",
-            "|---|---|---|---|---|---|",
-        ]
-    for c in summary["comparisons"]:
-        lo, hi = c["ci95"]
-        seeds = c.get("ci95_seeds")
-        boot = "- | -" if seeds is None else (
-            f"[{seeds[0] * 100:+.1f}, {seeds[1] * 100:+.1f}] | "
-            f"{'yes' if c['resolved_seeds'] else 'no'}"
-        )  # fmt: skip
-        holm_cell = {True: "yes", False: "no"}.get(c.get("resolved_holm"), "-")
-        lines.append(
-            f"| {c['a']} - {c['b']} | {c['difference'] * 100:+.1f} [{lo * 100:+.1f}, "
-            f"{hi * 100:+.1f}] | {'yes' if c['resolved'] else 'no'} | {holm_cell} | {boot} |"
-        )
+            markdown_table(
+                ["comparison", "difference [95% CI]", "resolved", "Holm", "seed-aware 95% CI",
+                 "resolved"],
+                comparisons,
+            ),
+        ]  # fmt: skip
     priors = {
         name: r["priors"] for name, r in rows.items() if any(p is not None for p in r["priors"])
     }

@@ -40,6 +40,7 @@ from examples.envs.metaworld.env import MetaWorldCameras, expert_for, make_env, 
 from examples.envs.metaworld.tasks import TASKS_MT10, check_task
 from examples.harness import finish, parser, start, unit
 from examples.policies.multiview.configuration import OBJECT_GOAL_DIMS
+from examples.tables import markdown_table
 
 __all__ = ["action_measures", "action_r2", "build_parser", "first_looks", "main", "summarise"]
 
@@ -171,20 +172,18 @@ def _probe_cell(train: dict[str, Any], unseen: dict[str, Any], what: str) -> str
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [
-        "| policy | task | action R2 (train / unseen) | spread (train / unseen) | "
-        "object error / blind, cm (train; unseen) | goal error / blind, cm (train; unseen) |",
-        "|---|---|---|---|---|---|",
-    ]
+    header = ["policy", "task", "action R2 (train / unseen)", "spread (train / unseen)"]
+    header += ["object error / blind, cm (train; unseen)", "goal error / blind, cm (train; unseen)"]
+    rows = []
     for name, tasks in results["policies"].items():
         for task, r in tasks.items():
             tr, un = r["train"], r["unseen"]
-            lines.append(
-                f"| {name} | {task} | {_fmt(tr['action_r2'], '+.2f')} / "
-                f"{_fmt(un['action_r2'], '+.2f')} | {_fmt(tr['action_spread'], '.2f')} / "
-                f"{_fmt(un['action_spread'], '.2f')} | {_probe_cell(tr, un, 'object')} | "
-                f"{_probe_cell(tr, un, 'goal')} |"
-            )
+            rows.append([
+                name, task, f"{_fmt(tr['action_r2'], '+.2f')} / {_fmt(un['action_r2'], '+.2f')}",
+                f"{_fmt(tr['action_spread'], '.2f')} / {_fmt(un['action_spread'], '.2f')}",
+                _probe_cell(tr, un, "object"), _probe_cell(tr, un, "goal"),
+            ])  # fmt: skip
+    lines = [markdown_table(header, rows)]
     lines += [
         "",
         "Action R2: share of the expert's first-action variation across layouts (xyz) that the",

@@ -47,6 +47,7 @@ from aml import AMLHead
 from aml.flow import LogitNormalTime
 from examples.harness import finish, parser, start, unit
 from examples.studies.stats import wilson_interval
+from examples.tables import markdown_table
 from examples.train.schedule import cosine_with_warmup
 
 __all__ = ["ArmPolicy", "build_parser", "expert_episodes", "main", "rollout"]
@@ -295,20 +296,18 @@ def rollout_expert(kin, data: dict) -> dict[str, float]:
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [
-        "| arms (joints) | prediction | chunk | success [95% CI] | median final error (cm) | "
-        "near obstacle | limit violations | jerk (expert) |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+    header = ["arms (joints)", "prediction", "chunk", "success [95% CI]"]
+    header += ["median final error (cm)", "near obstacle", "limit violations", "jerk (expert)"]
+    rows = []
     for r in results["runs"]:
         lo, hi = r["ci95"]
-        lines.append(
-            f"| {r['arms']} ({7 * r['arms']}) | {r['prediction']} | {r['chunk']} | "
-            f"{r['success'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] | "
-            f"{r['final_error_median'] * 100:.2f} | {r['near_obstacle'] * 100:.0f}% | "
-            f"{r['limit_violation'] * 100:.0f}% | {r['jerk']:.4f} ({r['expert_jerk']:.4f}) |"
-        )
-    return "\n".join(lines) + "\n"
+        rows.append([
+            f"{r['arms']} ({7 * r['arms']})", r["prediction"], r["chunk"],
+            f"{r['success'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}]",
+            f"{r['final_error_median'] * 100:.2f}", f"{r['near_obstacle'] * 100:.0f}%",
+            f"{r['limit_violation'] * 100:.0f}%", f"{r['jerk']:.4f} ({r['expert_jerk']:.4f})",
+        ])  # fmt: skip
+    return markdown_table(header, rows) + "\n"
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:

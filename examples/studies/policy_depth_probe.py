@@ -41,6 +41,7 @@ from examples.policies.multiview.encoders import MAX_DEPTH, to_float_image
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.policies.multiview.synthesizer import encode_side_views
 from examples.studies.depth_probe import _fit, log_l1, probe_head
+from examples.tables import markdown_table
 from examples.train.features import resize_images
 from geometry.depth.metrics import depth_metrics
 from geometry.io.digest import weights_fingerprint
@@ -176,11 +177,12 @@ def train_probe(
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = ["| probe | " + " | ".join(METRICS) + " |", "|---|" + "---|" * len(METRICS)]
-    for p, r in results["probes"].items():
-        cells = [f"{r[m]['mean']:.4f} ± {r[m]['std']:.4f}" for m in METRICS]
-        lines.append(f"| {p} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n\n" + format_diagnostics(results["diagnostics"])
+    rows = [
+        [p, *(f"{r[m]['mean']:.4f} ± {r[m]['std']:.4f}" for m in METRICS)]
+        for p, r in results["probes"].items()
+    ]
+    table = markdown_table(["probe", *METRICS], rows)
+    return table + "\n\n" + format_diagnostics(results["diagnostics"])
 
 
 def format_diagnostics(d: dict[str, float]) -> str:

@@ -37,6 +37,7 @@ from examples.policies.multiview.encoders import to_float_image
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.policies.multiview.synthesizer import encode_side_views
 from examples.studies.policy_depth_probe import load_frames
+from examples.tables import markdown_table
 from geometry.adapters.latents import unpack_latents
 from geometry.depth.metrics import depth_metrics
 from geometry.io.atomic import read_json
@@ -116,26 +117,25 @@ def _corpus(policy_dir: Path) -> dict[str, Any]:
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [
-        "| priors | pre-trained on | depth abs_rel | depth delta1 | synth PSNR (dB) | "
-        "latent r2 | recon PSNR (dB) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    blind = None
+    header = ["priors", "pre-trained on", "depth abs_rel", "depth delta1", "synth PSNR (dB)"]
+    header += ["latent r2", "recon PSNR (dB)"]
+    rows, blind = [], None
     for name, r in results["priors"].items():
         tasks = r["corpus"].get("tasks") or []
         where = f"{len(tasks)} tasks, {r['corpus'].get('frames')} frames" if tasks else "?"
-        lines.append(
-            f"| {name} | {where} | {r['depth']['abs_rel']:.3f} | {r['depth']['delta1']:.3f} | "
-            f"{r['synth_psnr']:.2f} | {r['latent_r2']:.3f} | {r['recon_psnr']:.2f} |"
-        )
+        steps = (r["corpus"].get("budgets") or {}).get("steps")
+        where += f", {'/'.join(map(str, steps))} steps" if steps else ""
+        rows.append([
+            name, where, f"{r['depth']['abs_rel']:.3f}", f"{r['depth']['delta1']:.3f}",
+            f"{r['synth_psnr']:.2f}", f"{r['latent_r2']:.3f}", f"{r['recon_psnr']:.2f}",
+        ])  # fmt: skip
         blind = r
     if blind is not None:
-        lines.append(
-            f"| blind (the test frames' mean) | - | {blind['depth_blind']['abs_rel']:.3f} | "
-            f"{blind['depth_blind']['delta1']:.3f} | {blind['mean_image_psnr']:.2f} | 0 | - |"
-        )
-    return "\n".join(lines)
+        rows.append([
+            "blind (the test frames' mean)", "-", f"{blind['depth_blind']['abs_rel']:.3f}",
+            f"{blind['depth_blind']['delta1']:.3f}", f"{blind['mean_image_psnr']:.2f}", 0, "-",
+        ])  # fmt: skip
+    return markdown_table(header, rows)
 
 
 def plot(doc: dict[str, Any], path: Path) -> None:

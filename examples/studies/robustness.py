@@ -44,6 +44,7 @@ from examples.studies.stats import (
     ratio_interval,
     wilson_interval,
 )
+from examples.tables import markdown_table
 
 __all__ = ["build_parser", "main", "summarize", "training_arguments"]
 
@@ -205,11 +206,7 @@ def _cell(c: dict[str, Any] | None) -> str:
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    lines = [
-        "| row | perturbation | success [95% CI] | drop from clean [95% CI] | kept |",
-        "|---|---|---|---|---|",
-    ]
-    goals = []
+    rows, goals = [], []
     for row, pooled in summary["rows"].items():
         for key, r in pooled.items():
             lo, hi = r["ci95"]
@@ -221,10 +218,8 @@ def format_table(summary: dict[str, Any]) -> str:
                     kept += f" [{k_lo * 100:.0f}, {k_hi * 100:.0f}]"
                 if r.get("in_distribution"):
                     kept += " (in-distribution)"
-            lines.append(
-                f"| {row} | {key} | {r['rate'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}] | "
-                f"{_cell(r.get('drop'))} | {kept} |"
-            )
+            rate = f"{r['rate'] * 100:.1f}% [{lo * 100:.1f}, {hi * 100:.1f}]"
+            rows.append([row, key, rate, _cell(r.get("drop")), kept])
         g = summary.get("goals", {}).get(row)
         if g is not None:
             why = []
@@ -236,6 +231,8 @@ def format_table(summary: dict[str, Any]) -> str:
                 why.append(f"not evaluated: {', '.join(g['not_evaluated'])}")
             verdict = "met" if g["met"] else "not met (" + "; ".join(why) + ")"
             goals.append(f"- {row}: {verdict}")
+    header = ["row", "perturbation", "success [95% CI]", "drop from clean [95% CI]", "kept"]
+    lines = [markdown_table(header, rows)]
     if goals:
         lines += [
             "",

@@ -41,6 +41,7 @@ from examples.harness import finish, parser, start, unit
 from examples.policies.multiview.configuration import OBJECT_GOAL_DIMS, PolicyConfig
 from examples.policies.multiview.modeling import StateProbe, resize_images
 from examples.policies.multiview.semantic import SemanticEncoder
+from examples.tables import markdown_table
 from examples.train.features import random_shift
 from geometry.io.atomic import read_json
 
@@ -263,22 +264,20 @@ def train_readout(
 
 
 def format_table(results: dict[str, Any]) -> str:
-    lines = [
-        "| image | patch | stem | tokens | task | fit: object / goal | "
-        "train first: object / goal | unseen first: object / goal | "
-        "blind (unseen): object / goal |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    header = ["image", "patch", "stem", "tokens", "task", "fit: object / goal"]
+    header += ["train first: object / goal", "unseen first: object / goal"]
+    header += ["blind (unseen): object / goal"]
+    rows = []
     for r in results["units"].values():
         for task, p in r["result"]["per_task"].items():
             f, tf, uf = p["fit"], p["train_first"], p["unseen_first"]
-            lines.append(
-                f"| {r['image_size']} | {r['patch_size']} | {r.get('stem', 'patch')} | "
-                f"{r['result']['tokens_per_image']} | "
-                f"{task} | {f['object']:.1f} / {f['goal']:.1f} | "
-                f"{tf['object']:.1f} / {tf['goal']:.1f} | {uf['object']:.1f} / {uf['goal']:.1f} | "
-                f"{uf['object_blind']:.1f} / {uf['goal_blind']:.1f} |"
-            )
+            rows.append([
+                r["image_size"], r["patch_size"], r.get("stem", "patch"),
+                r["result"]["tokens_per_image"], task, f"{f['object']:.1f} / {f['goal']:.1f}",
+                f"{tf['object']:.1f} / {tf['goal']:.1f}", f"{uf['object']:.1f} / {uf['goal']:.1f}",
+                f"{uf['object_blind']:.1f} / {uf['goal_blind']:.1f}",
+            ])  # fmt: skip
+    lines = [markdown_table(header, rows)]
     lines += [
         "",
         "Mean Euclidean error in cm of the object (obs[4:7]) and goal (obs[36:39]) estimates.",

@@ -31,6 +31,7 @@ import numpy as np
 from examples.envs.metaworld.env import MetaWorldCameras, expert_for, import_mujoco, make_env
 from examples.envs.metaworld.tasks import TASKS_MT10
 from examples.harness import finish, parser, start, unit
+from examples.tables import markdown_table
 
 __all__ = ["build_parser", "main", "main_camera", "margins", "pixel_counts", "project"]
 
@@ -146,23 +147,22 @@ def measure(args: argparse.Namespace, distance: float) -> dict[str, Any]:
 
 
 def format_table(results: dict[str, Any], policy_size: int) -> str:
-    lines = [
-        f"| distance (m) | task | goal px (rendered, min) | goal px at {policy_size} | "
-        f"object px at {policy_size} |",
-        "|---|---|---|---|---|",
-    ]
-    for dist, r in results["by_distance"].items():
-        for task, p in r["pixels"].items():
-            g, o = p["goal"], p["object"]
-            lines.append(
-                f"| {dist} | {task} | {g['rendered_mean']:.1f} ({g['rendered_min']}) | "
-                f"{g['policy_mean']:.1f} | {o['policy_mean']:.1f} |"
-            )
+    header = ["distance (m)", "task", "goal px (rendered, min)", f"goal px at {policy_size}"]
+    rows = [
+        [
+            dist, task, f"{p['goal']['rendered_mean']:.1f} ({p['goal']['rendered_min']})",
+            f"{p['goal']['policy_mean']:.1f}", f"{p['object']['policy_mean']:.1f}",
+        ]
+        for dist, r in results["by_distance"].items()
+        for task, p in r["pixels"].items()
+    ]  # fmt: skip
+    lines = [markdown_table([*header, f"object px at {policy_size}"], rows), ""]
     tasks = list(next(iter(results["by_distance"].values()))["margin"])
-    lines += ["", "| distance (m) | " + " | ".join(tasks) + " |", "|---|" + "---|" * len(tasks)]
-    for dist, r in results["by_distance"].items():
-        lines.append(f"| {dist} | " + " | ".join(f"{r['margin'][t]:+.3f}" for t in tasks) + " |")
-    lines.append("")
+    margins = [
+        [dist, *(f"{r['margin'][t]:+.3f}" for t in tasks)]
+        for dist, r in results["by_distance"].items()
+    ]
+    lines += [markdown_table(["distance (m)", *tasks], margins), ""]
     lines.append("Second table: smallest border margin (fraction of the image side) of the")
     lines.append("end-effector, object and goal over expert episodes; negative = out of view.")
     return "\n".join(lines) + "\n"

@@ -5,6 +5,8 @@ from pathlib import Path
 
 import torch
 
+from examples.harness import module_of
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -13,7 +15,7 @@ def check_document(doc: dict, out: Path, name: str, argv: list[str]) -> dict:
     saved = json.loads((out / "results.json").read_text())
     assert saved == doc
     assert set(saved) == {"command", "config", "environment", "results", "seconds"}
-    assert saved["command"] == ["python", "-m", f"examples.benchmarks.{name}", *argv]
+    assert saved["command"] == ["python", "-m", module_of(name), *argv]
     assert saved["config"]["out"] == str(out) and saved["config"]["quick"] is True
     assert {"out", "quick", "threads"} <= set(saved["config"])  # the shared flags
     env = saved["environment"]

@@ -85,3 +85,8 @@ def test_matmul_rate_is_positive_and_finite():
 
     rate = common.matmul_gflops(size=64, dtype=torch.float32, repeats=2)
     assert 0 < rate < float("inf")
+
+
+def test_a_studys_command_names_its_own_module():
+    assert common.module_of("ablation") == "examples.studies.ablation"
+    assert common.module_of("g3t_speed") == "examples.benchmarks.g3t_speed"

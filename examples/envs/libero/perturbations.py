@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from examples.studies.stats import difference_interval, wilson_interval
+from examples.tables import markdown_table
 from geometry.io.atomic import read_json, write_json
 
 __all__ = ["FAMILIES", "format_table", "main", "reusable", "run", "summarize"]
@@ -76,23 +77,19 @@ def summarize(clean: dict[str, Any], perturbed: dict[str, dict[str, Any]]) -> di
 
 
 def format_table(summary: dict[str, Any]) -> str:
-    lines = [
-        "| family | suite | instruction | trials | success [95% CI] | drop [95% CI] | kept |",
-        "|---|---|---|---|---|---|---|",
-    ]
+    header = ["family", "suite", "instruction", "trials", "success [95% CI]", "drop [95% CI]"]
+    rows = []
     for family, r in summary["rows"].items():
         lo, hi = r["ci95"]
         cell = f"{100 * r['rate']:.1f}% [{100 * lo:.1f}, {100 * hi:.1f}]"
         if family == "clean":
-            lines.append(f"| clean | | benchmark | {r['n']} | {cell} | - | - |")
+            rows.append(["clean", "", "benchmark", r["n"], cell, "-", "-"])
             continue
         dlo, dhi = r["drop_ci95"]
         kept = "-" if r["kept"] is None else f"{100 * r['kept']:.0f}%"
-        lines.append(
-            f"| {family} | {r['suite']} | {r['instruction']} | {r['n']} | {cell} | "
-            f"{100 * r['drop']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}] | {kept} |"
-        )
-    return "\n".join(lines) + "\n"
+        drop = f"{100 * r['drop']:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]"
+        rows.append([family, r["suite"], r["instruction"], r["n"], cell, drop, kept])
+    return markdown_table([*header, "kept"], rows) + "\n"
 
 
 def reusable(
