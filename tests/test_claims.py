@@ -28,6 +28,12 @@ def test_every_claims_table_row_is_found_once():
         ("89.8% [86.8, 92.2]", "89.8% [86.8, 92.9]", "does not show [86.8, 92.2]"),
         ("79.6% [59.6, 106.3] kept", "80.0% [59.6, 106.3] kept", "does not show 79.6%"),
         ("| not met (lighting below 80%", "| met (lighting below 80%", "verdict is 'not met'"),
+        ("abs_rel 0.063 against", "abs_rel 0.061 against", "does not show abs_rel 0.063"),
+        (
+            "| ahead of the in-run priors as",
+            "| behind the in-run priors as",
+            "'ahead of the in-run",
+        ),
     ],
 )
 def test_a_figure_or_verdict_typed_otherwise_than_its_file_fails(old, new, problem):

@@ -18,6 +18,8 @@ from typing import Any
 
 __all__ = ["CLAIMS", "Claim", "check", "main", "percent", "points"]
 
+from examples.envs.metaworld.tasks import TASKS_MT10
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -91,6 +93,39 @@ _LADDER = "docs/results/ablation_priors_seeds/results.json"
 _ROBUST = "docs/results/robustness_prior_brightness/results.json"
 _LIBERO = "docs/results/libero_policy/steps8000_all50_eval_standard/eval.json"
 _LIBERO_HELDOUT = "docs/results/libero_policy/steps4000_eval_heldout_pooled/eval.json"
+_PRIORS = "docs/results/prior_transfer/results.json"
+_PRIORS_ROW = "priors pre-trained on the 40 other Meta-World tasks"
+
+
+def _priors(results: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The in-run priors (pre-trained on MT10's own demonstrations) and the others (on tasks
+    outside MT10), of the prior-transfer study."""
+    rows = results["results"]["priors"]
+    own = {n: r for n, r in rows.items() if set(r["corpus"]["tasks"]) <= set(TASKS_MT10)}
+    return own, {n: r for n, r in rows.items() if n not in own}
+
+
+def _best_other(results: dict[str, Any], key: str) -> float:
+    """The best figure of the priors pre-trained elsewhere: lowest depth abs_rel, highest PSNR."""
+    _, other = _priors(results)
+    if key == "abs_rel":
+        return min(r["depth"]["abs_rel"] for r in other.values())
+    return max(r["synth_psnr"] for r in other.values())
+
+
+def _own(results: dict[str, Any], key: str) -> float:
+    (own,) = _priors(results)[0].values()
+    return own["depth"]["abs_rel"] if key == "abs_rel" else own["synth_psnr"]
+
+
+def _priors_verdict(results: dict[str, Any]) -> str:
+    """Whether priors from elsewhere beat the in-run ones on held-out MT10 frames: on depth
+    (abs_rel) and on the synthesised views (PSNR) both, one of them, or neither."""
+    depth = _best_other(results, "abs_rel") < _own(results, "abs_rel")
+    views = _best_other(results, "psnr") > _own(results, "psnr")
+    return {2: "ahead of the in-run priors", 1: "mixed", 0: "behind the in-run priors"}[
+        depth + views
+    ]
 
 
 def _wilson(report: dict[str, Any]) -> list[float]:
@@ -142,6 +177,16 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("LIBERO-Object", _LIBERO, lambda r: r["ci95"], interval),
     Claim("LIBERO-Object", _LIBERO, lambda r: r, _trained_states),
     Claim("LIBERO-Object", _LIBERO_HELDOUT, lambda r: r["mean_success_rate"]),
+    Claim(
+        _PRIORS_ROW,
+        _PRIORS,
+        lambda r: _best_other(r, "abs_rel"),
+        lambda x: f"abs_rel {x:.3f}",
+        verdict=_priors_verdict,
+    ),
+    Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "abs_rel"), lambda x: f"{x:.3f}"),
+    Claim(_PRIORS_ROW, _PRIORS, lambda r: _best_other(r, "psnr"), lambda x: f"{x:.2f} dB"),
+    Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "psnr"), lambda x: f"{x:.2f} dB"),
 )
 
 
