@@ -637,6 +637,14 @@ def read_config_file(path: Path) -> dict[str, Any]:
     return values
 
 
+def _file_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The fields of ``args``' ``--config`` file ({} without one), read once and kept on
+    ``args``."""
+    if not hasattr(args, "config_values"):
+        args.config_values = read_config_file(args.config) if args.config is not None else {}
+    return args.config_values
+
+
 def new_config(args: argparse.Namespace, given: set[str] = frozenset()) -> TrainConfig:
     """The :class:`TrainConfig` of a new run from the CLI's flags and its ``--config`` file
     (validated: ``ValueError``); ``given`` names the flags the command line gave itself, which
@@ -644,8 +652,7 @@ def new_config(args: argparse.Namespace, given: set[str] = frozenset()) -> Train
     if args.minutes is not None and not (math.isfinite(args.minutes) and args.minutes > 0):
         raise ValueError(f"--minutes must be a positive number of minutes; got {args.minutes}")
     values = {name: getattr(args, dest) for dest, name in _FLAG_FIELDS.items()}
-    if args.config is not None:
-        from_file = read_config_file(args.config)
+    if from_file := _file_values(args):
         for dest, name in _FLAG_FIELDS.items():
             if dest in given and name in from_file and from_file[name] != values[name]:
                 raise ValueError(
@@ -659,8 +666,7 @@ def new_config(args: argparse.Namespace, given: set[str] = frozenset()) -> Train
 def given_flags(argv: list[str] | None, args: argparse.Namespace) -> set[str]:
     """The flag destinations that ``argv`` gives, itself or through its ``--config`` file."""
     given = _given_flags(argv)
-    if args.config is not None:
-        from_file = set(read_config_file(args.config))
+    if from_file := set(_file_values(args)):
         given |= {dest for dest, name in _FLAG_FIELDS.items() if name in from_file}
         given |= {f"config:{name}" for name in from_file if name not in _FLAG_FIELDS.values()}
     return given
@@ -678,7 +684,7 @@ def resume_conflicts(
         new, old = getattr(args, dest), getattr(saved, name)
         if new != old:
             problems.append(f"--{dest.replace('_', '-')} {new} (the run's is {old})")
-    from_file = read_config_file(args.config) if args.config is not None else {}
+    from_file = _file_values(args)
     for name in sorted(g.removeprefix("config:") for g in given if g.startswith("config:")):
         if from_file[name] != getattr(saved, name):
             problems.append(
@@ -725,14 +731,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = build_parser()
     args = ap.parse_args(argv)
     try:
-        if args.config is not None:  # the file's values stand for the flags it sets
-            for dest, name in _FLAG_FIELDS.items():
-                if name in (values := read_config_file(args.config)):
-                    if dest not in _given_flags(argv):
-                        setattr(args, dest, values[name])
+        given = _given_flags(argv)
+        for dest, name in _FLAG_FIELDS.items():  # the file's values stand for the flags it sets
+            if name in _file_values(args) and dest not in given:
+                setattr(args, dest, args.config_values[name])
         if args.resume and args.overwrite:
             raise ValueError("--resume continues the run and --overwrite deletes it; pass one")
-        cfg = new_config(args, _given_flags(argv))  # validated before any work, on resume too
+        cfg = new_config(args, given)  # validated before any work, on resume as well
     except ValueError as err:
         ap.error(str(err))
     if args.tensorboard:
