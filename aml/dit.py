@@ -107,6 +107,27 @@ class Modulation:
         """Rows ``start:stop``, e.g. one sampler step of a modulation of every step's times."""
         return Modulation([m[start:stop] for m in self.blocks], self.final[start:stop])
 
+    def per_token(self, clean: Tensor, clean_modulation: Modulation) -> Modulation:
+        """Per-token modulations ``[B, T, .]``: ``clean_modulation``'s rows (of time 1) at the
+        tokens where ``clean [B, T]`` is True, this one's elsewhere."""
+        mask = clean[..., None]
+
+        def pick(noisy: Tensor, given: Tensor) -> Tensor:
+            return torch.where(mask, given[:, None], noisy[:, None])
+
+        blocks = [pick(m, c) for m, c in zip(self.blocks, clean_modulation.blocks)]
+        return Modulation(blocks, pick(self.final, clean_modulation.final))
+
+
+def _split(modulation: Tensor, parts: int) -> Tensor:
+    """``[B, (k p C)]`` or per token ``[B, T, (k p C)]`` -> ``[k, p, B, 1 | T, C]``, p = 3
+    (shift, scale, gate) when ``parts`` is 3 sublayers, else ``[p, B, 1 | T, C]`` with p 2."""
+    if parts == 3:
+        pattern = "b (k p d) -> k p b 1 d" if modulation.ndim == 2 else "b t (k p d) -> k p b t d"
+        return rearrange(modulation, pattern, k=3, p=3)
+    pattern = "b (p d) -> p b 1 d" if modulation.ndim == 2 else "b t (p d) -> p b t d"
+    return rearrange(modulation, pattern, p=2)
+
 
 class DiTBlock(nn.Module):
     """Self-attention, cross-attention to the context, then an MLP; each AdaLN-Zero modulated.
@@ -141,11 +162,12 @@ class DiTBlock(nn.Module):
     ) -> Tensor:
         """``x [B, T, C]``, ``c [B, C]``, context keys/values from :meth:`DiT.encode_context`.
 
-        ``modulation [B, 9 C]``, ``self.modulation(c)`` computed ahead, replaces ``c``.
+        ``modulation``, ``self.modulation(c)`` computed ahead, replaces ``c``: ``[B, 9 C]``, or
+        ``[B, T, 9 C]`` per token (:meth:`Modulation.per_token`).
         """
         if modulation is None:
             modulation = self.modulation(c)
-        mods = rearrange(modulation, "b (k p d) -> k p b 1 d", k=3, p=3)
+        mods = _split(modulation, 3)
         sublayers = (
             self.self_attn,
             lambda h: self.cross_attn(h, kv=kv, key_mask=context_mask),
@@ -263,6 +285,8 @@ class DiT(nn.Module):
         state: Tensor | None = None,
         cache: ContextCache | None = None,
         modulation: Modulation | None = None,
+        clean: Tensor | None = None,
+        clean_modulation: Modulation | None = None,
     ) -> Tensor:
         """Network output for noisy actions ``x_t [B, H, D]`` at times ``t [B]``.
 
@@ -275,6 +299,10 @@ class DiT(nn.Module):
             cache: precomputed context keys/values.
             modulation: :meth:`modulate` of ``t``, computed ahead (the caller vouches that it
                 is of these times); ``None`` computes it here.
+            clean: ``[B, H]`` bool, True where the action is given clean (flow time 1, a
+                real-time chunking prefix): those tokens are modulated with time 1, the others
+                (and the state token) with ``t``. ``None``: every token at ``t``.
+            clean_modulation: :meth:`modulate` of ones ``[B]``, computed ahead (with ``clean``).
 
         Returns:
             ``[B, H, D]`` in the prediction space the head trains it for.
@@ -305,8 +333,16 @@ class DiT(nn.Module):
                 f"modulation batch size {modulation.final.shape[0]} does not match x_t batch "
                 f"size {dims['B']}"
             )
+        if clean is not None:
+            check_shape("clean", clean, ("B", self.horizon), dims)
+            if clean.dtype != torch.bool:
+                raise TypeError(f"clean must be a bool tensor (True = clean); got {clean.dtype}")
+            if clean_modulation is None:
+                clean_modulation = self.modulate(torch.ones_like(t))
+            state_token = clean.new_zeros(dims["B"], self.num_state_tokens)
+            modulation = modulation.per_token(torch.cat([state_token, clean], 1), clean_modulation)
         for block, kv, mod in zip(self.blocks, cache.kv, modulation.blocks):
             x = block(x, None, kv=kv, context_mask=cache.mask, modulation=mod)
-        shift, scale = rearrange(modulation.final, "b (p d) -> p b 1 d", p=2)
+        shift, scale = _split(modulation.final, 2)
         x = self.final_norm(x) * (1 + scale) + shift
         return self.action_out(x[:, self.num_state_tokens :])

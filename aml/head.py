@@ -36,7 +36,13 @@ from aml.flow import (
     time_sampler_from_config,
     to_action,
 )
-from aml.sampling import check_num_steps, euler_sample, time_grid
+from aml.sampling import (
+    check_num_steps,
+    euler_sample,
+    guided_euler_sample,
+    prefix_euler_sample,
+    time_grid,
+)
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.config import ANY, retire_options
 from geometry.layers import zero_masked
@@ -111,6 +117,11 @@ class AMLHead(PretrainedMixin, nn.Module):
         num_inference_steps: default number of Euler steps (paper: 4), any integral type.
         t_eps: clamp of ``1 - t`` (and ``t``) in the loss, in ``(0, 1)`` (JiT: 0.05).
             Sampling does not clamp, so the last step lands exactly on the prediction.
+        realtime_max_delay: beyond the paper, training-time real-time chunking: each training
+            chunk's first ``d ~ U{0..realtime_max_delay}`` actions are given clean (flow time
+            1) and left out of the loss, so that :meth:`predict_action` can condition on the
+            previous chunk's frozen actions with no extra network call. 0 (the default): off,
+            the paper's training.
 
     Example:
         >>> head = AMLHead(action_dim=7, horizon=8, context_dim=32, state_dim=8, **PRESETS["small"])
@@ -141,8 +152,14 @@ class AMLHead(PretrainedMixin, nn.Module):
         time_sampler: TimeSampler | dict | None = None,
         num_inference_steps: int = 4,
         t_eps: float = 0.05,
+        realtime_max_delay: int = 0,
     ) -> None:
         super().__init__()
+        if not 0 <= realtime_max_delay < horizon:
+            raise ValueError(
+                f"realtime_max_delay must be in [0, horizon {horizon}); got {realtime_max_delay}"
+            )
+        self.realtime_max_delay = realtime_max_delay
         if prediction not in PREDICTIONS:
             raise ValueError(f"prediction must be one of {PREDICTIONS}; got {prediction!r}")
         steps = check_num_steps(num_inference_steps, "num_inference_steps")
@@ -251,6 +268,7 @@ class AMLHead(PretrainedMixin, nn.Module):
         action_mask: Tensor | None = None,
         noise: Tensor | None = None,
         t: Tensor | None = None,
+        delay: Tensor | None = None,
         generator: torch.Generator | None = None,
     ) -> AMLOutput:
         """Training loss on a batch of action chunks.
@@ -266,7 +284,9 @@ class AMLHead(PretrainedMixin, nn.Module):
                 inf/NaN in a valid entry raises.
             noise: ``[B, H, D]``; drawn from ``N(0, I)`` when omitted.
             t: ``[B]`` times in ``[0, 1]``; drawn from ``time_sampler`` when omitted.
-            generator: randomness for ``noise`` and ``t``.
+            delay: ``[B]`` integer clean-prefix lengths in ``[0, realtime_max_delay]``
+                (training-time real-time chunking only); drawn uniformly when omitted.
+            generator: randomness for ``noise``, ``t`` and ``delay``.
 
         Returns:
             :class:`AMLOutput` with the scalar ``loss``.
@@ -302,9 +322,16 @@ class AMLHead(PretrainedMixin, nn.Module):
             noise=given_noise,
         )  # fmt: skip
         x_t = interpolate(actions, noise, t)
+        clean = self._training_prefix(delay, b, generator, actions.device)
+        if clean is not None:
+            # the prefix is given clean and is not learned: the loss sees only the rest
+            x_t = torch.where(clean[..., None], actions.to(x_t.dtype), x_t)
+            free = (~clean)[..., None].expand_as(actions)
+            mask = free if mask is None else mask & free
         pred = self.model(
-            x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state
-        )
+            x_t.to(self.dtype), t, context=context, context_mask=context_mask, state=state,
+            clean=clean,
+        )  # fmt: skip
         loss = flow_matching_loss(
             pred, actions, noise, t, prediction=self.prediction, mask=mask, t_eps=self.t_eps
         )
@@ -320,6 +347,35 @@ class AMLHead(PretrainedMixin, nn.Module):
             loss=loss, pred=pred, pred_action=pred_action, t=t, noise=noise, action_mse=mse
         )
 
+    def _training_prefix(
+        self, delay: Tensor | None, b: int, generator, device: torch.device
+    ) -> Tensor | None:
+        """``[B, H]`` bool, True on each chunk's clean prefix; ``None`` when off."""
+        if self.realtime_max_delay == 0:
+            if delay is not None:
+                raise ValueError(
+                    "delay was given but this head trains without real-time chunking "
+                    "(realtime_max_delay=0)"
+                )
+            return None
+        if delay is None:
+            where = device if generator is None else generator.device
+            high = self.realtime_max_delay + 1
+            delay = torch.randint(0, high, (b,), generator=generator, device=where).to(device)
+        else:
+            check_shape("delay", delay, (b,))
+            if delay.dtype.is_floating_point or delay.dtype == torch.bool:
+                raise TypeError(f"delay must be an integer tensor; got {delay.dtype}")
+            if delay.device != device:
+                raise ValueError(f"delay is on {delay.device} but actions on {device}")
+            lo, hi = int(delay.min()), int(delay.max())
+            if lo < 0 or hi > self.realtime_max_delay:
+                raise ValueError(
+                    f"delay must be in [0, realtime_max_delay {self.realtime_max_delay}]; got "
+                    f"values in [{lo}, {hi}]"
+                )
+        return torch.arange(self.horizon, device=device)[None] < delay[:, None]
+
     # ------------------------------------------------------------------ inference
 
     @torch.no_grad()
@@ -332,8 +388,24 @@ class AMLHead(PretrainedMixin, nn.Module):
         num_steps: int | None = None,
         noise: Tensor | None = None,
         generator: torch.Generator | None = None,
+        prefix: Tensor | None = None,
+        delay: int = 0,
+        realtime: str = "auto",
+        max_guidance: float = 5.0,
     ) -> Tensor:
         """Sample action chunks with Euler steps from ``t = 0`` to ``1``.
+
+        With ``prefix`` (real-time chunking) the chunk continues the previous one: its first
+        ``delay`` actions are ``prefix[:, :delay]`` exactly (they execute while this chunk is
+        inferred) and the rest joins the overlap. ``realtime`` picks how:
+
+        * ``"conditioned"``: the frozen actions are given to the network clean (flow time 1),
+          which needs a head trained with ``realtime_max_delay >= delay``; one network call a
+          step, as the plain sampler (:func:`~aml.sampling.prefix_euler_sample`).
+        * ``"guided"``: training-free guidance towards the whole prefix with
+          :func:`~aml.sampling.prefix_weights`, ``max_guidance`` its clip; a forward and a
+          backward pass a step (:func:`~aml.sampling.guided_euler_sample`).
+        * ``"auto"``: conditioned when this head was trained for ``delay``, else guided.
 
         Args:
             context: ``[B, L, Cc]``.
@@ -342,6 +414,11 @@ class AMLHead(PretrainedMixin, nn.Module):
             num_steps: sampler steps, any integral type (default ``num_inference_steps``).
             noise: ``[B, H, D]`` floating-point starting noise (drawn when omitted).
             generator: randomness for ``noise``.
+            prefix: ``[B, P, D]``, ``P <= H``, the previous chunk's unexecuted actions aligned
+                with this chunk's first positions, in the same (normalised) action space.
+            delay: ``d`` in ``[0, P]``, the actions that execute during inference.
+            realtime: ``"auto"``, ``"conditioned"`` or ``"guided"`` (with ``prefix``).
+            max_guidance: the guided mode's clip of the guidance weight (0: no guidance).
 
         Returns:
             ``[B, H, D]`` float32 action chunks.
@@ -349,15 +426,28 @@ class AMLHead(PretrainedMixin, nn.Module):
         Raises:
             ValueError, TypeError: as :meth:`forward` (an inf or NaN in a valid ``context``
                 token, ``state`` or ``noise`` raises rather than reaching the robot as NaN
-                actions); ``num_steps`` outside ``[1, MAX_NUM_STEPS]`` or not integral.
+                actions); ``num_steps`` outside ``[1, MAX_NUM_STEPS]`` or not integral; a
+                ``delay`` without ``prefix``, outside ``[0, P]``, or above
+                ``realtime_max_delay`` in the conditioned mode.
         """
-        dims, context, state = self._check_inputs(context, context_mask, state, noise=noise)
+        dims, context, state = self._check_inputs(
+            context, context_mask, state, noise=noise, prefix=prefix
+        )
+        mode = self._realtime_mode(prefix, delay, realtime)
+        if prefix is not None:
+            check_shape("prefix", prefix, ("B", "P", self.action_dim), dims)
+            if dims["P"] > self.horizon:
+                raise ValueError(
+                    f"prefix holds {dims['P']} actions, more than the horizon {self.horizon}"
+                )
         steps = self.num_inference_steps if num_steps is None else check_num_steps(num_steps)
         shape = (dims["B"], self.horizon, self.action_dim)
         if noise is not None:
             check_shape("noise", noise, ("B", self.horizon, self.action_dim), dims)
         # drawn noise is finite: only the caller's is checked
-        check_finite(context=_valid_tokens(context, context_mask), state=state, noise=noise)
+        check_finite(
+            context=_valid_tokens(context, context_mask), state=state, noise=noise, prefix=prefix
+        )
         if noise is None:
             noise = self._draw_noise(shape, generator, context.device)
         cache = self.model.encode_context(context, context_mask)
@@ -366,10 +456,50 @@ class AMLHead(PretrainedMixin, nn.Module):
         times = time_grid(steps, device=context.device)[:-1].repeat_interleave(b)
         every_step = self.model.modulate(times)
         step = iter(range(steps))
+        clean = clean_mod = None
+        if mode == "conditioned" and delay > 0:
+            clean = (torch.arange(self.horizon, device=context.device) < delay).expand(b, -1)
+            clean_mod = self.model.modulate(torch.ones(b, device=context.device))
 
         def denoise(x_t: Tensor, t: Tensor) -> Tensor:
             k = next(step)
             mod = every_step.select(k * b, (k + 1) * b)
-            return self.model(x_t.to(self.dtype), t, cache=cache, state=state, modulation=mod)
+            return self.model(
+                x_t.to(self.dtype), t, cache=cache, state=state, modulation=mod, clean=clean,
+                clean_modulation=clean_mod,
+            )  # fmt: skip
 
-        return euler_sample(denoise, noise.float(), steps, prediction=self.prediction)
+        x0, kind = noise.float(), self.prediction
+        if mode == "conditioned":
+            return prefix_euler_sample(
+                denoise, x0, steps, prefix=prefix, delay=delay, prediction=kind
+            )
+        if mode == "guided":
+            return guided_euler_sample(
+                denoise, x0, steps, prefix=prefix, delay=delay, prediction=kind,
+                max_guidance=max_guidance,
+            )  # fmt: skip
+        return euler_sample(denoise, x0, steps, prediction=kind)
+
+    def _realtime_mode(self, prefix: Tensor | None, delay: int, realtime: str) -> str | None:
+        """The sampler a call asks for: ``None`` (plain), ``"conditioned"`` or ``"guided"``."""
+        if realtime not in ("auto", "conditioned", "guided"):
+            raise ValueError(
+                f"realtime must be 'auto', 'conditioned' or 'guided'; got {realtime!r}"
+            )
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ValueError(f"delay must be an integer >= 0; got {delay!r}")
+        if prefix is None:
+            if delay:
+                raise ValueError(f"delay {delay} needs the prefix it freezes; got prefix=None")
+            return None
+        trained = delay <= self.realtime_max_delay and self.realtime_max_delay > 0
+        if realtime == "conditioned" and not trained:
+            raise ValueError(
+                f"realtime='conditioned' with delay {delay} needs a head trained with "
+                f"realtime_max_delay >= {delay}; this one has {self.realtime_max_delay} (use "
+                "realtime='guided')"
+            )
+        if realtime == "auto":
+            return "conditioned" if trained else "guided"
+        return realtime
