@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -89,9 +89,10 @@ def rollout(
     seed: int = 0,
     env: MetaWorldEnv | None = None,
     perturbation: Perturbation | None = None,
+    realtime: Realtime | None = None,
 ) -> dict[str, Any]:
-    """One episode; returns success, steps, inference count, the final ``obs[:4]`` and (if
-    ``record``) frames.
+    """One episode; returns success, steps, inference count, the final ``obs[:4]``, the
+    largest arm-action jumps at and between chunk boundaries and (if ``record``) frames.
 
     The policy's sampling noise comes from a CPU generator seeded with ``seed`` (the global
     RNG is left alone; the noise is drawn on CPU and moved, so it does not depend on the
@@ -105,6 +106,10 @@ def rollout(
     simulator side is applied around the episode and undone after it, image noise is added to
     what the policy sees (and to the recorded frames), an instruction paraphrase replaces the
     training phrasing.
+
+    ``realtime``: simulated inference latency (:class:`Realtime`): the environment advances
+    ``delay`` steps while a chunk is inferred, with the old chunk's actions or, for the
+    ``"sync"`` strategy, holding still (zero arm motion, the gripper as last commanded).
     """
     if env is not None and (env.task != task or env.rig != rig):
         raise ValueError(
@@ -117,10 +122,16 @@ def rollout(
     pert = perturbation if perturbation is not None else Perturbation("camera", 0)  # none
     phrase = pert.instruction(task, phrasing)
     ids, mask = tokenizer.encode([phrase], policy.cfg.max_text_len)
+    if realtime is None:
+        policy.configure_realtime(strategy=None)
+    else:
+        policy.configure_realtime(realtime.delay, realtime.strategy)
     policy.reset()
     history = policy.cfg.proprio_history
     wanted = policy.required_views
     frames, success, calls, steps = [], False, 0, 0
+    actions: list[np.ndarray] = []
+    chunk_starts: list[int] = []  # plain queue: the steps where a chunk's first action ran
     try:
         with pert.applied(env):  # undone after the episode, also on an error
             obs = env.reset(layout_seed)
@@ -139,8 +150,14 @@ def rollout(
                         batch = obs_batch(policy, views, state, normalizer, ids, mask, phrase)
                         batch = to_device(batch, device)
                         batch["generator"] = generator
-                action = policy.select_action(batch)[0].cpu()
-                action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
+                if batch is not None and realtime is None and steps > 1:
+                    chunk_starts.append(steps - 1)
+                action = policy.select_action(batch)
+                if action is None:  # the robot waits for the chunk (realtime "sync")
+                    action = hold_action(actions[-1] if actions else None)
+                else:
+                    action = normalizer.unnormalize_action(action[0].cpu()).clamp(-1, 1).numpy()
+                actions.append(action)
                 prev = obs
                 step = env.step(action)
                 obs = step.obs
@@ -152,12 +169,49 @@ def rollout(
     finally:
         if own_env:
             env.close()
+    boundaries = chunk_starts if realtime is None else policy.chunk_switches
     return {
         "success": success,
         "steps": steps,
         "inferences": calls,
         "final_state": [float(x) for x in obs[:4]],  # end-effector xyz and gripper at the end
+        **action_jumps(np.asarray(actions), boundaries),
         "frames": frames,
+    }
+
+
+@dataclass(frozen=True)
+class Realtime:
+    """Simulated inference latency of an evaluation: ``delay`` control steps per chunk, acted
+    through with ``strategy`` (:data:`examples.policies.realtime.STRATEGIES`)."""
+
+    delay: int
+    strategy: str
+
+
+#: Meta-World's action is (dx, dy, dz, gripper): the arm's dims are the first three
+ARM_DIMS = 3
+
+
+def hold_action(previous: np.ndarray | None) -> np.ndarray:
+    """A waiting robot's action: no arm motion, the gripper as last commanded (open, -1,
+    before any command)."""
+    out = np.zeros(ARM_DIMS + 1, dtype=np.float32)
+    out[ARM_DIMS] = -1.0 if previous is None else previous[ARM_DIMS]
+    return out
+
+
+def action_jumps(actions: np.ndarray, boundaries: list[int]) -> dict[str, float]:
+    """The largest arm-action jump ``||a_t - a_{t-1}||`` at the steps ``boundaries`` (a new
+    chunk's first action) and at every other step of the episode (0 where there is none)."""
+    if len(actions) < 2:
+        return {"boundary_jump": 0.0, "inner_jump": 0.0}
+    jumps = np.linalg.norm(np.diff(actions[:, :ARM_DIMS], axis=0), axis=1)  # jumps[t-1]: a_t
+    at = np.zeros(len(jumps), dtype=bool)
+    at[[t - 1 for t in boundaries if 1 <= t < len(actions)]] = True
+    return {
+        "boundary_jump": float(jumps[at].max()) if at.any() else 0.0,
+        "inner_jump": float(jumps[~at].max()) if (~at).any() else 0.0,
     }
 
 
@@ -174,6 +228,7 @@ def _run_episodes(
     gifs: bool,
     videos: bool,
     perturbation: Perturbation | None = None,
+    realtime: Realtime | None = None,
 ) -> list[dict[str, Any]]:
     """Episodes ``(task, k)`` in order, one env per task; episode 0 of a task is recorded.
     Episode ``k`` draws its perturbation's random quantities with seed ``k``."""
@@ -199,6 +254,7 @@ def _run_episodes(
                 seed=k,
                 env=env,
                 perturbation=None if perturbation is None else replace(perturbation, seed=k),
+                realtime=realtime,
             )
             if r["frames"] and gifs:
                 _write_gif(out / "gifs" / f"{task}.gif", r["frames"], r["success"])
@@ -242,6 +298,7 @@ def evaluate(
     videos: bool = False,
     workers: int = 1,
     perturbation: Perturbation | None = None,
+    realtime: Realtime | None = None,
     allow_trained_states: bool = False,
     log=print,
 ) -> dict[str, Any]:
@@ -260,6 +317,9 @@ def evaluate(
 
     ``perturbation``: an evaluation-time change of every episode (see :func:`rollout`), its
     random quantities drawn per episode from the episode index; None evaluates unperturbed.
+
+    ``realtime``: simulated inference latency (:func:`rollout`); None: the robot waits for
+    every chunk at no cost (the plain protocol).
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1; got {workers}")
@@ -282,6 +342,7 @@ def evaluate(
         gifs=gifs,
         videos=videos,
         perturbation=perturbation,
+        realtime=realtime,
     )
     workers = min(workers, len(jobs))
     if workers == 1:
@@ -310,6 +371,8 @@ def evaluate(
             "successes": [bool(r["success"]) for r in rs],
             "steps": [int(r["steps"]) for r in rs],
             "final_states": [r["final_state"] for r in rs],
+            "boundary_jumps": [r["boundary_jump"] for r in rs],
+            "inner_jumps": [r["inner_jump"] for r in rs],
         }
         log(f"  {task:24s} {rate * 100:5.1f}%  ({sum(r['success'] for r in rs)}/{len(rs)})")
     mean = float(np.mean([v["success_rate"] for v in per_task.values()]))
@@ -329,6 +392,7 @@ def evaluate(
         "perturbation": None
         if perturbation is None
         else {"family": perturbation.family, "severity": perturbation.severity},
+        "realtime": None if realtime is None else asdict(realtime),
         "policy_digest": module_digest(policy),  # which weights were evaluated
     }
     table = format_table(report)

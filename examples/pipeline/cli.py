@@ -104,6 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
         "projection each (the default) or a convolutional stem (PolicyConfig.semantic_stem)",
     )
     add(
+        "--realtime-max-delay",
+        type=int,
+        default=0,
+        metavar="D",
+        help="beyond the paper: train the action head for real-time chunking with inference "
+        "delays up to D steps (each chunk's first d ~ U{0..D} actions given clean; "
+        "PolicyConfig.realtime_max_delay, examples.policies.realtime); 0: off",
+    )
+    add(
         "--seed",
         type=int,
         default=TRAIN.seed,
@@ -222,6 +231,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     overrides = {"geometry": args.geometry, "prediction": args.prediction}
     overrides |= {"view_source": args.view_source, "fuser": args.fuser, "seed": args.seed}
     overrides["semantic_stem"] = args.semantic_stem
+    overrides["realtime_max_delay"] = args.realtime_max_delay
     # always passed, so that a run prepared with the option is not reused without it
     overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS) if args.aux_state else []
     budgets = pretrain_budgets(args)

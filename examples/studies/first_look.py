@@ -218,8 +218,10 @@ def plot(doc: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def _quick_policy(out: Path) -> Path:
-    """A random tiny policy with statistics and a rig, saved under ``out``."""
+def quick_policy(out: Path, name: str = "quick_policy", **config) -> Path:
+    """A random tiny policy with Meta-World's shapes, statistics and a rig, saved under
+    ``out / name``; ``config`` overrides its :class:`PolicyConfig` fields (the CI versions of
+    the studies that evaluate a policy in closed loop)."""
     from examples.datasets.tokenizer import InstructionTokenizer
     from examples.policies.multiview.configuration import TINY_POLICY, PolicyConfig
     from examples.policies.multiview.modeling import MultiViewVLAPolicy
@@ -238,9 +240,10 @@ def _quick_policy(out: Path) -> Path:
             "vocab_size": tok.vocab_size,
             "rig": MetaWorldCameras(image_size=32).to_dict(),
             "aux_state_dims": OBJECT_GOAL_DIMS,
+            **config,
         }
     )
-    path = out / "quick_policy"
+    path = out / name
     MultiViewVLAPolicy(**asdict(cfg)).save_pretrained(path)
     return path
 
@@ -264,7 +267,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     started = start(args)
     if args.quick:
         args.tasks, args.layouts = ["reach"], 2
-        args.policy = [f"random={_quick_policy(Path(args.out))}"]
+        args.policy = [f"random={quick_policy(Path(args.out))}"]
     if args.layouts < 2:
         raise ValueError(f"--layouts must be >= 2 (a spread across layouts); got {args.layouts}")
     for task in args.tasks:

@@ -51,7 +51,7 @@ def test_the_first_action_is_the_rollouts(tmp_path):
     from examples.eval.metaworld import rollout
     from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
-    policy = MultiViewVLAPolicy.from_pretrained(fl._quick_policy(tmp_path)).eval()
+    policy = MultiViewVLAPolicy.from_pretrained(fl.quick_policy(tmp_path)).eval()
     looks = fl.first_looks(policy, "reach", [3, 4])
     cfg = policy.cfg
     rig = MetaWorldCameras.from_dict(cfg.rig)

@@ -136,6 +136,10 @@ class PolicyConfig:
     prediction: str = "action"
     time_sampler: dict | None = None
     num_inference_steps: int = 4  # Euler steps of an action chunk (the paper's 4)
+    # beyond the paper: training-time real-time chunking (aml.AMLHead realtime_max_delay): each
+    # training chunk's first d ~ U{0..realtime_max_delay} actions are given clean, so that the
+    # policy can act with inference delays up to it (examples.policies.realtime); 0: off
+    realtime_max_delay: int = 0
     # auxiliary privileged-state prediction (training only; () = off, the paper's objective)
     aux_state_dims: tuple = ()
     aux_weight: float = 0.25
@@ -188,6 +192,12 @@ class PolicyConfig:
         if self.n_action_steps > self.horizon:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) must be <= horizon ({self.horizon})"
+            )
+        if not 0 <= self.realtime_max_delay <= self.horizon - self.n_action_steps:
+            raise ValueError(
+                "realtime_max_delay must be in [0, horizon - n_action_steps = "
+                f"{self.horizon - self.n_action_steps}] (the delayed chunk must still cover the "
+                f"next n_action_steps); got {self.realtime_max_delay}"
             )
         if self.image_size % self.patch_size:
             raise ValueError(

@@ -137,6 +137,8 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         self.cfg = cfg
         self.config = asdict(cfg)  # the resolved config (semantic_dim, time_sampler)
         self._queue: deque[Tensor] = deque()
+        self._executor = None  # configure_realtime
+        self._raw = False
 
     def _build(self, cfg: PolicyConfig) -> None:
         if cfg.semantic_encoder == "qwen_vl":
@@ -212,6 +214,7 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             prediction=cfg.prediction,
             time_sampler=cfg.time_sampler,
             num_inference_steps=cfg.num_inference_steps,
+            realtime_max_delay=cfg.realtime_max_delay,
         )
         cfg.time_sampler = self.head.time_sampler.to_config()  # None resolved to the default
         self.aux_head = (
@@ -388,8 +391,18 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         return self.aux_head(context, mask).float() * std + mean
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Any], *, noise: Tensor | None = None) -> Tensor:
-        """``[B, H, D]`` normalised action chunks."""
+    def predict_action_chunk(
+        self,
+        batch: dict[str, Any],
+        *,
+        noise: Tensor | None = None,
+        prefix: Tensor | None = None,
+        delay: int = 0,
+        realtime: str = "auto",
+    ) -> Tensor:
+        """``[B, H, D]`` normalised action chunks; with ``prefix`` (normalised ``[B, P, D]``,
+        the previous chunk's unexecuted actions) and ``delay`` a real-time chunk
+        (:meth:`aml.AMLHead.predict_action`)."""
         context, mask = self._context(batch)
         return self.head.predict_action(
             context,
@@ -397,6 +410,9 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             context_mask=mask,
             noise=noise,
             generator=batch.get("generator"),
+            prefix=prefix,
+            delay=delay,
+            realtime=realtime,
         )
 
     # ------------------------------------------------------------------ LeRobot batches
@@ -507,14 +523,72 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     def needs_observation(self) -> bool:
         """True when the next :meth:`select_action` will predict a new chunk (so a caller may
         skip rendering otherwise)."""
+        if self._executor is not None:
+            return self._executor.needs_observation
         return not self._queue
 
+    def configure_realtime(
+        self, delay: int = 0, strategy: str | None = "naive", *, threaded: bool = False
+    ) -> None:
+        """Act with an inference that takes ``delay`` control steps (real-time chunking,
+        :class:`examples.policies.realtime.ChunkExecutor`): ``strategy`` one of
+        :data:`~examples.policies.realtime.STRATEGIES`, ``None`` back to the plain queue.
+        ``"conditioned"`` needs ``cfg.realtime_max_delay >= delay``. Takes effect now (the
+        queue is cleared)."""
+        from examples.policies.realtime import ChunkExecutor
+
+        if self._executor is not None:
+            self._executor.close()
+        self._executor = None
+        self.reset()
+        if strategy is None:
+            return
+        if strategy == "conditioned" and delay > self.cfg.realtime_max_delay:
+            raise ValueError(
+                f"strategy 'conditioned' with delay {delay} needs a policy trained with "
+                f"realtime_max_delay >= {delay}; this one has {self.cfg.realtime_max_delay}"
+            )
+
+        def predict(batch: dict[str, Any], prefix: Tensor | None, d: int, mode: str) -> Tensor:
+            return self.predict_action_chunk(batch, prefix=prefix, delay=d, realtime=mode)
+
+        self._executor = ChunkExecutor(
+            predict,
+            horizon=self.cfg.horizon,
+            execute=self.cfg.n_action_steps,
+            delay=delay,
+            strategy=strategy,
+            threaded=threaded,
+        )
+
+    @property
+    def chunk_switches(self) -> list[int]:
+        """With :meth:`configure_realtime`: the steps of this episode at which a new chunk's
+        first action ran (after the first chunk); empty otherwise."""
+        return [] if self._executor is None else list(self._executor.switches)
+
     @torch.no_grad()
-    def select_action(self, batch: dict[str, Any] | None) -> Tensor:
+    def select_action(self, batch: dict[str, Any] | None) -> Tensor | None:
         """The next action ``[B, D]``: a new chunk is predicted when the queue is empty and
         its first ``n_action_steps`` actions are queued; ``batch`` is read only then. From a
         LeRobot batch (raw observation) the actions are in the environment's units, else
-        normalised: the units follow the batch that predicted the chunk."""
+        normalised: the units follow the batch that predicted the chunk.
+
+        After :meth:`configure_realtime` the schedule is the executor's: the next chunk is
+        requested ``delay`` steps before the current one's ``n_action_steps`` have run out, and
+        with the ``"sync"`` strategy ``None`` is returned while the robot waits."""
+        if self._executor is not None:
+            if self._executor.needs_observation:
+                if batch is None:
+                    raise ValueError(
+                        "select_action needs an observation batch to predict a new chunk"
+                    )
+                self._raw = is_lerobot_batch(batch)
+                batch = self.from_lerobot(batch) if self._raw else batch
+            action = self._executor.step(batch)
+            if action is not None and self._raw:
+                action = self.normalizer.unnormalize_action(action)
+            return action
         if not self._queue:
             if batch is None:
                 raise ValueError("select_action needs an observation batch to predict a new chunk")
@@ -528,3 +602,5 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     def reset(self) -> None:
         """Clear the action queue (call at every episode start)."""
         self._queue.clear()
+        if self._executor is not None:
+            self._executor.reset()
