@@ -5,7 +5,7 @@ LeRobot's formats without depending on ``lerobot`` (it pins an older torch): par
 ``lerobot``). A folder written here has LeRobot v3.0's layout::
 
     meta/info.json                       codebase_version "v3.0", fps, features, path templates
-    meta/stats.json                      mean / std / min / max / count per feature
+    meta/stats.json                      mean / std / min / max / q01..q99 / count per feature
     meta/tasks.parquet                   the task texts (the index) and their task_index
     meta/episodes/chunk-000/file-000.parquet   one row per episode: its frame range, its files
     data/chunk-CCC/file-FFF.parquet      one file per episode: state, action, timestamps, indices
@@ -52,6 +52,7 @@ import torch
 
 from examples.datasets.chunks import load_manifest
 from examples.envs.metaworld.tasks import INSTRUCTIONS, TASKS_MT10
+from examples.policies.multiview.modeling import letterbox, resize_images
 from geometry.io.atomic import (
     read_json,
     replace_dir,
@@ -125,28 +126,36 @@ def _write_video(path: Path, frames: np.ndarray, fps: int, crf: int, pix_fmt: st
     writer.close()
 
 
+#: LeRobot's quantiles in ``stats.json`` (what its quantile normalisation reads)
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+
 def _stats(x: np.ndarray) -> dict[str, Any]:
-    x = x.astype(np.float64)
-    return {
+    """Per-dimension statistics of ``x [N, ...]`` (a scalar feature ``[N]`` gives lists of
+    one): mean, std, min, max, LeRobot's quantiles and the count."""
+    x = x.reshape(len(x), -1).astype(np.float64)
+    out = {
         "mean": x.mean(0).tolist(),
         "std": x.std(0).tolist(),
         "min": x.min(0).tolist(),
         "max": x.max(0).tolist(),
-        "count": [len(x)],
     }
+    out |= {k: np.quantile(x, q, axis=0).tolist() for k, q in QUANTILES.items()}
+    return out | {"count": [len(x)]}
 
 
 def _image_stats(frames: np.ndarray) -> dict[str, Any]:
-    """Per-channel statistics in [0, 1], shaped ``[3, 1, 1]`` as LeRobot's are."""
-    x = frames.reshape(-1, 3).astype(np.float64) / 255.0
-    shape = lambda v: [[[float(c)]] for c in v]
-    return {
-        "mean": shape(x.mean(0)),
-        "std": shape(x.std(0)),
-        "min": shape(x.min(0)),
-        "max": shape(x.max(0)),
-        "count": [len(frames)],
-    }
+    """Per-channel statistics in [0, 1] of ``frames uint8 [T, H, W, 3]``, each shaped
+    ``[3, 1, 1]`` as LeRobot's are; ``count`` is the number of frames."""
+    stats = _stats(frames.reshape(-1, 3) / 255.0)
+    out = {k: [[[float(c)]] for c in v] for k, v in stats.items() if k != "count"}
+    return out | {"count": [len(frames)]}
+
+
+def _frame_stats(columns: Mapping[str, np.ndarray]) -> dict[str, dict[str, Any]]:
+    """Statistics of each numeric per-frame column (state, action, success, timestamps,
+    indices): LeRobot normalises from them and its dataset tools recompute them."""
+    return {k: _stats(np.asarray(v, dtype=np.float64)) for k, v in columns.items()}
 
 
 def _vector(pa: Any, rows: np.ndarray) -> Any:
@@ -214,7 +223,7 @@ def export_lerobot(
     stage = temporary_name(out)
     stage.mkdir(parents=True)
     try:
-        rows, states, actions, frames_all = [], [], [], {v: [] for v in views}
+        rows, columns_all, frames_all = [], [], {v: [] for v in views}
         start = 0
         size = None
         for e, entry in enumerate(manifest["episodes"]):
@@ -243,6 +252,18 @@ def export_lerobot(
             path = stage / DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, path)
+            columns = {
+                "observation.state": state,
+                "action": action,
+                "next.success": success.astype(bool),
+                "timestamp": np.arange(n, dtype=np.float32) / fps,
+                "frame_index": np.arange(n),
+                "episode_index": np.full(n, e),
+                "index": np.arange(start, start + n),
+                "task_index": np.full(n, task_index),
+            }
+            columns_all.append(columns)
+            episode_stats = _frame_stats(columns)
             row = {
                 "episode_index": e,
                 "tasks": [texts[task_index]],
@@ -274,19 +295,26 @@ def export_lerobot(
                     f"videos/{key}/from_timestamp": 0.0,
                     f"videos/{key}/to_timestamp": n / fps,
                 }
-                frames_all[v].append(video[:: max(1, n // 16)])  # a sample for the statistics
+                sample = video[:: max(1, n // 16)]  # a sample of frames for the statistics
+                frames_all[v].append(sample)
+                episode_stats[key] = _image_stats(sample)
+            # LeRobot's per-episode statistics, one column per feature and statistic
+            row |= {
+                f"stats/{feature}/{name}": value
+                for feature, stats in episode_stats.items()
+                for name, value in stats.items()
+            }
             rows.append(row)
-            states.append(state)
-            actions.append(action)
             start += n
         episodes = pd.DataFrame(rows)
         (stage / EPISODES_PATH).parent.mkdir(parents=True, exist_ok=True)
         episodes.to_parquet(stage / EPISODES_PATH, index=False)
         tasks = pd.DataFrame({"task_index": range(len(texts))}, index=texts)
         tasks.to_parquet(stage / "meta" / "tasks.parquet")
-        state, action = np.concatenate(states), np.concatenate(actions)
-        stats = {"observation.state": _stats(state), "action": _stats(action)}
+        stats = _frame_stats({k: np.concatenate([c[k] for c in columns_all]) for k in columns})
         stats |= {camera_key(v): _image_stats(np.concatenate(f)) for v, f in frames_all.items()}
+        state_dim = len(stats["observation.state"]["mean"])
+        action_dim = len(stats["action"]["mean"])
         write_json(stage / "meta" / "stats.json", stats)
         h, w = size
         video_info = {
@@ -312,12 +340,12 @@ def export_lerobot(
         features |= {
             "observation.state": {
                 "dtype": "float32",
-                "shape": [state.shape[1]],
-                "names": [f"obs_{i}" for i in range(state.shape[1])],
+                "shape": [state_dim],
+                "names": [f"obs_{i}" for i in range(state_dim)],
             },
             "action": {
                 "dtype": "float32",
-                "shape": [action.shape[1]],
+                "shape": [action_dim],
                 "names": ["x", "y", "z", "grip"],
             },
             "next.success": scalar("bool"),
@@ -365,12 +393,17 @@ def read_info(root: str | os.PathLike) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: if there is none.
-        ValueError: if its ``codebase_version`` is not v3.x.
+        ValueError: if it is not valid JSON or its ``codebase_version`` is not v3.x.
     """
     path = Path(root) / "meta" / "info.json"
     if not path.exists():
         raise FileNotFoundError(f"{root}: no meta/info.json (not a LeRobot data set folder)")
-    info = read_json(path)
+    try:
+        info = read_json(path)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); the data set is damaged") from None
+    if not isinstance(info, dict):
+        raise ValueError(f"{path} must hold a JSON object; got {type(info).__name__}")
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3"):
         raise ValueError(
@@ -385,6 +418,8 @@ def _read_video(path: Path, start: float = 0.0, count: int | None = None, fps: f
     [N, H, W, 3]``. Only that range is decoded: ffmpeg seeks to the key frame before it and
     drops frames until ``start - 0.25 / fps`` (frame-accurate for frames ``1 / fps`` apart)."""
     _, _, iio = _modules()
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"{path}: the video file is missing")
     seek = max(0.0, start - 0.25 / fps)
     params = ["-ss", f"{seek:.6f}"] if seek > 0 else None
     reader = iio.read_frames(str(path), pix_fmt="rgb24", input_params=params)
@@ -397,6 +432,25 @@ def _read_video(path: Path, start: float = 0.0, count: int | None = None, fps: f
             break
     reader.close()
     return np.stack(frames) if frames else np.zeros((0, h, w, 3), np.uint8)
+
+
+def _decode_images(cells: list[Any], key: str, root: Path) -> np.ndarray:
+    """An image feature's cells (``{"bytes": ..., "path": ...}``, as LeRobot and HF datasets
+    store them) -> ``uint8 [N, H, W, 3]``."""
+    import io
+
+    from PIL import Image
+
+    frames = []
+    for i, cell in enumerate(cells):
+        data = cell.get("bytes") if isinstance(cell, dict) else None
+        if data is None and isinstance(cell, dict) and cell.get("path"):
+            data = (root / cell["path"]).read_bytes()
+        if data is None:
+            raise ValueError(f"{key}: frame {i} holds no image bytes nor path; got {cell!r:.80}")
+        with Image.open(io.BytesIO(data)) as img:
+            frames.append(np.asarray(img.convert("RGB")))
+    return np.stack(frames) if frames else np.zeros((0, 1, 1, 3), np.uint8)
 
 
 def _column(table: Any, name: str) -> np.ndarray:
@@ -415,6 +469,7 @@ def import_lerobot(
     state_key: str = "observation.state",
     action_key: str = "action",
     proprio_dim: int | None = None,
+    image_size: int | None = None,
     overwrite: bool = False,
 ) -> dict[str, Any]:
     """Read the LeRobot v3 folder ``root`` into a collection at ``out``; returns its manifest.
@@ -430,11 +485,19 @@ def import_lerobot(
         action_key: the action feature.
         proprio_dim: leading state entries the policy sees; default the ``"aml"`` record's,
             else the whole state.
+        image_size: resize every camera to this square size (default: keep it). A camera
+            that is not square (LeRobot's are mostly 640 x 480) is letterboxed to a square
+            first, centred on black, as the policy does with a raw observation.
         overwrite: replace an existing ``out``.
 
+    Cameras are video features (mp4 files) or image features (PNG/JPEG bytes in the data
+    files, LeRobot's ``use_videos=False``).
+
     Raises:
-        ValueError: on a missing or malformed feature (named), non-square images, frames out of
-            order, or ``out`` existing without ``overwrite``.
+        ValueError: on a missing or malformed feature (named), cameras of different sizes
+            (without ``image_size``), frames out of order, or ``out`` existing without
+            ``overwrite``.
+        FileNotFoundError: a video file the episodes table names is missing.
     """
     pa, pd, _ = _modules()
     import pyarrow.parquet as pq
@@ -447,11 +510,12 @@ def import_lerobot(
     for view in ("main", "wrist"):
         if view not in cameras:
             raise ValueError(f"cameras must map the view {view!r} to a feature; got {cameras}")
-    images = [k for k, f in feats.items() if f.get("dtype") == "video"]
+    images = [k for k, f in feats.items() if f.get("dtype") in ("video", "image")]
     for view, key in cameras.items():
         if key not in images:
             raise ValueError(
-                f"cameras[{view!r}] = {key!r} is not a video feature of {root}; it has {images}"
+                f"cameras[{view!r}] = {key!r} is not a camera (video or image feature) of "
+                f"{root}; its cameras: {images or 'none'}"
             )
     for key in (state_key, action_key):
         if feats.get(key, {}).get("dtype") not in ("float32", "float64"):
@@ -464,6 +528,8 @@ def import_lerobot(
         raise ValueError(
             f"proprio_dim must be in [1, {width}] (the state width); got {proprio_dim}"
         )
+    if image_size is not None and image_size < 1:
+        raise ValueError(f"image_size must be >= 1 (or None: keep the cameras'); got {image_size}")
     if out.exists() and not overwrite:
         raise ValueError(f"out {out} exists; pass overwrite=True to replace it")
     fps = float(info["fps"])
@@ -477,7 +543,7 @@ def import_lerobot(
     stage = temporary_name(out)
     stage.mkdir(parents=True)
     try:
-        entries, size = [], None
+        entries, size, original = [], None, {}
         data_files: dict[tuple[int, int], Any] = {}
         for ep in episodes.to_dict("records"):
             e = int(ep["episode_index"])
@@ -511,21 +577,33 @@ def import_lerobot(
                 "frame_index": torch.arange(n),
             }
             for view, key in cameras.items():
-                path = root / info["video_path"].format(
-                    video_key=key,
-                    chunk_index=int(ep[f"videos/{key}/chunk_index"]),
-                    file_index=int(ep[f"videos/{key}/file_index"]),
-                )
-                first = float(ep[f"videos/{key}/from_timestamp"])
-                video = _read_video(path, first, n, fps)
+                if feats[key]["dtype"] == "image":  # stored in the data file (use_videos=False)
+                    video = _decode_images(rows.column(key).to_pylist(), key, root)[order]
+                    where_from = f"{key} of episode {e}"
+                else:
+                    path = root / info["video_path"].format(
+                        video_key=key,
+                        chunk_index=int(ep[f"videos/{key}/chunk_index"]),
+                        file_index=int(ep[f"videos/{key}/file_index"]),
+                    )
+                    first = float(ep[f"videos/{key}/from_timestamp"])
+                    video = _read_video(path, first, n, fps)
+                    where_from = str(path)
                 if len(video) != n:
-                    raise ValueError(f"{path}: {len(video)} frames for episode {e}'s {n} steps")
-                if video.shape[1] != video.shape[2]:
-                    raise ValueError(f"{key}: images must be square; got {video.shape[1:3]}")
-                if size is not None and video.shape[1] != size:
-                    raise ValueError(f"{key}: images of {video.shape[1]} px, others {size} px")
-                size = video.shape[1]
-                tensors[f"rgb_{view}"] = torch.from_numpy(video.transpose(0, 3, 1, 2).copy())
+                    raise ValueError(f"{where_from}: {len(video)} frames for {n} steps")
+                shot = torch.from_numpy(video.transpose(0, 3, 1, 2).copy())
+                if shot.shape[2] != shot.shape[3]:
+                    original[key] = list(shot.shape[2:])
+                shot = letterbox(shot)  # a non-square camera keeps its aspect ratio
+                if image_size is not None:
+                    shot = resize_images(shot, image_size)
+                if size is not None and shot.shape[2] != size:
+                    raise ValueError(
+                        f"{key}: images of {shot.shape[2]} px (square), the other camera's "
+                        f"{size} px; pass image_size to bring them to one size"
+                    )
+                size = shot.shape[2]
+                tensors[f"rgb_{view}"] = shot
             task = names[int(task_ids[0])] if metaworld else texts[int(task_ids[0])]
             file = f"episodes/{e:06d}.safetensors"
             entry = {
@@ -552,7 +630,12 @@ def import_lerobot(
             "views": list(cameras),
             "depth": False,
             "proprio_dim": proprio_dim,
-            "source": {"lerobot": str(root), "fps": fps, "cameras": cameras},
+            "source": {
+                "lerobot": str(root),
+                "fps": fps,
+                "cameras": cameras,
+                "letterboxed": original,  # the cameras that were not square, their [H, W]
+            },
             "episodes": entries,
         }
         if not metaworld:
@@ -590,6 +673,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="import: the feature of the view main or wrist (repeat)",
     )
     add("--proprio-dim", type=int, default=None, help="import: leading state entries kept")
+    add(
+        "--image-size",
+        type=int,
+        default=None,
+        help="import: resize every camera to this square size (non-square ones are letterboxed)",
+    )
     add("--overwrite", action="store_true", help="replace an existing --out")
     return ap
 
@@ -608,7 +697,15 @@ def parse_cameras(texts: Sequence[str]) -> dict[str, str] | None:
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
-    args = build_parser().parse_args(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    try:
+        return _run(args)
+    except (ValueError, FileNotFoundError) as err:
+        ap.error(str(err))  # one line, exit status 2
+
+
+def _run(args: argparse.Namespace) -> Path:
     if args.direction == "export":
         out = export_lerobot(
             args.src,
@@ -625,6 +722,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
             args.out,
             cameras=parse_cameras(args.camera),
             proprio_dim=args.proprio_dim,
+            image_size=args.image_size,
             overwrite=args.overwrite,
         )
         out = args.out

@@ -134,6 +134,8 @@ def prepare(
         tokenizer=tokenizer.to_config(),
         vocab_size=tokenizer.vocab_size,
         rig=manifest["rig"],
+        # a LeRobot import: the features its views came from, so the policy reads them again
+        cameras=dict(manifest.get("source", {}).get("cameras", {})),
         **options,
     )
     policy = MultiViewVLAPolicy(**asdict(cfg))

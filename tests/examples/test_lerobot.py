@@ -344,3 +344,147 @@ def test_a_run_prepared_from_released_priors_holds_them(collection, tmp_path):
     assert (
         pretraining["frozen_from"] == str(release) and len(pretraining["release"]["sha256"]) == 64
     )
+
+
+def test_stats_carry_quantiles_and_every_numeric_feature(collection, exported):
+    """LeRobot's quantile normalisation reads q01..q99; its dataset tools read the episodes'
+    stats/* columns; both are the data's exactly."""
+    manifest = read_json(collection / "manifest.json")
+    arrays = [load_file(str(collection / e["file"])) for e in manifest["episodes"]]
+    actions = np.concatenate([a["action"] for a in arrays])
+    stats = read_json(exported / "meta" / "stats.json")
+    numeric = ("observation.state", "action", "next.success", "timestamp", "frame_index")
+    numeric += ("episode_index", "index", "task_index")
+    for key in numeric:
+        assert set(stats[key]) == {"mean", "std", "min", "max", "q01", "q10", "q50", "q90", "q99",
+                                   "count"}, key  # fmt: skip
+    np.testing.assert_allclose(stats["action"]["q01"], np.quantile(actions, 0.01, axis=0))
+    np.testing.assert_allclose(stats["action"]["q99"], np.quantile(actions, 0.99, axis=0))
+    assert stats["index"]["max"] == [len(actions) - 1] and stats["task_index"]["q50"] == [0.0]
+    assert np.array(stats["observation.images.main"]["q50"]).shape == (3, 1, 1)
+    episodes = pd.read_parquet(exported / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    for e, row in episodes.iterrows():
+        np.testing.assert_allclose(
+            np.asarray(row["stats/action/mean"]), arrays[e]["action"].mean(0), rtol=1e-6
+        )
+        assert list(row["stats/episode_index/min"]) == [e]
+        assert np.asarray(row["stats/observation.images.wrist/q99"].tolist()).size == 3
+
+
+def _image_folder(root, *, height=24, width=32, n=6):
+    """A v3 folder with image features (PNG bytes in the data file, LeRobot's
+    use_videos=False) from a camera that is not square."""
+    import io
+
+    from PIL import Image
+
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, size=(n, height, width, 3), dtype=np.uint8)
+
+    def png(f):
+        buf = io.BytesIO()
+        Image.fromarray(f).save(buf, format="PNG")
+        return {"bytes": buf.getvalue(), "path": None}
+
+    table = pa.table(
+        {
+            "observation.images.top": pa.array([png(f) for f in frames]),
+            "observation.images.hand": pa.array([png(f[::-1]) for f in frames]),
+            "observation.state": pa.array(rng.normal(size=(n, 3)).tolist()),
+            "action": pa.array(rng.uniform(-1, 1, size=(n, 2)).tolist()),
+            "frame_index": pa.array(np.arange(n)),
+            "episode_index": pa.array(np.zeros(n, dtype=np.int64)),
+            "task_index": pa.array(np.zeros(n, dtype=np.int64)),
+        }
+    )
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet")
+    (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+    row = {"episode_index": 0, "tasks": ["lift it"], "length": n}
+    row |= {"data/chunk_index": 0, "data/file_index": 0}
+    pd.DataFrame([row]).to_parquet(root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    pd.DataFrame({"task_index": [0]}, index=["lift it"]).to_parquet(root / "meta" / "tasks.parquet")
+    image = {"dtype": "image", "shape": [height, width, 3]}
+    info = {
+        "codebase_version": "v3.0",
+        "fps": 10,
+        "data_path": lerobot.DATA_PATH,
+        "video_path": lerobot.VIDEO_PATH,
+        "features": {
+            "observation.images.top": image,
+            "observation.images.hand": image,
+            "observation.state": {"dtype": "float32", "shape": [3]},
+            "action": {"dtype": "float32", "shape": [2]},
+        },
+    }
+    write_json(root / "meta" / "info.json", info)
+    return root, frames
+
+
+def test_image_features_and_non_square_cameras_are_read_letterboxed(tmp_path):
+    src, frames = _image_folder(tmp_path / "ds")
+    cams = {"main": "observation.images.top", "wrist": "observation.images.hand"}
+    manifest = lerobot.import_lerobot(src, tmp_path / "data", cameras=cams)
+    assert manifest["rig"] == {"image_size": 32}
+    assert manifest["source"]["letterboxed"] == {k: [24, 32] for k in cams.values()}
+    main = load_file(str(tmp_path / "data" / manifest["episodes"][0]["file"]))["rgb_main"]
+    assert main.shape == (6, 3, 32, 32)
+    # PNG is lossless: the picture sits exactly in the middle rows, black bars above and below
+    assert np.array_equal(main[:, :, 4:28].transpose(0, 2, 3, 1), frames)
+    assert not main[:, :, :4].any() and not main[:, :, 28:].any()
+    small = lerobot.import_lerobot(src, tmp_path / "small", cameras=cams, image_size=16)
+    assert small["rig"] == {"image_size": 16}
+
+
+def test_damaged_folders_give_one_line_errors(exported, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(exported, broken)
+    (broken / "meta" / "info.json").write_text('{"codebase_version": "v3.0", ')
+    with pytest.raises(ValueError, match=r"info\.json is not valid JSON"):
+        lerobot.read_info(broken)
+    shutil.rmtree(broken)
+    shutil.copytree(exported, broken)
+    video = next((broken / "videos" / "observation.images.wrist").rglob("*.mp4"))
+    video.unlink()
+    with pytest.raises(FileNotFoundError, match=r"file-000\.mp4: the video file is missing"):
+        lerobot.import_lerobot(broken, tmp_path / "z")
+    assert not (tmp_path / "z").exists()
+
+
+def test_a_policy_trained_on_renamed_cameras_reads_them_again(tmp_path):
+    """The camera mapping of the import travels with the policy: LeRobot batches keyed by the
+    data set's own features work in forward and select_action; missing ones are named."""
+    from examples.pipeline.prepare import prepare
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
+
+    src, _, _ = _foreign(tmp_path / "ds")
+    cams = {"main": "observation.images.front", "wrist": "observation.images.hand"}
+    lerobot.import_lerobot(src, tmp_path / "data", cameras=cams)
+    tiny = {k: v for k, v in TINY_POLICY.items() if k not in ("vocab_size", "tasks", "horizon")}
+    run = prepare(
+        tmp_path / "data",
+        tmp_path / "run",
+        overrides={**tiny, "geometry": "none"},
+        horizon=4,
+        log=lambda m: None,
+    )
+    policy = MultiViewVLAPolicy.from_pretrained(run / "init_policy").eval()
+    assert policy.cfg.cameras == cams
+    g = torch.Generator().manual_seed(0)
+    image = lambda: torch.randint(0, 256, (2, 3, 40, 32), generator=g, dtype=torch.uint8)
+    batch = {
+        "observation.images.front": image(),
+        "observation.images.hand": image(),
+        "observation.state": torch.randn(2, 9),
+        "task": ["open the box", "open the box"],
+    }
+    assert policy.select_action(batch).shape == (2, 7)  # non-square: letterboxed
+    loss, _ = policy({**batch, "action": torch.rand(2, 4, 7)})
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match=r"no 'observation\.images\.hand', the camera of the view"):
+        policy.reset()
+        policy.select_action({k: v for k, v in batch.items() if k != "observation.images.hand"})
+    with pytest.raises(ValueError, match="delta_timestamps"):
+        policy({**batch, "action": torch.rand(2, 7)})

@@ -151,6 +151,9 @@ class PolicyConfig:
     stats: dict = field(default_factory=dict)
     tokenizer: dict = field(default_factory=dict)
     rig: dict = field(default_factory=dict)  # the camera rig the policy was trained with
+    # LeRobot batches: the feature of each view ({"main": "observation.images.front"}; a view
+    # not named is observation.images.<view>), recorded from an imported data set
+    cameras: dict = field(default_factory=dict)
     tasks: tuple = ()
     # the states its demonstrations started from, per task (examples.datasets.splits:
     # "layout:<seed>",

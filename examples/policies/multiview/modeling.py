@@ -72,14 +72,28 @@ __all__ = [
     "MultiViewVLAPolicy",
     "SemanticEncoder",
     "StateProbe",
+    "letterbox",
     "resize_images",
 ]
 
 LEROBOT_STATE, LEROBOT_TASK, LEROBOT_ACTION = "observation.state", "task", "action"
 
 
+def letterbox(images: Tensor) -> Tensor:
+    """``[..., H, W]`` -> ``[..., S, S]``, ``S = max(H, W)``: centred, the rest zeros (black),
+    so that a non-square camera keeps its aspect ratio."""
+    h, w = images.shape[-2:]
+    if h == w:
+        return images
+    s = max(h, w)
+    top, left = (s - h) // 2, (s - w) // 2
+    return F.pad(images, (left, s - w - left, top, s - h - top))
+
+
 def resize_images(images: Tensor, size: int) -> Tensor:
-    """uint8 ``[B, 3, H, W]`` -> uint8 ``[B, 3, size, size]`` (area interpolation)."""
+    """uint8 ``[B, 3, H, W]`` -> uint8 ``[B, 3, size, size]`` (area interpolation; a
+    non-square image is letterboxed first, :func:`letterbox`)."""
+    images = letterbox(images)
     if images.shape[-1] == size and images.shape[-2] == size:
         return images
     x = F.interpolate(images.float(), size=(size, size), mode="area")
@@ -453,12 +467,13 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
                 ``cfg.proprio_history``; its first ``P`` entries are the proprio, ``P`` the
                 statistics' width); ``task``: ``B`` instruction strings; for training also
                 ``action`` ``[B, H, D]`` raw and optionally ``action_is_pad`` ``[B, H]``.
-            cameras: ``{view: feature}`` where a camera is not ``observation.images.<view>``.
+            cameras: ``{view: feature}`` where a camera is not ``observation.images.<view>``;
+                default the mapping the policy was trained with (``cfg.cameras``).
 
         Raises:
             ValueError: naming a missing key, or a tensor of the wrong shape or dtype.
         """
-        cameras = cameras or {}
+        cameras = {**self.cfg.cameras, **(cameras or {})}
         device = next(self.parameters()).device
         state = batch.get(LEROBOT_STATE)
         if not isinstance(state, Tensor):
@@ -483,6 +498,12 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         for view in self.required_views:
             key = cameras.get(view, f"observation.images.{view}")
             x = batch.get(key)
+            if key not in batch:
+                raise ValueError(
+                    f"batch has no {key!r}, the camera of the view {view!r} (the policy's "
+                    f"cameras: {cameras or 'observation.images.<view>'}); its keys: "
+                    f"{sorted(batch)}"
+                )
             if not isinstance(x, Tensor) or x.ndim != 4 or x.shape[:2] != (b, 3):
                 got = tuple(x.shape) if isinstance(x, Tensor) else type(x).__name__
                 raise ValueError(
@@ -509,6 +530,13 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         }
         if LEROBOT_ACTION in batch:
             action = batch[LEROBOT_ACTION]
+            if isinstance(action, Tensor) and action.ndim == 2:
+                raise ValueError(
+                    f"batch[{LEROBOT_ACTION!r}] is one action per sample {tuple(action.shape)}; "
+                    f"training needs chunks [B, {self.cfg.horizon}, {self.cfg.action_dim}]: load "
+                    "the data set with delta_timestamps={'action': [i / fps for i in "
+                    f"range({self.cfg.horizon})]}}"
+                )
             check_shape(
                 LEROBOT_ACTION, action, ("B", self.cfg.horizon, self.cfg.action_dim), {"B": b}
             )
