@@ -143,11 +143,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--frozen-from",
-        type=Path,
+        type=_frozen_from,
         default=None,
+        metavar="DIR",
         help="released priors (examples.train.priors: a folder with priors.json, checked "
-        "against its SHA-256) or a prepared run, whose frozen priors (depth encoder, autoencoder, "
-        "synthesiser) this run takes instead of pre-training its own",
+        "against its SHA-256, e.g. releases/metaworld-other40, which the main job script "
+        "passes) or a prepared run, whose frozen priors (depth encoder, autoencoder, "
+        "synthesiser) this run takes instead of pre-training its own; none: pre-train them here",
     )
     add("--batch-size", type=int, default=TRAIN.batch_size, help="batch size per training process")
     add(
@@ -222,6 +224,11 @@ def check_arguments(args: argparse.Namespace) -> None:
         seed=args.seed,
     )
     check_pretrain_arguments(args)
+
+
+def _frozen_from(text: str) -> Path | None:
+    """``--frozen-from``: a folder, or ``none`` (pre-train the priors in this run)."""
+    return None if text == "none" else Path(text)
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

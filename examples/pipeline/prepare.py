@@ -150,7 +150,9 @@ def prepare(
         raise ValueError(
             f"{data}: the collection has views {list(stored)} (depth: {has_depth}), this run "
             f"needs {lacks} as well: pre-training the frozen priors needs the main view's depth "
-            "and the side views; pass frozen_from (priors of a prepared run) or geometry='none'"
+            "and the side views; take released priors or a prepared run's (--frozen-from DIR, "
+            "frozen_from=) or train without the geometry branch (--geometry none, "
+            "geometry='none')"
         )
     ds = ChunkDataset(
         data,

@@ -89,6 +89,8 @@ def _trained_states(report: dict[str, Any]) -> str:
 
 _MAIN = "docs/results/metaworld/report.json"
 _MAIN_EVAL = "docs/results/metaworld/eval.json"
+_INRUN = "docs/results/metaworld_inrun_priors/report.json"
+_INRUN_EVAL = "docs/results/metaworld_inrun_priors/eval.json"
 _LADDER = "docs/results/ablation_priors_seeds/results.json"
 _ROBUST = "docs/results/robustness_prior_brightness/results.json"
 _LIBERO = "docs/results/libero_policy/steps8000_all50_eval_standard/eval.json"
@@ -128,6 +130,25 @@ def _priors_verdict(results: dict[str, Any]) -> str:
     ]
 
 
+def _successes(report: dict[str, Any]) -> tuple[int, int]:
+    k = sum(sum(t["successes"]) for t in report["tasks"].values())
+    return k, sum(len(t["successes"]) for t in report["tasks"].values())
+
+
+def _against_inrun(report: dict[str, Any]) -> tuple[float, float, float]:
+    """The main job's success (``report``, the released priors) minus the same job's with
+    priors pre-trained on MT10's own demonstrations: Newcombe's difference and interval."""
+    from examples.studies.stats import difference_interval
+
+    inrun = json.loads((ROOT / _INRUN_EVAL).read_text())
+    return difference_interval(*_successes(report), *_successes(inrun))
+
+
+def _resolved(report: dict[str, Any]) -> str:
+    _, low, high = _against_inrun(report)
+    return "resolved" if low > 0 or high < 0 else "unresolved"
+
+
 def _wilson(report: dict[str, Any]) -> list[float]:
     from examples.studies.stats import wilson_interval
 
@@ -145,6 +166,8 @@ CLAIMS: tuple[Claim, ...] = (
         lambda r: r["trained_states_evaluated"],
         lambda n: f"trained_states_evaluated {n}",
     ),
+    Claim("the full model on all of MT10", _INRUN, lambda r: r["mean_success_rate"]),
+    Claim("the full model on all of MT10", _INRUN_EVAL, _wilson, interval),
     *(
         Claim("each rung of the paper's ladder", _LADDER, lambda r, n=name: _rows(r)[n]["rate"])
         for name in ("baseline", "tokens", "g3t_velocity", "full")
@@ -187,6 +210,13 @@ CLAIMS: tuple[Claim, ...] = (
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "abs_rel"), lambda x: f"{x:.3f}"),
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _best_other(r, "psnr"), lambda x: f"{x:.2f} dB"),
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "psnr"), lambda x: f"{x:.2f} dB"),
+    Claim(
+        _PRIORS_ROW,
+        _MAIN_EVAL,
+        _against_inrun,
+        lambda d: f"{points(d[0])} [{points(d[1])}, {points(d[2])}]",
+        verdict=_resolved,
+    ),
 )
 
 

@@ -1,6 +1,7 @@
 """Released priors: float16 round trip, the SHA-256 and config checks, the model card."""
 
 import json
+from dataclasses import asdict
 
 import pytest
 import torch
@@ -112,3 +113,24 @@ def test_the_command_line_releases_a_policy_folders_priors(tmp_path, capsys):
             ]
         )
     assert "card lacks" in capsys.readouterr().err
+
+
+def test_the_released_metaworld_priors_load_into_the_main_jobs_policy():
+    """releases/metaworld-other40 (what scripts/main.sh passes): its file is the one its card
+    states, and every module fits the default policy's config."""
+    from pathlib import Path
+
+    from examples.policies.multiview.configuration import PolicyConfig
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
+    from examples.train.priors import PRIORS_JSON, load_priors, sha256_of
+    from geometry.io.atomic import read_json
+
+    folder = Path(__file__).resolve().parents[2] / "releases" / "metaworld-other40"
+    meta = read_json(folder / PRIORS_JSON)
+    assert sha256_of(folder / meta["file"]) == meta["sha256"]
+    assert meta["bytes"] <= 50 * 1024 * 1024 and meta["dtype"] == "float16"
+    assert {"name", "corpus", "steps", "heldout", "command"} <= set(meta["card"])
+    assert not set(meta["card"]["for_tasks"]) & set(meta["card"].get("corpus_tasks", []))
+    policy = MultiViewVLAPolicy(**asdict(PolicyConfig()))
+    load_priors(policy, folder)
+    assert all(not p.requires_grad for m in policy.frozen_modules() for p in m.parameters())
