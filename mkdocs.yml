@@ -49,6 +49,7 @@ nav:
   - Guides:
       - AML action head: aml.md
       - "Use AMLHead in your own policy": own_policy.md
+      - Real-time chunking: realtime.md
       - G3T: g3t.md
       - Fusion: fusion.md
       - Geometry adapters: geometry.md

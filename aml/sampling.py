@@ -322,7 +322,8 @@ def guided_euler_sample(
         delay: ``d`` in ``[0, P]``: the actions that execute while this chunk is sampled.
         weights: ``[H]`` or ``[B, H]`` guidance weights (default :func:`prefix_weights`).
         max_guidance: the clip ``beta >= 0`` of the guidance weight (5 in real-time chunking).
-        prediction, t_eps: as in :func:`euler_sample`.
+        prediction: as in :func:`euler_sample`.
+        t_eps: as in :func:`euler_sample`.
 
     Returns:
         ``[B, H, D]`` in ``noise``'s dtype.
@@ -374,9 +375,16 @@ def prefix_euler_sample(
     mask). With ``delay`` 0 it is :func:`euler_sample`, bit for bit. One network call per step.
 
     Args:
+        denoise_fn: as in :func:`euler_sample`, told of the clean prefix by its caller.
+        noise: ``[B, H, D]``.
+        num_steps: ``N >= 1``.
         prefix: ``[B, P, D]``, ``P <= H``; only its first ``delay`` actions are read.
         delay: ``d`` in ``[0, P]``.
-        Others as in :func:`euler_sample`.
+        prediction: as in :func:`euler_sample`.
+        t_eps: as in :func:`euler_sample`.
+
+    Returns:
+        ``[B, H, D]`` in ``noise``'s dtype.
     """
     grid = _setup(noise, num_steps, prediction, t_eps)
     prefix, delay = _check_prefix(noise, prefix, delay)
