@@ -38,6 +38,8 @@ plugins:
         python:
           paths: [.]
           options:
+            extensions:
+              - scripts/griffe_roles.py:SphinxRoles
             docstring_style: google
             show_source: false
             show_root_heading: true
