@@ -404,6 +404,23 @@ def evaluate(
     return report
 
 
+def evaluate_trained(
+    policy: MultiViewVLAPolicy, tasks: tuple[str, ...] | None = None, **kwargs: Any
+) -> dict[str, Any]:
+    """:func:`evaluate` with what the policy was trained with: its camera rig, normaliser and
+    tokenizer (its config), on its own tasks unless ``tasks`` names others; ``kwargs`` go to
+    :func:`evaluate` (``episodes`` at least)."""
+    cfg = policy.cfg
+    return evaluate(
+        policy,
+        tuple(tasks or cfg.tasks),
+        rig=MetaWorldCameras.from_dict(cfg.rig),
+        normalizer=Normalizer(cfg.stats, clip=False),
+        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
+        **kwargs,
+    )
+
+
 @torch.no_grad()
 def heldout_action_error(
     policy: MultiViewVLAPolicy,
@@ -681,15 +698,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     unknown = [t for t in tasks if t not in INSTRUCTIONS]
     if unknown:
         raise ValueError(f"unknown tasks {unknown}; valid: {sorted(INSTRUCTIONS)}")
-    rig = MetaWorldCameras.from_dict(cfg.rig)
     try:
-        report = evaluate(
+        report = evaluate_trained(
             policy,
             tasks,
             episodes=args.episodes,
-            rig=rig,
-            normalizer=Normalizer(cfg.stats, clip=False),
-            tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
             seed_offset=args.seed_offset,
             max_steps=args.max_steps,
             out=out,

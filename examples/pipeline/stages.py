@@ -16,11 +16,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from examples.datasets.chunks import Normalizer
-from examples.datasets.tokenizer import InstructionTokenizer
 from examples.envs.metaworld.collect import collect
 from examples.envs.metaworld.env import MetaWorldCameras
-from examples.eval.metaworld import evaluate
+from examples.eval.metaworld import evaluate_trained
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.train import trainer as tr
 from examples.train.checkpoint import STATE_JSON, latest_checkpoint
@@ -180,13 +178,9 @@ def evaluate_stage(
             log(f"[evaluate] {done} evaluated these weights already; skipping")
             return old
     log(f"[evaluate] {len(cfg.tasks)} tasks x {episodes} unseen layouts")
-    return evaluate(
+    return evaluate_trained(
         policy,
-        cfg.tasks,
         episodes=episodes,
-        rig=MetaWorldCameras.from_dict(cfg.rig),
-        normalizer=Normalizer(cfg.stats, clip=False),
-        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         out=out,
         videos=True,  # mp4s beside the GIFs
         workers=workers,

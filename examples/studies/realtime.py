@@ -31,11 +31,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from examples.datasets.chunks import Normalizer
 from examples.datasets.splits import METAWORLD_OFFSETS
-from examples.datasets.tokenizer import InstructionTokenizer
-from examples.envs.metaworld.env import MetaWorldCameras
-from examples.eval.metaworld import ARM_DIMS, Realtime, evaluate
+from examples.eval.metaworld import ARM_DIMS, Realtime, evaluate_trained
 from examples.harness import finish, parser, start, unit
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.policies.realtime import STRATEGIES
@@ -112,14 +109,9 @@ def plan(policy: MultiViewVLAPolicy, strategies: list[str], delays: list[int]) -
 
 def _evaluate(args, policy_dir: Path, strategy: str, delay: int) -> dict[str, Any]:
     policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval()
-    cfg = policy.cfg
-    report = evaluate(
+    report = evaluate_trained(
         policy,
-        cfg.tasks,
         episodes=args.episodes,
-        rig=MetaWorldCameras.from_dict(cfg.rig),
-        normalizer=Normalizer(cfg.stats, clip=False),
-        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         seed_offset=args.seed_offset,
         max_steps=args.max_steps,
         gifs=False,

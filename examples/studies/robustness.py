@@ -28,11 +28,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from examples.datasets.chunks import Normalizer
-from examples.datasets.tokenizer import InstructionTokenizer
-from examples.envs.metaworld.env import MetaWorldCameras
 from examples.envs.metaworld.perturb import FAMILIES, LIGHT_SCALE, SEVERITIES, Perturbation
-from examples.eval.metaworld import evaluate
+from examples.eval.metaworld import evaluate_trained
 from examples.harness import finish, parser, start, unit
 from examples.pipeline.prepare import add_pretrain_arguments, pretrain_budget_record
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
@@ -72,14 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _evaluate(args: argparse.Namespace, policy_dir: Path, p: Perturbation | None) -> dict:
     policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval()
-    cfg = policy.cfg
-    report = evaluate(
+    report = evaluate_trained(
         policy,
-        cfg.tasks,
         episodes=args.episodes,
-        rig=MetaWorldCameras.from_dict(cfg.rig),
-        normalizer=Normalizer(cfg.stats, clip=False),
-        tokenizer=InstructionTokenizer.from_config(cfg.tokenizer),
         max_steps=args.max_steps,
         gifs=False,
         workers=args.nproc,
