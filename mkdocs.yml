@@ -48,6 +48,7 @@ plugins:
             show_signature_annotations: true
 nav:
   - Home: index.md
+  - Changes: changelog.md
   - Guides:
       - AML action head: aml.md
       - "Use AMLHead in your own policy": own_policy.md

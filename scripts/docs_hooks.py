@@ -5,6 +5,7 @@
   (``npm install --no-save``) and adds its browser bundle, TeX extensions and fonts to the
   site as ``javascripts/mathjax/``. ``python scripts/docs_hooks.py`` installs it ahead of a
   build (``scripts/setup.sh`` does this for the ``docs`` extra).
+* The footer shows the version of ``pyproject.toml`` and the license.
 * The Results page (``docs/results.md``) is generated at build time: every folder under
   ``docs/results/`` becomes one section with its command, its environment, its tables, its
   images and a link to the guide that discusses it, so that a new study needs no edit there.
@@ -218,6 +219,18 @@ def results_markdown(docs_dir: Path) -> str:
 
 
 # ------------------------------------------------------------------------------ MkDocs hooks
+
+
+def project_version() -> str:
+    """``pyproject.toml``'s version, which the site's footer shows."""
+    import tomllib
+
+    return tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+
+
+def on_config(config):
+    config["copyright"] = f"aml-g3t {project_version()} · Apache-2.0"
+    return config
 
 
 def on_files(files, config):
