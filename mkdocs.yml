@@ -15,6 +15,7 @@ theme:
     - navigation.sections
 markdown_extensions:
   - admonition
+  - attr_list
   - tables
   - toc:
       permalink: true
