@@ -66,9 +66,45 @@ nav:
   - "The paper's claims": claims.md
   - Results: results.md
   - API:
-      - aml: api/aml.md
-      - g3t: api/g3t.md
-      - fusion: api/fusion.md
-      - geometry: api/geometry.md
-      - geometry (depth, scenes, kinematics): api/depth.md
-      - examples: api/examples.md
+      - aml:
+          - api/aml/index.md
+          - "Flow-matching math": api/aml/flow-matching-math.md
+          - "Samplers": api/aml/samplers.md
+          - "Action expert": api/aml/action-expert.md
+          - "Head": api/aml/head.md
+      - g3t:
+          - api/g3t/index.md
+          - "Model": api/g3t/model.md
+          - "Options": api/g3t/options.md
+          - "The three stages": api/g3t/the-three-stages.md
+          - "Ablation fusers": api/g3t/ablation-fusers.md
+          - "Building blocks": api/g3t/building-blocks.md
+          - "Gate-map picture": api/g3t/gate-map-picture.md
+      - fusion:
+          - api/fusion/index.md
+          - "Cross-attention fusion": api/fusion/cross-attention-fusion.md
+          - "Baselines": api/fusion/baselines.md
+          - "VLM features": api/fusion/vlm-features.md
+      - geometry:
+          - api/geometry/index.md
+          - "Layers": api/geometry/layers.md
+          - "Files": api/geometry/files.md
+          - "Adapters": api/geometry/adapters.md
+      - geometry (depth, scenes, kinematics):
+          - api/depth/index.md
+          - "DPT head": api/depth/dpt-head.md
+          - "Depth metrics": api/depth/depth-metrics.md
+          - "Scenes": api/depth/scenes.md
+          - "Kinematics": api/depth/kinematics.md
+      - examples:
+          - api/examples/index.md
+          - "Policy": api/examples/policy.md
+          - "Data sets": api/examples/data-sets.md
+          - "Training": api/examples/training.md
+          - "Simulators": api/examples/simulators.md
+          - "Meta-World and its evaluation": api/examples/meta-world-and-its-evaluation.md
+          - "The main job": api/examples/the-main-job.md
+          - "Tables": api/examples/tables.md
+          - "Devices": api/examples/devices.md
+          - "LeRobot data sets": api/examples/lerobot-data-sets.md
+          - "LIBERO and its evaluation": api/examples/libero-and-its-evaluation.md
