@@ -167,33 +167,39 @@ def chunk_costs(
     policy: MultiViewVLAPolicy, *, delay: int, calls: int, modes: list[str]
 ) -> dict[str, Any]:
     """Median seconds of one chunk at batch 1 in each of ``modes`` (``plain``, ``guided``,
-    ``conditioned``), the calls interleaved so that load changes hit every mode alike, and
-    each mode's ratio to ``plain``."""
+    ``conditioned``): the whole policy's (encoders, fusion and head: what a robot waits for)
+    and the action head's alone (its context computed once); the calls interleaved so that
+    load changes hit every mode alike, and each mode's ratio to ``plain``."""
     cfg = policy.cfg
     batch = _timing_batch(policy)
     prefix = torch.zeros(1, cfg.horizon - cfg.n_action_steps, cfg.action_dim)
+    context, mask = policy.fused_context(batch)
 
-    def call(mode: str) -> float:
-        t0 = time.perf_counter()
+    def policy_call(mode: str) -> None:
         if mode == "plain":
             policy.predict_action_chunk(batch)
         else:
             policy.predict_action_chunk(batch, prefix=prefix, delay=delay, realtime=mode)
-        return time.perf_counter() - t0
 
-    for mode in modes:
-        call(mode)  # warm-up
-    times: dict[str, list[float]] = {m: [] for m in modes}
-    for _ in range(calls):
+    def head_call(mode: str) -> None:
+        extra = {} if mode == "plain" else {"prefix": prefix, "delay": delay, "realtime": mode}
+        policy.head.predict_action(context, state=batch["proprio"], context_mask=mask, **extra)
+
+    out: dict[str, Any] = {"calls": calls, "delay": delay}
+    for part, call in (("policy", policy_call), ("head", head_call)):
         for mode in modes:
-            times[mode].append(call(mode))
-    median = {m: statistics.median(v) for m, v in times.items()}
-    return {
-        "seconds": median,
-        "ratio_to_plain": {m: median[m] / median["plain"] for m in modes},
-        "calls": calls,
-        "delay": delay,
-    }
+            call(mode)  # warm-up
+        times: dict[str, list[float]] = {m: [] for m in modes}
+        for _ in range(calls):
+            for mode in modes:
+                t0 = time.perf_counter()
+                call(mode)
+                times[mode].append(time.perf_counter() - t0)
+        median = {m: statistics.median(v) for m, v in times.items()}
+        ratio = {m: median[m] / median["plain"] for m in modes}
+        key = "" if part == "policy" else "head_"
+        out[f"{key}seconds"], out[f"{key}ratio_to_plain"] = median, ratio
+    return out
 
 
 def _pool(tasks: dict[str, dict[str, list]], key: str) -> list:
@@ -242,7 +248,8 @@ def goal(summary: dict[str, Any], costs: dict[str, Any]) -> dict[str, Any]:
             out[mode] = "not measured"
             continue
         c = mine[0]
-        ratio = costs[c["policy"]]["ratio_to_plain"].get(mode, float("nan"))
+        # the sampler's cost: the head's time, its context given (the encoders cost the same)
+        ratio = costs[c["policy"]]["head_ratio_to_plain"].get(mode, float("nan"))
         keeps = c.get("difference_from_d0", {}).get("ci95", [-1.0])[0] > -GOAL_MARGIN
         base_jump = next((n["boundary_jump"] for n in naive if n["policy"] == c["policy"]), None)
         if base_jump is None and naive:
@@ -291,11 +298,19 @@ def format_table(doc: dict[str, Any]) -> str:
             f"max {expert['max']:.3f} over {expert['episodes']} episodes.\n"
         )
     cost_rows = [
-        [name, m, f"{1000 * v['seconds'][m]:.2f}", f"{v['ratio_to_plain'][m]:.2f}x"]
+        [
+            name,
+            m,
+            f"{1000 * v['seconds'][m]:.2f}",
+            f"{v['ratio_to_plain'][m]:.2f}x",
+            f"{1000 * v['head_seconds'][m]:.2f}",
+            f"{v['head_ratio_to_plain'][m]:.2f}x",
+        ]
         for name, v in costs.items()
         for m in v["seconds"]
     ]
-    text += "\n" + markdown_table(["policy", "mode", "ms per chunk", "vs plain"], cost_rows)
+    header = ["policy", "mode", "ms per chunk (policy)", "vs plain", "ms (head alone)", "vs plain"]
+    text += "\n" + markdown_table(header, cost_rows)
     text += "\nGoal at d = 4: " + ", ".join(f"{k}: {v}" for k, v in doc["goal"].items()) + "\n"
     return text
 

@@ -19,7 +19,8 @@ def test_quick_run(tmp_path, monkeypatch):
     }  # fmt: skip
     # 2 tasks x 1 layout; an untrained policy records no trained states (None: unknown)
     assert all(c["episodes"] == 2 and c["trained_states_evaluated"] is None for c in cells.values())
-    assert set(results["costs"]["tiny_rtc"]["seconds"]) == {"plain", "guided", "conditioned"}
+    costs = results["costs"]["tiny_rtc"]
+    assert set(costs["seconds"]) == set(costs["head_seconds"]) == {"plain", "guided", "conditioned"}
 
 
 def test_plan_runs_the_plain_policy_once_and_conditioned_only_where_trained():
@@ -55,8 +56,8 @@ def test_goal_is_decided_by_its_rule():
     }
     summary = realtime.summarize(units, None)
     costs = {
-        "aml": {"ratio_to_plain": {"plain": 1.0, "guided": 1.8}},
-        "rtc": {"ratio_to_plain": {"plain": 1.0, "guided": 1.9, "conditioned": 1.05}},
+        "aml": {"head_ratio_to_plain": {"plain": 1.0, "guided": 1.8}},
+        "rtc": {"head_ratio_to_plain": {"plain": 1.0, "guided": 1.9, "conditioned": 1.05}},
     }
     goal = realtime.goal(summary, costs)
     # guided: -0.5 points, interval [-6.6, +5.6]: not excluded beyond 5 points

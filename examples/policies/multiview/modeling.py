@@ -311,6 +311,12 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         what a cache stores."""
         return {name: self.encode_feature(name, images) for name in self.feature_names}
 
+    @torch.no_grad()
+    def fused_context(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
+        """The context tokens ``[B, L, C]`` and their mask ``[B, L]`` that the action head
+        reads for ``batch`` (semantic tokens fused with the spatial ones)."""
+        return self._context(batch)
+
     def _context(self, batch: dict[str, Any]) -> tuple[Tensor, Tensor]:
         images = batch["images"]
         for name in IMAGE_VIEWS:
