@@ -327,3 +327,16 @@ def test_bad_pipeline_flags_are_refused_before_collection(
     assert exit_.value.code == 2
     err = capsys.readouterr().err
     assert problem in err and "Traceback" not in err
+
+
+def test_frozen_from_none_pre_trains_in_the_run():
+    """scripts/main.sh passes the release; --frozen-from none (given after it) undoes that."""
+    from examples.pipeline.cli import build_parser
+
+    ap = build_parser()
+    release = ["--frozen-from", "releases/metaworld-other40"]
+    assert ap.parse_args(release).frozen_from == Path("releases/metaworld-other40")
+    assert ap.parse_args([*release, "--frozen-from", "none"]).frozen_from is None
+    assert ap.parse_args([]).frozen_from is None
+    main_sh = Path(__file__).resolve().parents[2] / "scripts" / "main.sh"
+    assert "--frozen-from releases/metaworld-other40" in main_sh.read_text()
