@@ -203,7 +203,12 @@ def hold_action(previous: np.ndarray | None) -> np.ndarray:
 
 def action_jumps(actions: np.ndarray, boundaries: list[int]) -> dict[str, float]:
     """The largest arm-action jump ``||a_t - a_{t-1}||`` at the steps ``boundaries`` (a new
-    chunk's first action) and at every other step of the episode (0 where there is none)."""
+    chunk's first action) and at every other step of the episode (0 where there is none).
+
+    The actions are what the robot executed, waiting steps included: with a simulated delay
+    the episode starts with ``delay`` waiting steps (no arm motion), so the step to the first
+    action counts among the other steps, and a ``"sync"`` robot's waits make each boundary a
+    jump from rest."""
     if len(actions) < 2:
         return {"boundary_jump": 0.0, "inner_jump": 0.0}
     jumps = np.linalg.norm(np.diff(actions[:, :ARM_DIMS], axis=0), axis=1)  # jumps[t-1]: a_t
