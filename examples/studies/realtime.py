@@ -23,6 +23,7 @@ mode at no more than 2x, and both halve the boundary jump of naive switching.
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import time
 from pathlib import Path
@@ -38,8 +39,9 @@ from examples.policies.multiview.modeling import MultiViewVLAPolicy
 from examples.policies.realtime import STRATEGIES
 from examples.studies.stats import difference_interval, difference_record, wilson_interval
 from examples.tables import markdown_table
+from geometry.io.atomic import read_json
 
-__all__ = ["build_parser", "chunk_costs", "expert_jumps", "main", "summarize"]
+__all__ = ["build_parser", "chunk_costs", "expert_jumps", "main", "recorded_units", "summarize"]
 
 GOAL_DELAY = 4
 GOAL_MARGIN = 0.05  # the success difference from d = 0 must be excluded beyond 5 points
@@ -56,6 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=DIR",
         help="a trained policy folder (repeat); one trained with realtime_max_delay also runs "
         "the training-time mode",
+    )
+    add(
+        "--recorded",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a policy whose evaluations are all recorded under <out>/units (its folder may be "
+        "gone, e.g. on another machine): its cells are read from there, nothing is evaluated "
+        "or timed for it (repeat)",
     )
     add("--delays", type=int, nargs="+", default=[0, 2, 4, 8], help="inference delays (steps)")
     add(
@@ -86,6 +97,20 @@ def _policies(specs: list[str]) -> dict[str, Path]:
     if not out:
         raise ValueError("--policy: name at least one trained policy (NAME=DIR)")
     return out
+
+
+def recorded_units(out: Path, name: str) -> dict[str, Any]:
+    """The recorded evaluations of policy ``name``: ``{"strategy@d": result}`` from
+    ``<out>/units/<name>_<strategy>_d<d>.json``."""
+    found = {}
+    for path in sorted((Path(out) / "units").glob(f"{name}_*_d*.json")):
+        stored = read_json(path)
+        config = stored.get("config", {})
+        if path.stem == f"{name}_{config.get('strategy')}_d{config.get('delay')}":
+            found[f"{config['strategy']}@{config['delay']}"] = stored["result"]
+    if not found:
+        raise ValueError(f"--recorded {name}: no units {name}_<strategy>_d<delay>.json in {out}")
+    return found
 
 
 def plan(policy: MultiViewVLAPolicy, strategies: list[str], delays: list[int]) -> list[tuple]:
@@ -248,8 +273,11 @@ def goal(summary: dict[str, Any], costs: dict[str, Any]) -> dict[str, Any]:
             out[mode] = "not measured"
             continue
         c = mine[0]
-        # the sampler's cost: the head's time, its context given (the encoders cost the same)
-        ratio = costs[c["policy"]]["head_ratio_to_plain"].get(mode, float("nan"))
+        # the sampler's cost: the head's time, its context given (the encoders cost the same);
+        # a recorded policy's is timed on a measured one (the same head: the ratio is the
+        # sampler's)
+        timed = c["policy"] if c["policy"] in costs else next(iter(costs), None)
+        ratio = costs[timed]["head_ratio_to_plain"].get(mode, float("nan")) if timed else math.nan
         keeps = c.get("difference_from_d0", {}).get("ci95", [-1.0])[0] > -GOAL_MARGIN
         base_jump = next((n["boundary_jump"] for n in naive if n["policy"] == c["policy"]), None)
         if base_jump is None and naive:
@@ -258,6 +286,7 @@ def goal(summary: dict[str, Any], costs: dict[str, Any]) -> dict[str, Any]:
         out[mode] = {
             "keeps_d0_success": bool(keeps),
             "cost_ratio": ratio,
+            "cost_timed_on": timed,
             "cost_within": bool(ratio <= GOAL_COST[mode]),
             "halves_naive_jump": bool(halves),
             "met": bool(keeps and ratio <= GOAL_COST[mode] and halves),
@@ -363,7 +392,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for flag in ("episodes", "nproc", "cost_calls", "max_steps"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
-    policies = _policies(args.policy)
+    policies = _policies(args.policy) if args.policy or not args.recorded else {}
+    clash = set(policies) & set(args.recorded)
+    if clash:
+        raise ValueError(f"--recorded {sorted(clash)} is also given as --policy")
     protocol = {"episodes": args.episodes, "seed_offset": args.seed_offset}
     protocol["max_steps"] = args.max_steps
     units: dict[str, dict[str, Any]] = {}
@@ -383,6 +415,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         if policy.cfg.realtime_max_delay >= delay:
             modes.append("conditioned")
         costs[name] = chunk_costs(policy, delay=delay, calls=args.cost_calls, modes=modes)
+    for name in args.recorded:
+        units[name] = recorded_units(args.out, name)
     expert = expert_jumps(args.data) if args.data is not None else None
     summary = summarize(units, expert)
     doc = {"summary": summary, "costs": costs, "goal": goal(summary, costs)}

@@ -65,9 +65,32 @@ def test_goal_is_decided_by_its_rule():
     assert goal["guided"]["halves_naive_jump"] is True and goal["guided"]["cost_within"] is True
     # conditioned: 25 points lower: fails; halves the naive jump (0.1 vs 0.8): yes
     assert goal["conditioned"] == {
-        "keeps_d0_success": False, "cost_ratio": 1.05, "cost_within": True,
-        "halves_naive_jump": True, "met": False,
+        "keeps_d0_success": False, "cost_ratio": 1.05, "cost_timed_on": "rtc",
+        "cost_within": True, "halves_naive_jump": True, "met": False,
     }  # fmt: skip
     assert summary["cells"]["aml:guided@4"]["difference_from_d0"]["difference"] == pytest.approx(
         -0.005
     )
+    # a recorded policy (no costs of its own): its sampler's cost is timed on a measured one
+    guided = realtime.goal(summary, {"rtc": costs["rtc"]})["guided"]
+    assert guided["cost_ratio"] == 1.9 and guided["cost_timed_on"] == "rtc"
+
+
+def test_recorded_units_are_read_back_by_name(tmp_path):
+    """--recorded NAME: the cells of a policy whose folder is gone, from its stored units."""
+    from geometry.io.atomic import write_json
+
+    units = tmp_path / "units"
+    units.mkdir()
+    for strategy, delay in (("plain", 0), ("naive", 4)):
+        config = {"policy": "/gone/policy", "strategy": strategy, "delay": delay, "episodes": 1}
+        write_json(
+            units / f"aml_{strategy}_d{delay}.json", {"config": config, "result": _unit([1], [0.5])}
+        )
+    write_json(
+        units / "aml_rtc_plain_d0.json", {"config": {"strategy": "plain", "delay": 0}, "result": {}}
+    )
+    found = realtime.recorded_units(tmp_path, "aml")
+    assert set(found) == {"plain@0", "naive@4"}  # not aml_rtc's
+    with pytest.raises(ValueError, match="--recorded other: no units"):
+        realtime.recorded_units(tmp_path, "other")
