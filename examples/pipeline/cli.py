@@ -31,6 +31,13 @@ from examples.pipeline.stages import (
     report_stage,
     train_stage,
 )
+from examples.policies.multiview.backbones import (
+    EXTERNAL_VIEW_SOURCES,
+    GEOMETRY_BACKBONES,
+    VIEW_SOURCES,
+    check_backbone_options,
+    resolve_weights,
+)
 from examples.policies.multiview.configuration import FUSERS, OBJECT_GOAL_DIMS
 from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
@@ -84,9 +91,48 @@ def build_parser() -> argparse.ArgumentParser:
     add(
         "--view-source",
         default="learned",
-        choices=("learned", "rendered"),
+        choices=VIEW_SOURCES,
         help="side-view latents from the learned synthesiser (the paper's setting: main view "
-        "only) or from rendered side cameras (an oracle)",
+        "only), from rendered side cameras (an oracle), from a diffusers image-edit pipeline "
+        "at --view-path on the main view (edit: the paper's generator) or from the rendered "
+        "side views through the diffusers VAE at --view-path (rendered_vae: the oracle in its "
+        "latent space)",
+    )
+    add(
+        "--view-path",
+        default="",
+        metavar="PATH",
+        help="the weights of --view-source edit / rendered_vae: a local diffusers folder or a "
+        "repo id in the hub cache",
+    )
+    add(
+        "--view-options",
+        type=_json_object,
+        default={},
+        metavar="JSON",
+        help='PolicyConfig.view_options, e.g. \'{"size": 256, "dtype": "bfloat16", '
+        '"device": "cuda"}\'',
+    )
+    add(
+        "--geometry-backbone",
+        default="depthvit",
+        choices=GEOMETRY_BACKBONES,
+        help="what computes the geometry tokens: the small DepthViT stand-in (pre-trained or "
+        "released here) or VGGT's aggregator from --geometry-path (frozen)",
+    )
+    add(
+        "--geometry-path",
+        default="",
+        metavar="PATH",
+        help="the VGGT checkpoint of --geometry-backbone vggt: a local folder or file, or a "
+        "repo id in the hub cache (facebook/VGGT-1B)",
+    )
+    add(
+        "--geometry-options",
+        type=_json_object,
+        default={},
+        metavar="JSON",
+        help="PolicyConfig.geometry_options, e.g. '{\"image_size\": 224}'",
     )
     add("--fuser", default="g3t", choices=FUSERS, help="G3T or an ablation fuser (g3t.BASELINES)")
     add(
@@ -224,6 +270,27 @@ def check_arguments(args: argparse.Namespace) -> None:
         seed=args.seed,
     )
     check_pretrain_arguments(args)
+    backbones = ("geometry_backbone", "geometry_path", "geometry_options")
+    backbones += ("view_source", "view_path", "view_options")
+    check_backbone_options(*(getattr(args, name) for name in backbones))
+    try:  # the external weights exist (a local path, or a repo id in the hub cache)
+        if args.geometry_backbone == "vggt":
+            resolve_weights("--geometry-path", args.geometry_path, filenames=["*"])
+        if args.view_source in EXTERNAL_VIEW_SOURCES:
+            resolve_weights("--view-path", args.view_path, filenames=["*"])
+    except FileNotFoundError as err:
+        raise ValueError(str(err)) from None
+
+
+def _json_object(text: str) -> dict[str, Any]:
+    """A JSON object argument (``--view-options``, ``--geometry-options``)."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not JSON: {err}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"must be a JSON object; got {text!r}")
+    return value
 
 
 def _frozen_from(text: str) -> Path | None:
@@ -238,6 +305,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     overrides = {"geometry": args.geometry, "prediction": args.prediction}
     overrides |= {"view_source": args.view_source, "fuser": args.fuser, "seed": args.seed}
     overrides["semantic_stem"] = args.semantic_stem
+    for name in ("view_path", "view_options", "geometry_backbone", "geometry_path"):
+        overrides[name] = getattr(args, name)
+    overrides["geometry_options"] = args.geometry_options
     overrides["realtime_max_delay"] = args.realtime_max_delay
     # always passed, so that a run prepared with the option is not reused without it
     overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS) if args.aux_state else []

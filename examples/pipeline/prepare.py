@@ -141,12 +141,15 @@ def prepare(
     policy = MultiViewVLAPolicy(**asdict(cfg))
     pretrain = frozen_from is None and bool(policy.frozen_modules())
     stored = tuple(manifest.get("views", VIEWS))
-    needed = set(cfg.image_views) | ({"main", "left", "right"} if pretrain else set())
+    # pre-training the depth encoder reads the main view's depth; the autoencoder the side views
+    needs_depth = pretrain and policy.geometry_encoder is not None
+    pretrain_views = {"main", "left", "right"} if policy.view_encoder is not None else {"main"}
+    needed = set(cfg.image_views) | (pretrain_views if pretrain else set())
     for name in policy.feature_names:  # the views the cached frozen features read
         needed |= set(policy.feature_source(name)[1])
     has_depth = manifest.get("depth", True)  # Meta-World collections store depth_main
-    if not needed <= set(stored) or (pretrain and not has_depth):
-        lacks = sorted(needed - set(stored)) + ([] if has_depth or not pretrain else ["depth"])
+    if not needed <= set(stored) or (needs_depth and not has_depth):
+        lacks = sorted(needed - set(stored)) + ([] if has_depth or not needs_depth else ["depth"])
         raise ValueError(
             f"{data}: the collection has views {list(stored)} (depth: {has_depth}), this run "
             f"needs {lacks} as well: pre-training the frozen priors needs the main view's depth "
@@ -158,7 +161,7 @@ def prepare(
         data,
         horizon=horizon,
         views=tuple(v for v in VIEWS if v in needed),
-        include_depth=pretrain,
+        include_depth=needs_depth,
         stats=stats,
         proprio_history=cfg.proprio_history,
         episodes=good,

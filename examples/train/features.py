@@ -24,7 +24,7 @@ from examples.envs.metaworld.tasks import INSTRUCTIONS, TASKS_MT10
 from examples.policies.multiview.configuration import FEATURE_NAMES
 from examples.policies.multiview.modeling import MultiViewVLAPolicy, resize_images
 from geometry.io.cache import LatentCache
-from geometry.io.digest import module_digest
+from geometry.io.digest import fingerprint_digest, module_digest
 
 __all__ = [
     "TrainingSet",
@@ -204,6 +204,14 @@ class TrainingSet:
         return out
 
 
+def source_digest(encoder: object) -> str:
+    """What a feature cache keys its encoder by: the SHA-256 of the weights of a module, or of
+    the ``fingerprint()`` of a backbone that has one (a diffusers pipeline: its origin, prompts,
+    steps, size and seed; a VAE: its config and weights)."""
+    fingerprint = getattr(encoder, "fingerprint", None)
+    return fingerprint_digest(fingerprint()) if callable(fingerprint) else module_digest(encoder)
+
+
 def instruction_texts(
     tasks: tuple[str, ...] = TASKS_MT10, instructions: Mapping[str, Sequence[str]] = INSTRUCTIONS
 ) -> list[list[str]]:
@@ -274,11 +282,8 @@ def build_training_set(
                     images = {v: scale_brightness(x, f) for v, x in images.items()}
                 return policy.encode_feature(name, images)  # the policy's own feature path
 
-            source = {
-                "encoder": type(encoder).__name__,
-                "digest": module_digest(encoder),
-                "size": size,
-            }
+            source = {"encoder": type(encoder).__name__, "digest": source_digest(encoder)}
+            source["size"] = size
             folder = name
             if factor != 1.0:
                 source["brightness"] = factor

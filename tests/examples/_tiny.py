@@ -64,6 +64,22 @@ def tiny_training_set(policy: MultiViewVLAPolicy, frames: int = 24) -> TrainingS
     )
 
 
+def dataset_items(stored: dict, task_index: int) -> list[dict]:
+    """A batch as the items of a ``ChunkDataset`` (two frames an episode)."""
+    return [
+        {
+            "images": {k: v[i] for k, v in stored["images"].items()},
+            "proprio": stored["proprio"][i],
+            "actions": stored["actions"][i],
+            "action_is_pad": stored["action_is_pad"][i],
+            "task_index": task_index,
+            "episode": i // 2,
+            "frame": i % 2,
+        }
+        for i in range(len(stored["proprio"]))
+    ]
+
+
 def tiny_run(run: Path) -> Path:
     """A prepared run folder, as ``examples.pipeline.prepare`` writes it."""
     from examples.train.run_inputs import save_training_set

@@ -314,6 +314,16 @@ def test_the_train_stage_passes_the_device_to_training(tmp_path, monkeypatch):
         (["--minutes", "-5"], "--minutes must be a positive number of minutes; got -5.0"),
         (["--episodes", "0"], "--episodes must be >= 1; got 0"),
         (["--encoder-seconds", "-1"], "--encoder-seconds must be a positive number"),
+        (["--geometry-backbone", "vggt"], "geometry_backbone='vggt' needs geometry_path"),
+        (
+            ["--geometry-backbone", "vggt", "--geometry-path", "/nowhere/vggt"],
+            "--geometry-path='/nowhere/vggt': no such local folder or file",
+        ),
+        (
+            ["--view-source", "edit", "--view-path", "x", "--view-options", '{"steps": 2}'],
+            "view_options has unknown keys ['steps']",
+        ),
+        (["--view-options", "[1]"], "must be a JSON object"),
     ],
 )
 def test_bad_pipeline_flags_are_refused_before_collection(

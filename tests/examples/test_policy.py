@@ -9,7 +9,7 @@ import torch
 from examples.policies.multiview.configuration import PolicyConfig
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
-from ._tiny import TINY, tiny_batch, tiny_policy
+from ._tiny import TINY, dataset_items, tiny_batch, tiny_policy
 
 SYN = {"width": 8, "dim": 16, "depth": 1}
 
@@ -288,22 +288,6 @@ def test_only_the_missing_cached_feature_is_computed():
         {**batch, "images": no_side, "view_latents": feats["view_latents"]}, noise=noise
     )
     torch.testing.assert_close(got, ref)
-
-
-def dataset_items(stored: dict, task_index: int) -> list[dict]:
-    """A batch as the items of a ``ChunkDataset`` (two frames an episode)."""
-    return [
-        {
-            "images": {k: v[i] for k, v in stored["images"].items()},
-            "proprio": stored["proprio"][i],
-            "actions": stored["actions"][i],
-            "action_is_pad": stored["action_is_pad"][i],
-            "task_index": task_index,
-            "episode": i // 2,
-            "frame": i % 2,
-        }
-        for i in range(len(stored["proprio"]))
-    ]
 
 
 @pytest.mark.parametrize("view_source", ["rendered", "learned"])

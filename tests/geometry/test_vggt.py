@@ -18,7 +18,6 @@ from einops import rearrange
 from hypothesis import given
 from hypothesis import strategies as st
 from safetensors.torch import save_file
-from torch import nn
 
 from geometry.adapters.vggt import (
     VGGT_DIM,
@@ -30,6 +29,7 @@ from geometry.adapters.vggt import (
     token_grid_size,
     vggt_patch_tokens,
 )
+from tests.vggt_standin import FakeVGGT, StandInAggregator, install_fake_vggt
 
 
 def vggt_format(batch=1, frames=2, grid=(16, 16), dim=VGGT_DIM, layers=VGGT_NUM_LAYERS):
@@ -49,52 +49,9 @@ def vggt_format(batch=1, frames=2, grid=(16, 16), dim=VGGT_DIM, layers=VGGT_NUM_
     return out
 
 
-class StandInAggregator(nn.Module):
-    """VGGT's aggregator call and output: ``images [B, S, 3, H, W] -> (list, 5)``.
-
-    A 14 x 14 patch embedding, 5 special tokens per frame, and per-layer tokens
-    ``2 * embed_dim`` wide (frame and global halves, as VGGT concatenates them).
-    """
-
-    def __init__(self, embed_dim: int = 4, depth: int = 3) -> None:
-        super().__init__()
-        self.patch_embed = nn.Conv2d(3, embed_dim, kernel_size=14, stride=14)
-        self.special = nn.Parameter(torch.randn(VGGT_PATCH_START_IDX, embed_dim))
-        self.layers = nn.ModuleList(nn.Linear(embed_dim, embed_dim) for _ in range(depth))
-
-    def forward(self, images):
-        b, s = images.shape[:2]
-        x = self.patch_embed(rearrange(images, "b s c h w -> (b s) c h w"))
-        x = rearrange(x, "n c h w -> n (h w) c")
-        x = torch.cat([self.special.expand(x.shape[0], -1, -1), x], dim=1)
-        out = []
-        for layer in self.layers:
-            x = x + torch.tanh(layer(x))
-            both = torch.cat([x, 2 * x], dim=-1)
-            out.append(rearrange(both, "(b s) p c -> b s p c", b=b, s=s))
-        return out, VGGT_PATCH_START_IDX
-
-
-class FakeVGGT(nn.Module):
-    """Stands in for ``vggt.models.vggt.VGGT``: an ``aggregator`` plus a head."""
-
-    def __init__(self, embed_dim: int = 4, depth: int = 3) -> None:
-        super().__init__()
-        self.aggregator = StandInAggregator(embed_dim, depth)
-        self.depth_head = nn.Linear(2 * embed_dim, 1)
-
-    def forward(self, images):
-        raise AssertionError("VGGTEncoder must call the aggregator, not the heads")
-
-
 @pytest.fixture
 def fake_vggt_package(monkeypatch):
-    pkg, models, module = (types.ModuleType(n) for n in ("vggt", "vggt.models", "vggt.models.vggt"))
-    module.VGGT = FakeVGGT
-    pkg.models, models.vggt = models, module
-    for name, mod in (("vggt", pkg), ("vggt.models", models), ("vggt.models.vggt", module)):
-        monkeypatch.setitem(sys.modules, name, mod)
-    return module
+    return install_fake_vggt(monkeypatch)
 
 
 # ----------------------------------------------------------------------------- slicing

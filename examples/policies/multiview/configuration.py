@@ -13,6 +13,10 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from aml.flow import time_sampler_from_config
+from examples.policies.multiview.backbones import (
+    EXTERNAL_VIEW_SOURCES,
+    check_backbone_options,
+)
 from examples.policies.multiview.semantic import SEMANTIC_ENCODERS, SEMANTIC_STEMS
 from g3t import BASELINES
 
@@ -122,12 +126,24 @@ class PolicyConfig:
     g3t_dim: int = 128
     g3t_heads: int = 4
     fusion_heads: int = 4
+    # what computes the geometry tokens: "depthvit" (the small DepthViT stand-in, configured by
+    # geometry_encoder and pre-trained by the pipeline) or "vggt" (VGGT's aggregator from the
+    # checkpoint at geometry_path, options in geometry_options; examples.policies.multiview.
+    # backbones). Either is frozen; VGGT's weights stay outside the policy's checkpoint
+    geometry_backbone: str = "depthvit"
+    geometry_path: str = ""
+    geometry_options: dict = field(default_factory=dict)
     geometry_encoder: dict = field(default_factory=dict)  # DepthViT config
     view_encoder: dict = field(default_factory=dict)  # ImageAutoencoder config
     # where the side-view latents come from: "rendered" (the simulator's side cameras encoded by
-    # the frozen autoencoder: oracle views) or "learned" (a frozen LatentViewSynthesizer that
-    # predicts them from the main view, as the paper's frozen generator does)
+    # the frozen autoencoder: oracle views), "learned" (a frozen LatentViewSynthesizer that
+    # predicts them from the main view, as the paper's frozen generator does), "edit" (the
+    # paper's generator itself: a diffusers image-edit pipeline at view_path on the main view)
+    # or "rendered_vae" (the rendered side views through the diffusers VAE at view_path: the
+    # oracle in the edit pipeline's latent space); view_options configure the last two
     view_source: str = "learned"
+    view_path: str = ""
+    view_options: dict = field(default_factory=dict)
     synthesizer: dict = field(default_factory=dict)  # LatentViewSynthesizer config
     # what fuses the geometry tokens with the view latents (geometry="g3t"): "g3t" (the paper's
     # gated transformer) or one of the ablation fusers of g3t.BASELINES ("concat", ...)
@@ -180,10 +196,15 @@ class PolicyConfig:
             raise ValueError(f"geometry must be one of {GEOMETRY_MODES}; got {self.geometry!r}")
         if self.fuser not in FUSERS:
             raise ValueError(f"fuser must be one of {FUSERS}; got {self.fuser!r}")
-        if self.view_source not in ("rendered", "learned"):
-            raise ValueError(
-                f"view_source must be 'rendered' or 'learned'; got {self.view_source!r}"
-            )
+        check_backbone_options(
+            self.geometry_backbone,
+            self.geometry_path,
+            self.geometry_options,
+            self.view_source,
+            self.view_path,
+            self.view_options,
+        )
+        self._check_unused_configs()
         if self.prediction not in ("action", "velocity", "noise"):
             raise ValueError(
                 f"prediction must be action, velocity or noise; got {self.prediction!r}"
@@ -227,6 +248,22 @@ class PolicyConfig:
                 )
             time_sampler_from_config(self.time_sampler)  # raises on an unknown sampler
         self.tasks = tuple(self.tasks)
+
+    def _check_unused_configs(self) -> None:
+        """A stand-in's config given where an external backbone replaces it would be lost."""
+        unused = []
+        if self.geometry_backbone == "vggt" and self.geometry_encoder:
+            unused.append(("geometry_encoder", "geometry_backbone='vggt'"))
+        if self.view_source in EXTERNAL_VIEW_SOURCES:
+            for name in ("view_encoder", "synthesizer"):
+                if getattr(self, name):
+                    unused.append((name, f"view_source={self.view_source!r}"))
+        if unused:
+            name, why = unused[0]
+            raise ValueError(
+                f"{name} configures a module that {why} does not build; leave it empty "
+                f"(got {getattr(self, name)})"
+            )
 
     def _check_proprio(self) -> None:
         if not isinstance(self.proprio_history, bool):

@@ -7,8 +7,9 @@ tokens per view, H horizon, D action dim.
 Data flow, as in the paper::
 
     images + instruction --SemanticEncoder--> phi_sem [B, L, Cs]
-    main image --frozen DepthViT (VGGT stand-in)--> phi_vggt [B, N, Cv]
-    side views --frozen autoencoder (VAE stand-in)--> z [B, V, M, Cz]
+    main image --frozen DepthViT (VGGT stand-in) or VGGT--> phi_vggt [B, N, Cv]
+    side views --frozen autoencoder (VAE stand-in) or synthesiser, or the paper's
+                image-edit generator / a diffusers VAE--> z [B, V, M, Cz]
     (phi_vggt, z) --G3T--> phi_geo [B, N+M, C]
     CrossAttentionFusion(phi_sem, phi_geo) --> phi [B, L, Cs]
     AMLHead(phi, proprio) --> action chunk [B, H, D]
@@ -18,7 +19,9 @@ only, no views), ``"views"`` (view latents only), ``"none"`` (semantic tokens on
 ``prediction="velocity"`` for the GR00T-style head instead of AML; ``fuser`` replaces G3T by
 one of the ablation fusers of ``g3t.BASELINES``; ``view_source`` takes the side-view latents
 from the learned synthesiser (``"learned"``, the paper's setting and the default) or from
-rendered side cameras (``"rendered"``, an oracle).
+rendered side cameras (``"rendered"``, an oracle). The paper's own backbones are choices too
+(``geometry_backbone="vggt"``, ``view_source="edit"`` or ``"rendered_vae"``, with
+``semantic_encoder="qwen_vl"``): see :mod:`examples.policies.multiview.backbones`.
 
 The policy API follows LeRobot: ``forward(batch) -> (loss, info)``,
 ``predict_action_chunk(batch) -> [B, H, D]``, ``select_action(batch)`` from a queue of
@@ -54,6 +57,12 @@ from torch import Tensor, nn
 from aml import AMLHead
 from examples.datasets.chunks import Normalizer
 from examples.datasets.tokenizer import InstructionTokenizer
+from examples.policies.multiview.backbones import (
+    EXTERNAL_VIEW_SOURCES,
+    Backbone,
+    build_geometry_backbone,
+    build_view_backbone,
+)
 from examples.policies.multiview.configuration import (
     FEATURE_NAMES,
     IMAGE_VIEWS,
@@ -175,13 +184,43 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             )
         names = _FEATURES[cfg.geometry]
         needs_tokens, needs_views = "vggt_tokens" in names, "view_latents" in names
+        external_tokens = needs_tokens and cfg.geometry_backbone == "vggt"
+        external_views = needs_views and cfg.view_source in EXTERNAL_VIEW_SOURCES
+        if (external_tokens or external_views) and torch.empty(()).device.type == "meta":
+            # the checkpoint loader's allocation-free probe: external weights are not loaded
+            raise RuntimeError("a policy with external backbones is not built on the meta device")
+        # external backbones (frozen, loaded from their paths): not submodules, so their weights
+        # stay out of the policy's state dict and checkpoint; _apply moves them with the policy
+        self._external: dict[str, Backbone] = {}
+        if external_tokens:
+            self._external["vggt_tokens"] = build_geometry_backbone(
+                cfg.geometry_path, cfg.geometry_options
+            )
+        if external_views:
+            self._external["view_latents"] = build_view_backbone(
+                cfg.view_source, cfg.view_path, cfg.view_options
+            )
         geo_cfg = {**cfg.geometry_encoder, "image_size": cfg.image_size}
-        self.geometry_encoder = DepthViT(**geo_cfg) if needs_tokens else None
-        self.view_encoder = ImageAutoencoder(**cfg.view_encoder) if needs_views else None
+        own_tokens, own_views = (
+            needs_tokens and not external_tokens,
+            needs_views and not external_views,
+        )
+        self.geometry_encoder = DepthViT(**geo_cfg) if own_tokens else None
+        self.view_encoder = ImageAutoencoder(**cfg.view_encoder) if own_views else None
+        grid = self.geometry_encoder.grid if self.geometry_encoder else 0
         vggt_dim = self.geometry_encoder.dim if self.geometry_encoder else 0
         latent_dim = 4 * self.view_encoder.latent_channels if self.view_encoder else 0
+        # what a cached feature must look like: [B, N, Cv] and [B, V, M, Cz]
+        self._feature_shapes = {
+            "vggt_tokens": ("B", grid * grid, vggt_dim),
+            "view_latents": ("B", len(SIDE_VIEWS), (cfg.image_size // 16) ** 2, latent_dim),
+        }
+        for name, backbone in self._external.items():
+            self._feature_shapes[name] = ("B", *backbone.shape)
+        vggt_dim = self._feature_shapes["vggt_tokens"][-1]
+        latent_dim = self._feature_shapes["view_latents"][-1]
         self.synthesizer = None
-        if needs_views and cfg.view_source == "learned":
+        if own_views and cfg.view_source == "learned":
             self.synthesizer = LatentViewSynthesizer(
                 **{
                     "latent_dim": latent_dim,
@@ -192,12 +231,6 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             )
         for enc in self.frozen_modules():
             enc.requires_grad_(False)
-        grid = self.geometry_encoder.grid if self.geometry_encoder else 0
-        # what a cached feature must look like: [B, N, Cv] and [B, V, M, Cz]
-        self._feature_shapes = {
-            "vggt_tokens": ("B", grid * grid, vggt_dim),
-            "view_latents": ("B", len(SIDE_VIEWS), (cfg.image_size // 16) ** 2, latent_dim),
-        }
         fuser = G3T if cfg.fuser == "g3t" else BASELINES[cfg.fuser]
         self.g3t = (
             fuser(
@@ -244,10 +277,24 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         mods = (self.geometry_encoder, self.view_encoder, self.synthesizer)
         return [m for m in mods if m is not None]
 
+    def external_backbones(self) -> dict[str, Any]:
+        """The frozen backbones loaded from outside the policy's weights (VGGT, a diffusers
+        pipeline or VAE), by the feature each computes; empty for the stand-ins."""
+        return {name: b.module for name, b in self._external.items()}
+
     def train(self, mode: bool = True) -> MultiViewVLAPolicy:
         super().train(mode)
-        for enc in self.frozen_modules():  # frozen: always in eval mode
-            enc.eval()
+        frozen = [*self.frozen_modules(), *self.external_backbones().values()]
+        for enc in frozen:  # frozen: always in eval mode
+            if isinstance(enc, nn.Module):
+                enc.eval()
+        return self
+
+    def _apply(self, fn: Any, recurse: bool = True) -> MultiViewVLAPolicy:
+        super()._apply(fn, recurse)  # .to(), .cuda(), .half(): the external modules follow
+        for backbone in getattr(self, "_external", {}).values():
+            if isinstance(backbone.module, nn.Module):
+                backbone.module._apply(fn, recurse)
         return self
 
     def param_groups(self, *, lr: float, semantic_lr: float | None = None) -> list[dict]:
@@ -277,14 +324,18 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
 
     def feature_source(self, name: str) -> tuple[nn.Module, tuple[str, ...]]:
         """The frozen module that computes feature ``name`` and the image views it reads:
-        ``vggt_tokens`` from the main view (DepthViT); ``view_latents`` from the side views
-        (ImageAutoencoder, ``view_source="rendered"``) or the main view (LatentViewSynthesizer,
-        ``"learned"``). A cache fingerprints the module."""
+        ``vggt_tokens`` from the main view (DepthViT, or VGGT with ``geometry_backbone="vggt"``);
+        ``view_latents`` from the side views (ImageAutoencoder, ``view_source="rendered"``; a
+        diffusers VAE, ``"rendered_vae"``) or the main view (LatentViewSynthesizer,
+        ``"learned"``; a diffusers image-edit pipeline, ``"edit"``). A cache fingerprints the
+        module."""
         if name not in self.feature_names:
             raise ValueError(
                 f"feature must be one of {self.feature_names} (geometry={self.cfg.geometry!r}); "
                 f"got {name!r}"
             )
+        if name in self._external:
+            return self._external[name].module, self._external[name].views
         if name == "vggt_tokens":
             return self.geometry_encoder, ("main",)
         if self.synthesizer is not None:
@@ -300,6 +351,13 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         missing = [v for v in views if v not in images]
         if missing:
             raise ValueError(f"{name} needs the image views {views}; missing {missing}")
+        if name in self._external:  # real backbones read floats in [0, 1]
+            x = torch.stack([images[v] for v in views], dim=1).float() / 255
+            weight = next(module.parameters(), None) if isinstance(module, nn.Module) else None
+            if weight is not None:
+                x = x.to(weight.device, weight.dtype)
+            out = module(x if views == SIDE_VIEWS else x[:, 0])
+            return out.float().to(images[views[0]].device)
         if module is self.view_encoder:
             return encode_side_views(module, [images[v] for v in views])
         if module is self.synthesizer:
