@@ -61,6 +61,7 @@ nav:
       - Checkpoints: checkpoints.md
       - "Tutorial: the Meta-World policy": policy.md
       - "Speed of the Meta-World policy": speed.md
+      - "The paper's backbones": backbones.md
       - LeRobot data sets: lerobot.md
       - LIBERO: libero.md
   - "The paper's claims": claims.md
