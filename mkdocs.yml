@@ -55,6 +55,7 @@ nav:
       - "Use AMLHead in your own policy": own_policy.md
       - Real-time chunking: realtime.md
       - G3T: g3t.md
+      - "Use G3T in your own policy": own_g3t.md
       - Fusion: fusion.md
       - Geometry adapters: geometry.md
       - Depth probe, scenes, kinematics: depth.md
