@@ -6,6 +6,7 @@
 #   requirements/main.txt        .venv (scripts/setup.sh: the project with all its extras)
 #   requirements/libero-sim.txt  .venv-libero --sim-only (from requirements/libero-sim.in)
 #   requirements/libero.txt      .venv-libero (from requirements/libero.in, plus the project)
+#   requirements/lerobot.txt     .venv-lerobot (from requirements/lerobot.in: the plugin's check)
 # The setups install exactly these files, so commit them with the change that needed them.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -51,6 +52,10 @@ fresh libero
 "$work/libero/bin/python" -m pip install -q --find-links "$wheels" -c constraints.txt \
   -r requirements/libero.in -e .
 freeze libero requirements/libero.txt
+
+fresh lerobot
+"$work/lerobot/bin/python" -m pip install -q -r requirements/lerobot.in
+freeze lerobot requirements/lerobot.txt
 
 if [ "${1:-}" != --no-test ]; then
   exec bash scripts/test.sh

@@ -27,8 +27,11 @@ LOCKS = {
     "main": ROOT / "requirements" / "main.txt",
     "libero-sim": ROOT / "requirements" / "libero-sim.txt",
     "libero": ROOT / "requirements" / "libero.txt",
+    "lerobot": ROOT / "requirements" / "lerobot.txt",
 }
 PROJECT = "aml-g3t"
+# installed editable beside the project in .venv-lerobot, never from a lock
+EDITABLE = {PROJECT, "lerobot-policy-aml-g3t"}
 PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s;#]+)$")
 
 # Run inside an environment's interpreter: every distribution, its version and requirements.
@@ -79,8 +82,11 @@ def _roots(lock: str) -> list[tuple[Requirement, str | None]]:
         return lines
 
     reqs = read_in(ROOT / "requirements" / f"{lock}.in")
-    if lock == "libero":
-        reqs += project["dependencies"]  # lock.sh installs the project (core) too
+    if lock in ("libero", "lerobot"):
+        reqs += project["dependencies"]  # the setup installs the project (core) too
+    if lock == "lerobot":  # and the plugin
+        plugin = ROOT / "plugins" / "lerobot_policy_aml_g3t" / "pyproject.toml"
+        reqs += tomllib.loads(plugin.read_text())["project"]["dependencies"]
     return [(Requirement(r), None) for r in reqs]
 
 
@@ -98,7 +104,7 @@ def unlocked(lock: str, pins: dict[str, str], metadata: dict[str, list[str]]) ->
         if req.marker is not None and not req.marker.evaluate({"extra": extra or ""}):
             continue
         name = canonicalize_name(req.name)
-        if name == PROJECT:
+        if name in EDITABLE:
             continue
         version = pins.get(name)
         if version is None:
@@ -129,11 +135,11 @@ def _environment(python: Path) -> dict[str, tuple[str, list[str]]]:
 
 def _venv_for(lock: str) -> Path | None:
     """The interpreter of the environment that holds ``lock``, if it exists here."""
-    venv = ROOT / (".venv" if lock == "main" else ".venv-libero")
+    venv = ROOT / {"main": ".venv", "lerobot": ".venv-lerobot"}.get(lock, ".venv-libero")
     python = venv / "bin" / "python"
     if not python.exists():
         return None
-    if lock != "main":  # .venv-libero holds one of its two locks: its stamp says which
+    if lock.startswith("libero"):  # .venv-libero holds one of its two locks: its stamp says which
         mode = "full" if lock == "libero" else "--sim-only"
         if not list(venv.glob(f".installed-*-{mode}")):
             return None
@@ -188,7 +194,7 @@ def test_the_environment_holds_exactly_its_lock(lock):
     python = _venv_for(lock)
     if python is None:
         pytest.skip(f"the environment of {LOCKS[lock].name} is not installed here")
-    installed = {k: v[0] for k, v in _environment(python).items() if k != PROJECT}
+    installed = {k: v[0] for k, v in _environment(python).items() if k not in EDITABLE}
     pins = read_lock(LOCKS[lock])
     assert {k: v for k, v in installed.items() if pins.get(k) != v} == {}
     assert sorted(set(pins) - set(installed)) == []
@@ -204,6 +210,7 @@ def _pip_calls(tmp_path: Path, script: str, *args: str, venv: str) -> list[str]:
     """Run ``script`` on a copy of the scripts with a stand-in interpreter; its pip calls."""
     shutil.copytree(ROOT / "scripts", tmp_path / "scripts")
     shutil.copytree(ROOT / "requirements", tmp_path / "requirements")
+    shutil.copytree(ROOT / "plugins", tmp_path / "plugins")
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     # `pip freeze` reports one package the lock does not name, which the setup must remove.
     _stand_in(
@@ -225,6 +232,7 @@ def _pip_calls(tmp_path: Path, script: str, *args: str, venv: str) -> list[str]:
         ("setup.sh", (), ".venv", "main.txt"),
         ("setup_libero.sh", ("--sim-only",), ".venv-libero", "libero-sim.txt"),
         ("setup_libero.sh", (), ".venv-libero", "libero.txt"),
+        ("setup_lerobot.sh", (), ".venv-lerobot", "lerobot.txt"),
     ],
 )
 def test_the_setup_installs_only_the_lock_and_the_project(tmp_path, script, args, venv, lock):
@@ -236,7 +244,10 @@ def test_the_setup_installs_only_the_lock_and_the_project(tmp_path, script, args
     locked = [c for c in installs[1:] if f"-r requirements/{lock}" in c]
     assert len(locked) == 1 and "--no-deps" in locked[0].split()
     rest = [c for c in installs[1:] if c not in locked]
-    assert all(c == "-m pip install -q --no-deps --no-build-isolation -e ." for c in rest), rest
+    project = "-m pip install -q --no-deps --no-build-isolation -e ."
+    if script == "setup_lerobot.sh":  # the project and its LeRobot plugin
+        project += " -e plugins/lerobot_policy_aml_g3t"
+    assert all(c == project for c in rest), rest
     assert len(rest) == (0 if args == ("--sim-only",) else 1)
     assert "-m pip uninstall -q -y leftover" in calls
     assert calls.index("-m pip check") > calls.index(installs[-1])

@@ -592,7 +592,7 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             "instruction_mask": mask.to(device),
             "instruction": list(texts),
         }
-        if LEROBOT_ACTION in batch:
+        if batch.get(LEROBOT_ACTION) is not None:  # LeRobot's processors leave action=None
             action = batch[LEROBOT_ACTION]
             if isinstance(action, Tensor) and action.ndim == 2:
                 raise ValueError(
