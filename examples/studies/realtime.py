@@ -283,8 +283,18 @@ def goal(summary: dict[str, Any], costs: dict[str, Any]) -> dict[str, Any]:
         if base_jump is None and naive:
             base_jump = naive[0]["boundary_jump"]
         halves = base_jump is not None and c["boundary_jump"] <= 0.5 * base_jump
+        record: dict[str, Any] = {"keeps_d0_success": bool(keeps)}
+        # a mode of a policy trained for it must also keep the d = 0 success of the policy
+        # trained without (the one the naive cells belong to), not only its own
+        plain = naive[0]["policy"] if naive else c["policy"]
+        base = summary["cells"].get(f"{plain}:plain@0") if plain != c["policy"] else None
+        if base is not None:
+            vs = difference_record(*difference_interval(*_count(c), *_count(base)))
+            record["vs_plain_policy_d0"] = {"policy": plain, **vs}
+            record["keeps_plain_policy_d0_success"] = bool(vs["ci95"][0] > -GOAL_MARGIN)
+            keeps = keeps and record["keeps_plain_policy_d0_success"]
         out[mode] = {
-            "keeps_d0_success": bool(keeps),
+            **record,
             "cost_ratio": ratio,
             "cost_timed_on": timed,
             "cost_within": bool(ratio <= GOAL_COST[mode]),
@@ -292,6 +302,11 @@ def goal(summary: dict[str, Any], costs: dict[str, Any]) -> dict[str, Any]:
             "met": bool(keeps and ratio <= GOAL_COST[mode] and halves),
         }
     return out
+
+
+def _count(cell: dict[str, Any]) -> tuple[int, int]:
+    """A cell's successes and episodes."""
+    return round(cell["success_rate"] * cell["episodes"]), cell["episodes"]
 
 
 def format_table(doc: dict[str, Any]) -> str:

@@ -63,11 +63,19 @@ def test_goal_is_decided_by_its_rule():
     # guided: -0.5 points, interval [-6.6, +5.6]: not excluded beyond 5 points
     assert goal["guided"]["keeps_d0_success"] is False
     assert goal["guided"]["halves_naive_jump"] is True and goal["guided"]["cost_within"] is True
-    # conditioned: 25 points lower: fails; halves the naive jump (0.1 vs 0.8): yes
+    # conditioned: 25 points lower than its own d = 0 and than the plain policy's: fails;
+    # halves the naive jump (0.1 vs 0.8): yes
+    vs = goal["conditioned"].pop("vs_plain_policy_d0")
+    assert vs["policy"] == "aml" and vs["difference"] == pytest.approx(-0.25)
     assert goal["conditioned"] == {
-        "keeps_d0_success": False, "cost_ratio": 1.05, "cost_timed_on": "rtc",
-        "cost_within": True, "halves_naive_jump": True, "met": False,
+        "keeps_d0_success": False, "keeps_plain_policy_d0_success": False, "cost_ratio": 1.05,
+        "cost_timed_on": "rtc", "cost_within": True, "halves_naive_jump": True, "met": False,
     }  # fmt: skip
+    # a policy trained for the delay that keeps its own d = 0 but not the plain policy's
+    units["rtc"]["plain@0"] = _unit([1] * 160 + [0] * 240, [0.2] * n)
+    kept = realtime.goal(realtime.summarize(units, None), costs)["conditioned"]
+    assert kept["keeps_d0_success"] is True and kept["keeps_plain_policy_d0_success"] is False
+    assert kept["met"] is False
     assert summary["cells"]["aml:guided@4"]["difference_from_d0"]["difference"] == pytest.approx(
         -0.005
     )
