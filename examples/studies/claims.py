@@ -99,6 +99,21 @@ _PRIORS = "docs/results/prior_transfer/results.json"
 _PRIORS_ROW = "priors pre-trained on the 40 other Meta-World tasks"
 
 
+_REALTIME = "docs/results/realtime/results.json"
+_REALTIME_ROW = "(beyond the paper) real-time chunking at an inference delay of 4 steps"
+
+
+def _cell(results: dict[str, Any], key: str) -> dict[str, Any]:
+    return results["results"]["summary"]["cells"][key]
+
+
+def _realtime_goal(results: dict[str, Any]) -> str:
+    """Issue 46's goal as the study's own rule decides it (:func:`examples.studies.realtime.
+    goal`): met when a mode meets it."""
+    goals = results["results"]["goal"].values()
+    return "met" if any(isinstance(g, dict) and g["met"] for g in goals) else "not met"
+
+
 def _priors(results: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """The in-run priors (pre-trained on MT10's own demonstrations) and the others (on tasks
     outside MT10), of the prior-transfer study."""
@@ -210,6 +225,38 @@ CLAIMS: tuple[Claim, ...] = (
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "abs_rel"), lambda x: f"{x:.3f}"),
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _best_other(r, "psnr"), lambda x: f"{x:.2f} dB"),
     Claim(_PRIORS_ROW, _PRIORS, lambda r: _own(r, "psnr"), lambda x: f"{x:.2f} dB"),
+    Claim(_REALTIME_ROW, _REALTIME, lambda r: _cell(r, "aml:plain@0")["success_rate"]),
+    Claim(_REALTIME_ROW, _REALTIME, lambda r: _cell(r, "aml:guided@4")["success_rate"]),
+    Claim(
+        _REALTIME_ROW,
+        _REALTIME,
+        lambda r: _cell(r, "aml:naive@4")["boundary_jump"],
+        lambda x: f"naive {x:.3f}",
+    ),
+    Claim(
+        _REALTIME_ROW,
+        _REALTIME,
+        lambda r: _cell(r, "aml:guided@4")["boundary_jump"],
+        lambda x: f"guided {x:.3f}",
+    ),
+    Claim(
+        _REALTIME_ROW,
+        _REALTIME,
+        lambda r: _cell(r, "aml_rtc:conditioned@4")["success_rate"],
+        verdict=_realtime_goal,
+    ),
+    Claim(
+        _REALTIME_ROW,
+        _REALTIME,
+        lambda r: r["results"]["goal"]["conditioned"]["vs_plain_policy_d0"],
+        lambda d: f"{points(d['difference'])} [{points(d['ci95'][0])}, {points(d['ci95'][1])}]",
+    ),
+    Claim(
+        _REALTIME_ROW,
+        _REALTIME,
+        lambda r: r["results"]["goal"]["guided"]["cost_ratio"],
+        lambda x: f"{x:.2f}x",
+    ),
     Claim(
         _PRIORS_ROW,
         _MAIN_EVAL,
