@@ -51,8 +51,8 @@ import numpy as np
 import torch
 
 from examples.datasets.chunks import load_manifest
+from examples.datasets.images import letterbox, resize_images
 from examples.envs.metaworld.tasks import INSTRUCTIONS, TASKS_MT10
-from examples.policies.multiview.modeling import letterbox, resize_images
 from geometry.io.atomic import (
     read_json,
     replace_dir,

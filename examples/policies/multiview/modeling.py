@@ -56,6 +56,7 @@ from torch import Tensor, nn
 
 from aml import AMLHead
 from examples.datasets.chunks import Normalizer
+from examples.datasets.images import letterbox, resize_images
 from examples.datasets.tokenizer import InstructionTokenizer
 from examples.policies.multiview.backbones import (
     EXTERNAL_VIEW_SOURCES,
@@ -86,27 +87,6 @@ __all__ = [
 ]
 
 LEROBOT_STATE, LEROBOT_TASK, LEROBOT_ACTION = "observation.state", "task", "action"
-
-
-def letterbox(images: Tensor) -> Tensor:
-    """``[..., H, W]`` -> ``[..., S, S]``, ``S = max(H, W)``: centred, the rest zeros (black),
-    so that a non-square camera keeps its aspect ratio."""
-    h, w = images.shape[-2:]
-    if h == w:
-        return images
-    s = max(h, w)
-    top, left = (s - h) // 2, (s - w) // 2
-    return F.pad(images, (left, s - w - left, top, s - h - top))
-
-
-def resize_images(images: Tensor, size: int) -> Tensor:
-    """uint8 ``[B, 3, H, W]`` -> uint8 ``[B, 3, size, size]`` (area interpolation; a
-    non-square image is letterboxed first, :func:`letterbox`)."""
-    images = letterbox(images)
-    if images.shape[-1] == size and images.shape[-2] == size:
-        return images
-    x = F.interpolate(images.float(), size=(size, size), mode="area")
-    return x.round().clamp(0, 255).to(torch.uint8)
 
 
 def is_lerobot_batch(batch: dict[str, Any] | None) -> bool:
