@@ -47,9 +47,15 @@ class InstructionTokenizer:
     def for_collection(cls, manifest: dict[str, Any]) -> InstructionTokenizer:
         """The default vocabulary plus every word of the collection's own instructions (the
         default itself for a Meta-World collection), sorted."""
-        base = cls()
         _, instructions = task_instructions(manifest)
-        words = {w for ps in instructions.values() for p in ps for w in cls.words(p)}
+        return cls.for_texts([p for ps in instructions.values() for p in ps])
+
+    @classmethod
+    def for_texts(cls, texts: Sequence[str]) -> InstructionTokenizer:
+        """The default vocabulary plus every word of ``texts``, sorted (the default itself
+        when it holds them all)."""
+        base = cls()
+        words = {w for text in texts for w in cls.words(text)}
         if words <= set(base.vocab):
             return base
         return cls(vocab=sorted(words | set(base.vocab)))

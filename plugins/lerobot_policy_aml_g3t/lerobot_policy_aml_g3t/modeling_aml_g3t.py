@@ -67,11 +67,7 @@ def fill_from_data_set(
         "proprio": _entry(dataset_stats, "observation.state"),
     }
     config.tasks = _task_strings(dataset_meta) or list(config.tasks)
-    base = InstructionTokenizer()
-    words = {w for t in config.tasks for w in InstructionTokenizer.words(t)}
-    tokenizer = (
-        base if words <= set(base.vocab) else InstructionTokenizer(sorted(words | set(base.vocab)))
-    )
+    tokenizer = InstructionTokenizer.for_texts(config.tasks)
     config.tokenizer = tokenizer.to_config()
 
 
