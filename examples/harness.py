@@ -148,12 +148,30 @@ def _processor() -> str:
     return platform.processor() or platform.machine()
 
 
+#: the CPU features that decide which matmul kernels run (``/proc/cpuinfo`` names)
+CPU_FLAGS = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16")
+
+
+def cpu_flags() -> list[str]:
+    """Which of :data:`CPU_FLAGS` this CPU has (empty where ``/proc/cpuinfo`` is absent)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                return [f for f in CPU_FLAGS if f in have]
+    except OSError:
+        pass
+    return []
+
+
 def environment(*, device: str = "cpu", matmul_size: int = 1024) -> dict[str, Any]:
-    """Versions, threads, the device and its measured fp32 and bf16 matmul rates (GFLOP/s)."""
+    """Versions, threads, the CPU and its features, the device and its measured fp32 and bf16
+    matmul rates (GFLOP/s)."""
     env: dict[str, Any] = {
         "torch": torch.__version__,
         "python": platform.python_version(),
         "processor": _processor(),
+        "cpu_flags": cpu_flags(),
         "threads": torch.get_num_threads(),
         "device": str(device),
         "matmul_size": matmul_size,
