@@ -14,16 +14,22 @@ padding mask, and an MLP.
 The context's keys and values do not depend on ``t``: :meth:`DiT.encode_context` computes them
 once, and :meth:`DiT.forward` reuses them for every sampler step. The AdaLN modulations depend
 on ``t`` alone: :meth:`DiT.modulate` computes them for the times of every sampler step in one
-batched call per layer, and each step takes its rows (:meth:`Modulation.select`).
+batched call per layer, and each step takes its rows (:meth:`Modulation.select`). A sampler's
+times are the same for the whole batch and for every call, so :meth:`DiT.fixed_modulation`
+computes them once per time grid (one row per time, shared by the batch) and keeps them while
+the weights that make them are unchanged. A batch-shared modulation is a LayerNorm affine, so
+each sublayer's norm and modulation run as one ``layer_norm`` call.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Hashable
 from dataclasses import dataclass
 from functools import lru_cache, partial
 
 import torch
+import torch.nn.functional as F
 from einops import rearrange
 from torch import Tensor, nn
 
@@ -98,7 +104,9 @@ class ContextCache:
 @dataclass
 class Modulation:
     """AdaLN outputs for times ``t [B]``: ``[B, 9 C]`` per block and ``[B, 2 C]`` for the last
-    layer (shift, scale, gate of each sublayer; shift, scale of the final norm)."""
+    layer (shift, scale, gate of each sublayer; shift, scale of the final norm). A modulation
+    of batch size 1 given to a forward pass of a larger batch is one time shared by the whole
+    batch (a sampler step)."""
 
     blocks: list[Tensor]
     final: Tensor
@@ -127,6 +135,17 @@ def _split(modulation: Tensor, parts: int) -> Tensor:
         return rearrange(modulation, pattern, k=3, p=3)
     pattern = "b (p d) -> p b 1 d" if modulation.ndim == 2 else "b t (p d) -> p b t d"
     return rearrange(modulation, pattern, p=2)
+
+
+def _modulated_norm(
+    x: Tensor, norm: nn.LayerNorm, shift: Tensor, scale: Tensor, shared: bool
+) -> Tensor:
+    """``norm(x) * (1 + scale) + shift``; one ``layer_norm`` call when the modulation is
+    ``shared`` by the batch (``[1, 1, C]``: it is then the norm's affine)."""
+    if shared:  # (under autocast the modulation may be bf16 while x is float32)
+        weight, bias = (1 + scale[0, 0]).to(x.dtype), shift[0, 0].to(x.dtype)
+        return F.layer_norm(x, norm.normalized_shape, weight, bias, norm.eps)
+    return torch.addcmul(shift, norm(x), 1 + scale)
 
 
 class DiTBlock(nn.Module):
@@ -168,13 +187,15 @@ class DiTBlock(nn.Module):
         if modulation is None:
             modulation = self.modulation(c)
         mods = _split(modulation, 3)
+        # one time for the whole batch (a sampler step): the modulation is the norm's affine
+        shared = modulation.ndim == 2 and modulation.shape[0] == 1
         sublayers = (
             self.self_attn,
             lambda h: self.cross_attn(h, kv=kv, key_mask=context_mask),
             self.mlp,
         )
         for (shift, scale, gate), norm, f in zip(mods, self.norms, sublayers):
-            x = x + gate * f(norm(x) * (1 + scale) + shift)
+            x = torch.addcmul(x, gate, f(_modulated_norm(x, norm, shift, scale, shared)))
         return x
 
 
@@ -226,6 +247,7 @@ class DiT(nn.Module):
         self.final_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden_dim, 2 * hidden_dim))
         self.action_out = nn.Linear(hidden_dim, action_dim)
         self._init_weights()
+        self._fixed_modulations: dict[Hashable, Modulation] = {}
 
     def _init_weights(self) -> None:
         # DiT's scheme: xavier linears, zero modulations and output (blocks start as identity).
@@ -273,6 +295,48 @@ class DiT(nn.Module):
         c = self.time_embed(t)
         return Modulation([b.modulation(c) for b in self.blocks], self.final_modulation(c))
 
+    def fixed_modulation(self, times: tuple[float, ...], device: torch.device | str) -> Modulation:
+        """:meth:`modulate` of known times (one row each, e.g. a sampler's grid), computed once
+        and reused while the weights that make it are unchanged.
+
+        The cache is keyed by the times, the device, autocast and each time weight's storage
+        and version counter (an optimizer step, ``load_state_dict`` or ``.to()`` changes
+        them), so a reused modulation always equals a fresh one. It is used only with
+        gradients off; with them on (training through the sampler) this is :meth:`modulate`.
+
+        Args:
+            times: Python floats in ``[0, 1]``.
+            device: where the modulation lives.
+        """
+        device = torch.device(device)
+
+        def compute() -> Modulation:
+            t = torch.tensor(times, dtype=torch.float64, device=device).float()
+            return self.modulate(t)
+
+        if torch.is_grad_enabled() or device.type == "meta":
+            return compute()
+        autocast = device.type != "meta" and torch.is_autocast_enabled(device.type)
+        cast = torch.get_autocast_dtype(device.type) if autocast else None
+        weights = tuple((p.data_ptr(), p._version, p.dtype) for p in self._time_parameters())
+        key = (tuple(times), device, cast, weights)
+        hit = self._fixed_modulations.get(key)
+        if hit is None:
+            # entries of other weights can never be hit again
+            stale = [k for k in self._fixed_modulations if k[3] != weights]
+            for k in stale:
+                del self._fixed_modulations[k]
+            # normal tensors even under inference mode: a later call may run autograd through
+            # them (the guided sampler's vector-Jacobian product)
+            with torch.inference_mode(False), torch.no_grad():
+                hit = self._fixed_modulations[key] = compute()
+        return hit
+
+    def _time_parameters(self) -> list[Tensor]:
+        """The weights a modulation is made of: the time embedding and every AdaLN map."""
+        layers = [self.time_embed, *(b.modulation for b in self.blocks), self.final_modulation]
+        return [p for layer in layers for p in layer.parameters()]
+
     # ------------------------------------------------------------------ forward
 
     def forward(
@@ -298,11 +362,13 @@ class DiT(nn.Module):
             state: ``[B, Cq]``; required iff ``state_dim > 0``.
             cache: precomputed context keys/values.
             modulation: :meth:`modulate` of ``t``, computed ahead (the caller vouches that it
-                is of these times); ``None`` computes it here.
+                is of these times), of batch size ``B`` or 1 (one time shared by the batch);
+                ``None`` computes it here.
             clean: ``[B, H]`` bool, True where the action is given clean (flow time 1, a
                 real-time chunking prefix): those tokens are modulated with time 1, the others
                 (and the state token) with ``t``. ``None``: every token at ``t``.
-            clean_modulation: :meth:`modulate` of ones ``[B]``, computed ahead (with ``clean``).
+            clean_modulation: :meth:`modulate` of ones ``[B]`` (or ``[1]``), computed ahead
+                (with ``clean``).
 
         Returns:
             ``[B, H, D]`` in the prediction space the head trains it for.
@@ -328,10 +394,10 @@ class DiT(nn.Module):
         x = tokens + self.pos_embed
         if modulation is None:
             modulation = self.modulate(t)
-        elif modulation.final.shape[0] != dims["B"]:
+        elif modulation.final.shape[0] not in (1, dims["B"]):
             raise ValueError(
                 f"modulation batch size {modulation.final.shape[0]} does not match x_t batch "
-                f"size {dims['B']}"
+                f"size {dims['B']} (or 1: one time for the whole batch)"
             )
         if clean is not None:
             check_shape("clean", clean, ("B", self.horizon), dims)
@@ -344,5 +410,6 @@ class DiT(nn.Module):
         for block, kv, mod in zip(self.blocks, cache.kv, modulation.blocks):
             x = block(x, None, kv=kv, context_mask=cache.mask, modulation=mod)
         shift, scale = _split(modulation.final, 2)
-        x = self.final_norm(x) * (1 + scale) + shift
+        shared = modulation.final.ndim == 2 and modulation.final.shape[0] == 1
+        x = _modulated_norm(x, self.final_norm, shift, scale, shared)
         return self.action_out(x[:, self.num_state_tokens :])

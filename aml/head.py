@@ -23,7 +23,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from aml.dit import DiT
+from aml.dit import DiT, Modulation
 from aml.flow import (
     PREDICTIONS,
     BetaTime,
@@ -41,7 +41,6 @@ from aml.sampling import (
     euler_sample,
     guided_euler_sample,
     prefix_euler_sample,
-    time_grid,
 )
 from geometry.io.checkpoint import PretrainedMixin
 from geometry.io.config import ANY, retire_options
@@ -451,19 +450,19 @@ class AMLHead(PretrainedMixin, nn.Module):
         if noise is None:
             noise = self._draw_noise(shape, generator, context.device)
         cache = self.model.encode_context(context, context_mask)
-        # the sampler's times are known ahead: modulate every step in one call per layer
+        # the sampler's times are known ahead and shared by the batch: their modulations (and
+        # time 1's, for a clean prefix) are one row each, computed once per grid
         b = dims["B"]
-        times = time_grid(steps, device=context.device)[:-1].repeat_interleave(b)
-        every_step = self.model.modulate(times)
+        every_step = self.step_modulations(steps, context.device)
         step = iter(range(steps))
         clean = clean_mod = None
         if mode == "conditioned" and delay > 0:
             clean = (torch.arange(self.horizon, device=context.device) < delay).expand(b, -1)
-            clean_mod = self.model.modulate(torch.ones(b, device=context.device))
+            clean_mod = every_step.select(steps, steps + 1)
 
         def denoise(x_t: Tensor, t: Tensor) -> Tensor:
             k = next(step)
-            mod = every_step.select(k * b, (k + 1) * b)
+            mod = every_step.select(k, k + 1)
             return self.model(
                 x_t.to(self.dtype), t, cache=cache, state=state, modulation=mod, clean=clean,
                 clean_modulation=clean_mod,
@@ -480,6 +479,14 @@ class AMLHead(PretrainedMixin, nn.Module):
                 max_guidance=max_guidance,
             )  # fmt: skip
         return euler_sample(denoise, x0, steps, prediction=kind)
+
+    def step_modulations(self, num_steps: int, device: torch.device | str) -> Modulation:
+        """The modulations :meth:`predict_action` gives each Euler step: one row per step time
+        ``k / num_steps`` and a last row of time 1 (a clean prefix), shared by the batch and
+        computed once per ``num_steps`` while the weights are unchanged
+        (:meth:`~aml.dit.DiT.fixed_modulation`)."""
+        steps = check_num_steps(num_steps)
+        return self.model.fixed_modulation((*(k / steps for k in range(steps)), 1.0), device)
 
     def _realtime_mode(self, prefix: Tensor | None, delay: int, realtime: str) -> str | None:
         """The sampler a call asks for: ``None`` (plain), ``"conditioned"`` or ``"guided"``."""

@@ -122,3 +122,75 @@ def test_bf16_weights_run_end_to_end_near_float32():
     assert abs(loss.item() - ref_loss.item()) <= 0.05 * ref_loss.item()
     loss.backward()
     assert all(p.grad is not None and p.grad.dtype == torch.bfloat16 for p in bf16.parameters())
+
+
+def test_fixed_modulation_equals_modulate_and_is_reused_until_the_weights_change():
+    model = _head().model
+    times = (0.0, 0.25, 0.5, 0.75, 1.0)
+    with torch.no_grad():
+        first = model.fixed_modulation(times, "cpu")
+        fresh = model.modulate(torch.tensor(times))
+        for got, want in zip([*first.blocks, first.final], [*fresh.blocks, fresh.final]):
+            assert torch.equal(got, want)
+        assert model.fixed_modulation(times, "cpu") is first  # computed once
+        assert model.fixed_modulation(times[:2], "cpu") is not first  # other times: own entry
+    # an optimizer step on a time weight changes its version: the next call recomputes
+    opt = torch.optim.SGD(model.parameters(), lr=0.1)
+    model.blocks[0].modulation[1].weight.grad = torch.ones_like(
+        model.blocks[0].modulation[1].weight
+    )
+    opt.step()
+    with torch.no_grad():
+        after = model.fixed_modulation(times, "cpu")
+        assert after is not first and not torch.equal(after.blocks[0], first.blocks[0])
+        assert torch.equal(after.blocks[0], model.modulate(torch.tensor(times)).blocks[0])
+        # so does loading other weights, in place
+        other = _head().model
+        with torch.no_grad():
+            other.final_modulation[1].bias.add_(1.0)
+        model.load_state_dict(other.state_dict())
+        loaded = model.fixed_modulation(times, "cpu")
+        assert torch.equal(loaded.final, other.modulate(torch.tensor(times)).final)
+    # with gradients on (training through a sampler) nothing is cached
+    grad_on = model.fixed_modulation(times, "cpu")
+    assert grad_on.final.requires_grad and grad_on is not model.fixed_modulation(times, "cpu")
+
+
+def test_a_batch_shared_modulation_equals_the_same_rows_per_sample():
+    # one row shared by the batch runs the fused norm-affine path; the same row repeated per
+    # sample runs the per-sample path: the same maths
+    model = _head().model
+    ctx, state, noise, mask = _inputs()
+    t = torch.full((B,), 0.5)
+    with torch.no_grad():
+        cache = model.encode_context(ctx, mask)
+        one = model.modulate(t[:1])
+        rows = model.modulate(t)
+        shared = model(noise, t, cache=cache, state=state, modulation=one)
+        per_sample = model(noise, t, cache=cache, state=state, modulation=rows)
+        inside = model(noise, t, cache=cache, state=state)
+    assert _rel(shared, per_sample) <= 1e-6 and torch.equal(per_sample, inside)
+    # and so under a clean prefix (per-token modulations from a shared row)
+    clean = torch.zeros(B, H, dtype=torch.bool)
+    clean[:, :2] = True
+    with torch.no_grad():
+        ones = model.modulate(torch.ones(1))
+        a = model(noise, t, cache=cache, state=state, modulation=one, clean=clean,
+                  clean_modulation=ones)  # fmt: skip
+        b = model(noise, t, cache=cache, state=state, clean=clean)
+    assert _rel(a, b) <= 1e-6
+
+
+def test_modulations_cached_under_inference_mode_serve_a_later_guided_call():
+    # the guided sampler runs autograd through the step modulations; a cache filled by an
+    # earlier call under inference mode must not hand it inference tensors
+    head = _head()
+    ctx, state, noise, _ = _inputs()
+    with torch.inference_mode():
+        plain = head.predict_action(ctx, state=state, noise=noise)
+    prefix = plain[:, :4]
+    guided = head.predict_action(
+        ctx, state=state, noise=noise, prefix=prefix, delay=2, realtime="guided"
+    )
+    assert torch.equal(guided[:, :2], prefix[:, :2])
+    assert torch.equal(head.predict_action(ctx, state=state, noise=noise), plain)
