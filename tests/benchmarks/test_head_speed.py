@@ -118,3 +118,17 @@ def test_quick_run(tmp_path):
         assert abs(r["gflops"] - 8 * r["rows"] * width**2 / r["ms"] / 1e6) < 1e-9
     flags = json.loads((tmp_path / "results.json").read_text())["environment"]["cpu_flags"]
     assert set(flags) <= set(CPU_FLAGS)
+
+
+def test_interleaved_reference_attends_to_the_context_in_every_second_block_only():
+    head = _reference(interleave=True, depth=4)
+    assert [b.cross for b in head.blocks] == [True, False, True, False]
+    x = _batch(2)
+    with torch.no_grad():
+        for p in head.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        # a cross block's keys come from the context's channels, a self block's from the tokens'
+        assert head.blocks[1].attn.to_k.in_features == head.hidden_dim
+        assert head.blocks[0].attn.to_k.in_features == PROBLEM["context_dim"]
+    out = head.predict_action(x["context"], state=x["state"], noise=x["noise"])
+    assert out.shape == x["noise"].shape and torch.isfinite(out).all()
