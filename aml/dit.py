@@ -316,7 +316,7 @@ class DiT(nn.Module):
 
         if torch.is_grad_enabled() or device.type == "meta":
             return compute()
-        autocast = device.type != "meta" and torch.is_autocast_enabled(device.type)
+        autocast = torch.is_autocast_enabled(device.type)
         cast = torch.get_autocast_dtype(device.type) if autocast else None
         weights = tuple((p.data_ptr(), p._version, p.dtype) for p in self._time_parameters())
         key = (tuple(times), device, cast, weights)

@@ -35,6 +35,7 @@ import torch
 
 from aml import AMLHead
 from aml.sampling import time_grid
+from examples.benchmarks.aml_head import _flops
 from examples.benchmarks.reference_head import ReferenceHead
 from examples.harness import finish, parser, start
 from examples.tables import markdown_table
@@ -101,14 +102,6 @@ def take_turns(fns: dict, repeats: int) -> dict[str, float]:
             fns[name]()
             best[name] = min(best[name], 1e3 * (time.perf_counter() - t0))
     return best
-
-
-def _flops(fn) -> int:
-    from torch.utils.flop_counter import FlopCounterMode
-
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return counter.get_total_flops()
 
 
 def _inputs(problem: dict, b: int, seed: int) -> dict[str, torch.Tensor]:
