@@ -39,6 +39,7 @@ from examples.policies.multiview.backbones import (
     resolve_weights,
 )
 from examples.policies.multiview.configuration import FUSERS, OBJECT_GOAL_DIMS
+from examples.train.priors import is_release
 from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
 
@@ -144,10 +145,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--semantic-stem",
-        default="patch",
+        default=None,
         choices=("patch", "conv"),
         help="beyond the paper: how the semantic encoder embeds its image patches, one linear "
-        "projection each (the default) or a convolutional stem (PolicyConfig.semantic_stem)",
+        "projection each or a convolutional stem (PolicyConfig.semantic_stem); default patch, "
+        "or the stem of the --semantic-from release",
+    )
+    add(
+        "--semantic-from",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="start the semantic encoder from this release (examples.train.semantic_prior, "
+        "e.g. releases/metaworld-other40-semantic: pre-trained to locate objects and goals on "
+        "the 40 Meta-World tasks outside MT10; checked against its SHA-256) instead of from "
+        "scratch",
+    )
+    add(
+        "--freeze-semantic",
+        action="store_true",
+        help="keep the --semantic-from encoder fixed in training (PolicyConfig.freeze_semantic) "
+        "instead of fine-tuning it",
     )
     add(
         "--realtime-max-delay",
@@ -282,6 +300,29 @@ def check_arguments(args: argparse.Namespace) -> None:
         raise ValueError(str(err)) from None
 
 
+def resolve_semantic_stem(args: argparse.Namespace) -> str:
+    """``--semantic-stem``: as given, else the ``--semantic-from`` release's, else ``patch``;
+    a ``ValueError`` when the flags disagree or the release holds no semantic encoder."""
+    if args.freeze_semantic and args.semantic_from is None:
+        raise ValueError("--freeze-semantic needs --semantic-from (an encoder to keep fixed)")
+    if args.semantic_from is None:
+        return args.semantic_stem or "patch"
+    if not is_release(args.semantic_from):
+        raise ValueError(f"--semantic-from {args.semantic_from}: no priors.json (a release folder)")
+    modules = read_json(args.semantic_from / "priors.json")["modules"]
+    if "semantic" not in modules:
+        raise ValueError(
+            f"--semantic-from {args.semantic_from} holds {sorted(modules)}, no semantic encoder"
+        )
+    stem = modules["semantic"]["config"].get("stem", "patch")
+    if args.semantic_stem not in (None, stem):
+        raise ValueError(
+            f"--semantic-stem {args.semantic_stem} differs from the --semantic-from release's "
+            f"stem {stem!r}"
+        )
+    return stem
+
+
 def _json_object(text: str) -> dict[str, Any]:
     """A JSON object argument (``--view-options``, ``--geometry-options``)."""
     try:
@@ -304,7 +345,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     overrides = {"geometry": args.geometry, "prediction": args.prediction}
     overrides |= {"view_source": args.view_source, "fuser": args.fuser, "seed": args.seed}
-    overrides["semantic_stem"] = args.semantic_stem
+    overrides["freeze_semantic"] = args.freeze_semantic
     for name in ("view_path", "view_options", "geometry_backbone", "geometry_path"):
         overrides[name] = getattr(args, name)
     overrides["geometry_options"] = args.geometry_options
@@ -313,8 +354,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS) if args.aux_state else []
     budgets = pretrain_budgets(args)
     budgets["frozen_from"] = args.frozen_from
+    budgets["semantic_from"] = args.semantic_from
     budgets["brightness_levels"] = tuple(args.brightness_levels or ())
     try:
+        overrides["semantic_stem"] = resolve_semantic_stem(args)
         check_arguments(args)
         if STAGES.index(args.stage) >= STAGES.index("prepare"):
             check_prepared(args.run, overrides=overrides, **budgets)

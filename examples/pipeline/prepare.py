@@ -60,6 +60,7 @@ def prepare(
     synthesizer_seconds: float = 120.0,
     pretrain_steps: tuple[int, int, int] | None = None,
     frozen_from: Path | None = None,
+    semantic_from: Path | None = None,
     brightness_levels: Sequence[float] = (),
     log: Callable[[str], None] = _log,
 ) -> Path:
@@ -84,6 +85,11 @@ def prepare(
             pre-training its own (the budgets are then unused), so that runs which differ in
             their trained parts share the same frozen priors. It must hold every frozen module
             this run's configuration needs, of the same shapes.
+        semantic_from: a release of a pre-trained semantic encoder
+            (:mod:`examples.train.semantic_prior`, checked against its SHA-256 and its config
+            against the policy's) that the policy starts from instead of its seeded
+            initialisation; it is then fine-tuned, or kept fixed with the override
+            ``freeze_semantic=True``. ``None``: trained from scratch.
         brightness_levels: factors besides 1 at which the frozen features are cached as well
             (:func:`examples.train.features.build_training_set`), for training with
             :attr:`examples.train.trainer.TrainConfig.prior_brightness`.
@@ -91,8 +97,8 @@ def prepare(
 
     Raises:
         ValueError: ``run`` is prepared already with other ``brightness_levels``, other
-            policy options (``overrides``), other pre-training budgets or another
-            ``frozen_from``, naming each.
+            policy options (``overrides``), other pre-training budgets, another
+            ``frozen_from`` or another ``semantic_from``, naming each.
     """
     run.mkdir(parents=True, exist_ok=True)
     budgets = dict(
@@ -105,6 +111,7 @@ def prepare(
         run,
         overrides=overrides or {},
         frozen_from=frozen_from,
+        semantic_from=semantic_from,
         brightness_levels=brightness_levels,
         **budgets,
     ):
@@ -192,6 +199,17 @@ def prepare(
             state_dir=run / PRETRAIN_STATE,
             log=log,
         )
+    pretraining["semantic_from"] = str(semantic_from)
+    if semantic_from is not None:
+        release = load_priors(
+            policy, Path(semantic_from), names=("semantic",), freeze=cfg.freeze_semantic
+        )
+        pretraining["semantic_release"] = {"sha256": release["sha256"], "card": release["card"]}
+        how = "kept fixed" if cfg.freeze_semantic else "fine-tuned"
+        log(
+            f"[prepare] semantic encoder loaded from the release {semantic_from} (SHA-256 "
+            f"{release['sha256']}), {how} in training"
+        )
     log("[prepare] caching frozen features")
     ts = build_training_set(
         ds, policy, tokenizer, cache_dir=run / "cache", brightness_levels=brightness_levels, log=log
@@ -230,6 +248,7 @@ def check_prepared(
     pretrain_steps: Sequence[int] | None,
     frozen_from: Path | None,
     brightness_levels: Sequence[float],
+    semantic_from: Path | None = None,
 ) -> bool:
     """Whether ``run`` is prepared already (False: not yet) with exactly these settings (the
     arguments of :func:`prepare`).
@@ -249,7 +268,7 @@ def check_prepared(
         )
     seconds = (encoder_seconds, autoencoder_seconds, synthesizer_seconds)
     budgets = None if frozen_from is not None else pretrain_budget_record(seconds, pretrain_steps)
-    conflicts = reuse_conflicts(summary, overrides, budgets, frozen_from)
+    conflicts = reuse_conflicts(summary, overrides, budgets, frozen_from, semantic_from)
     if conflicts:
         raise ValueError(
             f"{run} is prepared already with other settings: {'; '.join(conflicts)}; "
@@ -267,10 +286,12 @@ def reuse_conflicts(
     overrides: dict[str, Any],
     budgets: dict[str, Any] | None,
     frozen_from: Path | None,
+    semantic_from: Path | None = None,
 ) -> list[str]:
     """How a request differs from the prepared run whose ``prepared.json`` is ``summary``:
     each policy option of ``overrides`` the run was prepared otherwise, the priors' budgets
-    (``budgets``, :func:`pretrain_budget_record`; None: the priors are copied) and their donor.
+    (``budgets``, :func:`pretrain_budget_record`; None: the priors are copied), their donor
+    and the semantic encoder's release.
     A field that ``summary`` does not record (a run prepared by an older version) is not
     compared."""
     stored = summary.get("config", {})
@@ -285,6 +306,9 @@ def reuse_conflicts(
         problems.append(f"frozen_from={str(frozen_from)!r} (the run's is {donor!r})")
     elif budgets is not None and pretraining.get("budgets") not in (None, budgets):
         problems.append(f"pre-training budgets {budgets} (the run's are {pretraining['budgets']})")
+    semantic = pretraining.get("semantic_from", "None")
+    if "semantic_from" in pretraining and semantic != str(semantic_from):
+        problems.append(f"semantic_from={str(semantic_from)!r} (the run's is {semantic!r})")
     return problems
 
 

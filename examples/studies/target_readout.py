@@ -43,6 +43,7 @@ from examples.policies.multiview.modeling import StateProbe, resize_images
 from examples.policies.multiview.semantic import SemanticEncoder
 from examples.tables import markdown_table
 from examples.train.features import random_shift
+from examples.train.pretrain import localisation_errors
 from geometry.io.atomic import read_json
 
 # the policy's modules are imported before any simulator renders: importing torch's
@@ -129,18 +130,6 @@ def unseen_first_frames(tasks: list[str], rig: dict[str, Any], layouts: int) -> 
         "images": torch.stack(images),
         "targets": torch.stack(targets),
         "task": torch.tensor(task_idx),
-    }
-
-
-def _errors(pred: torch.Tensor, truth: torch.Tensor) -> dict[str, float]:
-    """Mean object and goal distance, and those of the blind guess, in centimetres."""
-    err = (pred - truth).reshape(-1, 2, 3).norm(dim=-1).mean(0) * 100
-    blind = (truth - truth.mean(0)).reshape(-1, 2, 3).norm(dim=-1).mean(0) * 100
-    return {
-        "object": float(err[0]),
-        "goal": float(err[1]),
-        "object_blind": float(blind[0]),
-        "goal_blind": float(blind[1]),
     }
 
 
@@ -249,9 +238,9 @@ def train_readout(
         rows, first = frames["task"] == i, (frames["task"] == i) & frames["first"]
         u = unseen["task"] == i
         per_task[task] = {
-            "fit": _errors(fit[rows], frames["targets"][rows]),
-            "train_first": _errors(fit[first], frames["targets"][first]),
-            "unseen_first": _errors(new[u], unseen["targets"][u]),
+            "fit": localisation_errors(fit[rows], frames["targets"][rows]),
+            "train_first": localisation_errors(fit[first], frames["targets"][first]),
+            "unseen_first": localisation_errors(new[u], unseen["targets"][u]),
             "train_layouts": int(first.sum()),
             "unseen_layouts": int(u.sum()),
         }

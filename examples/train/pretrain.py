@@ -8,10 +8,16 @@
   scene images; :func:`train_synthesizer` fits
   :class:`examples.policies.multiview.synthesizer.LatentViewSynthesizer` (the image-edit stand-in)
   to map the main image to the side views' latents, and :func:`evaluate_synthesizer` scores it.
+* :func:`train_semantic_encoder` fits the policy's semantic encoder
+  (:class:`examples.policies.multiview.semantic.SemanticEncoder`, the VLM's place) with a
+  :class:`examples.policies.multiview.modeling.StateProbe` to locate the scene's object and goal
+  from the images and the instruction; :func:`localisation_errors` scores such estimates in
+  centimetres against the blind guess.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,8 +43,11 @@ from geometry.layers.shapes import check_shape
 __all__ = [
     "evaluate_synthesizer",
     "fit_with_budget",
+    "localisation_errors",
+    "predict_targets",
     "train_autoencoder",
     "train_depth_encoder",
+    "train_semantic_encoder",
     "train_synthesizer",
 ]
 
@@ -417,4 +426,126 @@ def evaluate_synthesizer(
         else float("nan"),
         "r2": 1.0 - mse / oracle if oracle > 0 else float("nan"),
         "frames": n,
+    }
+
+
+def train_semantic_encoder(
+    encoder: nn.Module,
+    probe: nn.Module,
+    images: Tensor,
+    ids: Tensor,
+    mask: Tensor,
+    targets: Tensor,
+    *,
+    seconds: float = math.inf,
+    max_steps: int = 3000,
+    batch_size: int = 32,
+    lr: float = 3e-4,
+    weight_decay: float = 1e-4,
+    warmup_steps: int = 50,
+    shift: int = 4,
+    seed: int = 0,
+    log: Callable[[str], None] = print,
+    resume: Path | None = None,
+    save_every: int = 200,
+) -> dict[str, float]:
+    """Train ``encoder`` (a :class:`~examples.policies.multiview.semantic.SemanticEncoder`) and
+    ``probe`` (tokens ``[B, L, C]`` and their mask -> ``[B, K]``) to regress standardised
+    ``targets [N, K]`` (the object's and the goal's positions) from ``images [N, I, 3, S, S]``
+    uint8 and the instruction ``ids [N, T]`` / ``mask [N, T]``, with an L2 loss; freeze after.
+
+    Each sample's images are shifted by up to ``shift`` pixels (the policy's augmentation,
+    :func:`examples.train.features.random_shift`, drawn from the global RNG, which
+    :func:`fit_with_budget` saves and restores, so a resumed run ends bit for bit where an
+    uninterrupted one does). AdamW with a linear warm-up and a cosine decay over the budget.
+
+    Returns:
+        ``steps``, ``loss``, ``loss_avg`` (mean of the last 50 steps), ``seconds``.
+    """
+    from examples.train.features import random_shift
+
+    s = encoder.image_size
+    dims = check_shape("images", images, ("N", encoder.num_images, 3, s, s))
+    check_shape("ids", ids, ("N", "T"), dims)
+    check_shape("mask", mask, ("N", "T"), dims)
+    check_shape("targets", targets, ("N", "K"), dims)
+    if images.dtype != torch.uint8:
+        raise ValueError(f"images must be uint8; got {images.dtype}")
+    if not torch.isfinite(targets).all():
+        raise ValueError("targets hold non-finite values")
+    model = nn.ModuleDict({"encoder": encoder, "probe": probe})
+    model.requires_grad_(True)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+
+    def lr_scale(step: int, progress: float) -> float:
+        return cosine_with_warmup(step, warmup=warmup_steps, total=max_steps, progress=progress)
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        x = images[idx]
+        x = random_shift(x.flatten(0, 1), shift, None).unflatten(0, x.shape[:2])
+        tokens, valid = encoder(x, ids[idx], mask[idx])
+        return F.mse_loss(probe(tokens, valid), targets[idx].float())
+
+    return fit_with_budget(
+        model,
+        batch_loss,
+        len(images),
+        optimizer=opt,
+        seconds=seconds,
+        max_steps=max_steps,
+        batch_size=batch_size,
+        seed=seed,
+        label="semantic encoder",
+        lr_scale=lr_scale,
+        log=log,
+        resume=resume,
+        save_every=save_every,
+    )
+
+
+@torch.no_grad()
+def predict_targets(
+    encoder: nn.Module,
+    probe: nn.Module,
+    images: Tensor,
+    ids: Tensor,
+    mask: Tensor,
+    *,
+    batch_size: int = 256,
+) -> Tensor:
+    """The probe's estimates ``[N, K]`` (in its standardised units) for ``images [N, I, 3, S,
+    S]`` and the instruction ``ids`` / ``mask [N, T]``, in eval mode."""
+    encoder.eval()
+    probe.eval()
+    out = [
+        probe(
+            *encoder(images[i : i + batch_size], ids[i : i + batch_size], mask[i : i + batch_size])
+        )
+        for i in range(0, len(images), batch_size)
+    ]
+    return torch.cat(out)
+
+
+def localisation_errors(pred: Tensor, truth: Tensor) -> dict[str, float]:
+    """Mean Euclidean error in centimetres of object and goal estimates, and of the blind guess.
+
+    Args:
+        pred: ``[N, 6]`` estimated object xyz and goal xyz, metres.
+        truth: ``[N, 6]`` the true ones.
+
+    Returns:
+        ``object``, ``goal`` (the estimates' errors) and ``object_blind``, ``goal_blind``: the
+        errors of the best constant guess, the mean of ``truth`` itself (so the blind figure is
+        a lower bound for any estimate that ignores its input).
+    """
+    check_shape("pred", pred, ("N", 6))
+    check_shape("truth", truth, (pred.shape[0], 6))
+    pred, truth = pred.double(), truth.double()
+    err = (pred - truth).reshape(-1, 2, 3).norm(dim=-1).mean(0) * 100
+    blind = (truth - truth.mean(0)).reshape(-1, 2, 3).norm(dim=-1).mean(0) * 100
+    return {
+        "object": float(err[0]),
+        "goal": float(err[1]),
+        "object_blind": float(blind[0]),
+        "goal_blind": float(blind[1]),
     }

@@ -3,7 +3,8 @@
 A release folder holds
 
 * ``priors.safetensors``: the weights of the frozen modules (``geometry_encoder``,
-  ``view_encoder``, ``synthesizer``; keys ``<module>.<parameter>``), float16;
+  ``view_encoder``, ``synthesizer``), or of the pre-trained semantic encoder (``semantic``:
+  :mod:`examples.train.semantic_prior`); keys ``<module>.<parameter>``, float16;
 * ``priors.json``: each module's constructor config, the file's SHA-256 and size, and the
   card's facts (corpus, steps, held-out figures, the command that rebuilds it);
 * ``README.md``: the model card, written from ``priors.json``.
@@ -35,6 +36,7 @@ __all__ = [
     "PRIORS_FILE",
     "PRIORS_JSON",
     "PRIOR_MODULES",
+    "RELEASE_MODULES",
     "is_release",
     "load_priors",
     "release_priors",
@@ -42,6 +44,8 @@ __all__ = [
 ]
 
 PRIOR_MODULES = ("geometry_encoder", "view_encoder", "synthesizer")
+#: every policy module a release may hold: the frozen priors and the semantic encoder
+RELEASE_MODULES = (*PRIOR_MODULES, "semantic")
 PRIORS_FILE = "priors.safetensors"
 PRIORS_JSON = "priors.json"
 FORMAT_VERSION = 1
@@ -63,28 +67,40 @@ def is_release(folder: Path) -> bool:
     return (Path(folder) / PRIORS_JSON).is_file()
 
 
-def _modules(policy: nn.Module) -> dict[str, nn.Module]:
-    return {n: m for n in PRIOR_MODULES if (m := getattr(policy, n, None)) is not None}
+def _modules(policy: nn.Module, names: tuple[str, ...] = PRIOR_MODULES) -> dict[str, nn.Module]:
+    unknown = [n for n in names if n not in RELEASE_MODULES]
+    if unknown:
+        raise ValueError(f"names {unknown} are not release modules {RELEASE_MODULES}")
+    return {n: m for n in names if (m := getattr(policy, n, None)) is not None}
 
 
-def release_priors(policy: nn.Module, out: Path, *, card: dict[str, Any]) -> Path:
-    """Write the frozen modules of ``policy`` to the release folder ``out`` (created); returns
-    ``out``.
+def release_priors(
+    policy: nn.Module,
+    out: Path,
+    *,
+    card: dict[str, Any],
+    names: tuple[str, ...] = PRIOR_MODULES,
+) -> Path:
+    """Write the modules ``names`` of ``policy`` (by default its frozen priors) to the
+    release folder ``out`` (created); returns ``out``.
 
     Args:
-        policy: a policy with at least one of :data:`PRIOR_MODULES`.
+        policy: a policy (or any module) with at least one of ``names`` as an attribute.
         out: the release folder.
         card: the model card's facts, JSON values: ``name``, ``corpus`` (how the frames were
             made), ``steps`` (per module), ``heldout`` (figures on frames the corpus never
             held), ``command`` (what rebuilds it), and anything else worth stating.
 
     Raises:
+        names: which of :data:`RELEASE_MODULES` to write.
+
+    Raises:
         ValueError: ``policy`` has none of the modules, ``card`` lacks a required fact, or the
             file would exceed :data:`MAX_RELEASE_BYTES`.
     """
-    modules = _modules(policy)
+    modules = _modules(policy, names)
     if not modules:
-        raise ValueError(f"policy has none of the prior modules {PRIOR_MODULES}")
+        raise ValueError(f"policy has none of the modules {names}")
     missing = [k for k in ("name", "corpus", "steps", "heldout", "command") if k not in card]
     if missing:
         raise ValueError(
@@ -138,14 +154,21 @@ def model_card(meta: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def load_priors(policy: nn.Module, folder: Path, *, sha256: str | None = None) -> dict[str, Any]:
-    """Load the release in ``folder`` into ``policy``'s frozen modules and freeze them; returns
-    its ``priors.json``.
+def load_priors(
+    policy: nn.Module,
+    folder: Path,
+    *,
+    sha256: str | None = None,
+    names: tuple[str, ...] | None = None,
+    freeze: bool = True,
+) -> dict[str, Any]:
+    """Load the release in ``folder`` into ``policy``'s modules ``names`` (by default its frozen
+    priors) and, with ``freeze``, freeze them; returns its ``priors.json``.
 
     Raises:
         ValueError: the file's SHA-256 differs from ``priors.json``'s (or from ``sha256``), the
-            release lacks a module the policy needs, or holds one with another config; each
-            names the file or the module.
+            policy lacks a named module, the release lacks a module the policy needs, or holds
+            one with another config; each names the file or the module.
     """
     folder = Path(folder)
     meta = read_json(folder / PRIORS_JSON)
@@ -157,16 +180,22 @@ def load_priors(policy: nn.Module, folder: Path, *, sha256: str | None = None) -
                 f"{path}: SHA-256 {digest} differs from {source}'s {want}; the file is not the "
                 "released one (rebuild it with the command of its model card)"
             )
-    modules = _modules(policy)
+    modules = _modules(policy, PRIOR_MODULES if names is None else tuple(names))
+    absent = [n for n in names or () if n not in modules]
+    if absent:
+        raise ValueError(f"the policy has no {absent[0]} to load from {folder}")
     for name, module in modules.items():
         if name not in meta["modules"]:
             raise ValueError(f"{folder} holds no {name}; this policy needs one")
         have = meta["modules"][name]["config"]
         mine = encode_config(module.config)
         if have != mine:
-            raise ValueError(
-                f"{folder}: its {name} config {have} differs from this policy's {mine}"
-            )
+            diff = {
+                k: {"release": have.get(k), "policy": mine.get(k)}
+                for k in sorted(set(have) | set(mine))
+                if have.get(k) != mine.get(k)
+            }
+            raise ValueError(f"{folder}: its {name} config differs from this policy's: {diff}")
     tensors = load_tensors(path)
     for name, module in modules.items():
         own = module.state_dict()
@@ -178,7 +207,8 @@ def load_priors(policy: nn.Module, folder: Path, *, sha256: str | None = None) -
                 "policy's module does not, or lacks them"
             )
         module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
-        module.requires_grad_(False).eval()
+        if freeze:
+            module.requires_grad_(False).eval()
     return meta
 
 

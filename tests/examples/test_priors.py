@@ -87,7 +87,7 @@ def test_a_release_states_its_facts(tmp_path):
         release_priors(
             tiny_policy(), tmp_path / "r", card={k: v for k, v in CARD.items() if k != "command"}
         )
-    with pytest.raises(ValueError, match="none of the prior modules"):
+    with pytest.raises(ValueError, match="has none of the modules"):
         release_priors(torch.nn.Linear(2, 2), tmp_path / "r", card=CARD)
 
 

@@ -121,6 +121,9 @@ class PolicyConfig:
     # the default) or "conv" (examples.policies.multiview.semantic.ConvStem: stride-2 3x3
     # convolutions, same grid)
     semantic_stem: str = "patch"
+    # keep the semantic encoder's weights fixed in training (a pre-trained encoder loaded with
+    # examples.train.priors, e.g. the pipeline's --semantic-from); False: fine-tune it
+    freeze_semantic: bool = False
     # geometry branch
     geometry: str = "g3t"
     g3t_dim: int = 128
@@ -184,6 +187,10 @@ class PolicyConfig:
             )
         if self.semantic_encoder == "qwen_vl" and not self.semantic_path:
             raise ValueError("semantic_encoder='qwen_vl' needs semantic_path (a local folder)")
+        if not isinstance(self.freeze_semantic, bool):
+            raise TypeError(
+                f"freeze_semantic must be a bool; got {type(self.freeze_semantic).__name__}"
+            )
         if self.semantic_stem not in SEMANTIC_STEMS:
             raise ValueError(
                 f"semantic_stem must be one of {SEMANTIC_STEMS}; got {self.semantic_stem!r}"

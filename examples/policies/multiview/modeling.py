@@ -211,6 +211,8 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             )
         for enc in self.frozen_modules():
             enc.requires_grad_(False)
+        if cfg.freeze_semantic:
+            self.semantic.requires_grad_(False)
         fuser = G3T if cfg.fuser == "g3t" else BASELINES[cfg.fuser]
         self.g3t = (
             fuser(
@@ -265,6 +267,8 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     def train(self, mode: bool = True) -> MultiViewVLAPolicy:
         super().train(mode)
         frozen = [*self.frozen_modules(), *self.external_backbones().values()]
+        if self.cfg.freeze_semantic:
+            frozen.append(self.semantic)
         for enc in frozen:  # frozen: always in eval mode
             if isinstance(enc, nn.Module):
                 enc.eval()

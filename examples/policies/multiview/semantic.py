@@ -20,6 +20,7 @@ from torch import Tensor, nn
 
 from examples.policies.multiview.encoders import to_float_image
 from examples.policies.multiview.semantic_hf import QwenVLSemanticEncoder
+from geometry.io.config import ConfigMixin
 from geometry.layers.shapes import check_shape
 
 __all__ = [
@@ -77,7 +78,7 @@ class ConvStem(nn.Module):
         return self.net(images).flatten(2).transpose(1, 2)
 
 
-class SemanticEncoder(nn.Module):
+class SemanticEncoder(ConfigMixin, nn.Module):
     """A small VLM stand-in: ViT patches of each image plus instruction tokens, jointly
     encoded by transformer blocks; returns the last layer's tokens.
 
@@ -86,6 +87,8 @@ class SemanticEncoder(nn.Module):
 
     ``stem`` embeds the patches: ``"patch"`` (the default, one linear projection of each
     ``patch_size`` patch, timm's ``PatchEmbed``) or ``"conv"`` (:class:`ConvStem`, the same grid).
+    ``self.config`` holds the constructor's arguments, so that a released encoder
+    (:mod:`examples.train.priors`) is checked against the policy's before it loads.
     """
 
     def __init__(

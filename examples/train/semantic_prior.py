@@ -1,0 +1,332 @@
+"""``python -m examples.train.semantic_prior``: pre-train the policy's semantic encoder on a corpus
+of other tasks, score it on frames the corpus never held, and release it.
+
+The paper's semantic branch is a VLM pre-trained on the web; it arrives knowing where things
+are. The policy's small :class:`examples.policies.multiview.semantic.SemanticEncoder` takes that
+place here, and this command gives it what a policy trained from scratch lacks (the
+``first_look`` and ``target_readout`` studies: a policy's first action is the same in every
+layout, because its encoder never learns where a small target is): it is trained, with a
+:class:`examples.policies.multiview.modeling.StateProbe` on its tokens, to locate the scene's
+object and goal (``obs[4:7]``, ``obs[36:39]``, standardised) from the main and wrist images and
+the instruction, on every kept frame of a collection of *other* tasks (the release: the 40
+Meta-World tasks outside MT10), with the policy's shift augmentation. The encoder keeps the
+policy's width, depth and convolutional stem (``PolicyConfig.semantic_stem="conv"``, the stem
+that can locate a target of a few pixels), so that a policy loads it as it is.
+
+Held-out figures (after a float16 round trip: what a user loads) are mean errors in
+centimetres against the blind guess (the best constant), on
+
+* ``heldout_first``: the first frame of ``--heldout-layouts`` validation layouts of each task of
+  ``--heldout-tasks`` (MT10 by default: tasks the corpus never held, layouts no split trains
+  on), rendered with the corpus's camera rig;
+* ``corpus_first``: the corpus episodes' own first frames (how well it fits what it saw).
+
+With ``--release DIR`` the encoder is written as a release (:mod:`examples.train.priors`,
+module ``semantic``: float16 safetensors, ``priors.json`` with its config and SHA-256, a model
+card with the corpus, steps, held-out figures and the command that rebuilds it). The pipeline
+loads it with ``--semantic-from DIR``.
+
+Run: ``python -m examples.train.semantic_prior --data outputs/corpus40_e10 --run
+outputs/semantic/other40 --steps 3000 --release releases/metaworld-other40-semantic``;
+``--steps`` binds, so two runs with the same data, seed and thread count give the same weights,
+and a killed run resumes from ``RUN/state``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from examples.datasets.chunks import load_manifest, task_instructions
+from examples.datasets.splits import METAWORLD_OFFSETS
+from examples.datasets.tokenizer import InstructionTokenizer
+from examples.harness import environment
+from examples.policies.multiview.configuration import IMAGE_VIEWS, OBJECT_GOAL_DIMS, PolicyConfig
+from examples.policies.multiview.modeling import StateProbe, resize_images
+from examples.policies.multiview.semantic import SemanticEncoder
+from examples.train.pretrain import localisation_errors, predict_targets, train_semantic_encoder
+from examples.train.priors import release_priors
+from geometry.io.atomic import write_json
+
+__all__ = ["build_encoder", "build_parser", "heldout_first_frames", "load_corpus", "main"]
+
+DIMS = OBJECT_GOAL_DIMS
+
+
+def build_encoder(vocab_size: int, *, stem: str = "conv") -> tuple[SemanticEncoder, StateProbe]:
+    """The policy's semantic encoder at its default size (main + wrist images, the given
+    stem) and a probe of the object and goal positions."""
+    cfg = PolicyConfig(semantic_stem=stem)
+    encoder = SemanticEncoder(
+        image_size=cfg.image_size,
+        patch_size=cfg.patch_size,
+        dim=cfg.semantic_dim,
+        depth=cfg.semantic_depth,
+        num_heads=cfg.semantic_heads,
+        num_images=len(IMAGE_VIEWS),
+        vocab_size=vocab_size,
+        max_text_len=cfg.max_text_len,
+        stem=stem,
+    )
+    return encoder, StateProbe(cfg.semantic_dim, len(DIMS), num_heads=cfg.head_heads)
+
+
+def load_corpus(data: Path, image_size: int, tokenizer: InstructionTokenizer) -> dict[str, Any]:
+    """Every kept frame of every episode of the collection ``data``: ``images [F, 2, 3, S, S]``
+    (main, wrist; uint8 at ``image_size``), the instruction ``ids`` / ``mask [F, T]`` (the
+    task's phrasings in turn), ``targets [F, 6]`` (object and goal xyz, metres), ``first [F]``
+    (an episode's first frame)."""
+    from safetensors.torch import load_file
+
+    manifest = load_manifest(data)
+    _, instructions = task_instructions(manifest)
+    max_len = PolicyConfig().max_text_len
+    images, targets, texts, first = [], [], [], []
+    for entry in manifest["episodes"]:
+        ep = load_file(str(Path(data) / entry["file"]))
+        rows = ep["frame_index"]
+        views = [resize_images(ep[f"rgb_{v}"], image_size) for v in IMAGE_VIEWS]
+        images.append(torch.stack(views, dim=1))
+        targets.append(ep["state"][rows][:, list(DIMS)].double())
+        phrasings = instructions[entry["task"]]
+        texts += [phrasings[(len(texts) + i) % len(phrasings)] for i in range(len(rows))]
+        first += [True] + [False] * (len(rows) - 1)
+    if not images:
+        raise ValueError(f"--data {data}: the collection holds no episodes")
+    ids, mask = tokenizer.encode(texts, max_len)
+    return {
+        "images": torch.cat(images),
+        "targets": torch.cat(targets),
+        "ids": ids,
+        "mask": mask,
+        "first": torch.tensor(first),
+        "tasks": list(manifest["tasks"]),
+        "episodes": len(manifest["episodes"]),
+        "rig": manifest["rig"],
+        "frame_stride": manifest.get("frame_stride"),
+    }
+
+
+def heldout_first_frames(
+    tasks: list[str],
+    rig: dict[str, Any],
+    layouts: int,
+    image_size: int,
+    tokenizer: InstructionTokenizer,
+    *,
+    offset: int = METAWORLD_OFFSETS["validation"],
+) -> dict[str, Any]:
+    """The main and wrist images, the first instruction and the targets at the reset of
+    ``layouts`` layouts per task from seed ``offset`` (the validation split by default)."""
+    from examples.envs.metaworld.env import MetaWorldCameras, make_env
+    from examples.envs.metaworld.tasks import INSTRUCTIONS
+
+    images, targets, texts, task_idx = [], [], [], []
+    for t, task in enumerate(tasks):
+        with make_env(task, rig=MetaWorldCameras.from_dict(rig)) as env:
+            for k in range(layouts):
+                obs = env.reset(offset + k)
+                views = env.render_views(IMAGE_VIEWS)
+                frame = [
+                    torch.from_numpy(np.ascontiguousarray(views[v])).permute(2, 0, 1)
+                    for v in IMAGE_VIEWS
+                ]
+                images.append(resize_images(torch.stack(frame), image_size))
+                targets.append(torch.as_tensor(obs[list(DIMS)], dtype=torch.float64))
+                texts.append(INSTRUCTIONS[task][0])
+                task_idx.append(t)
+    ids, mask = tokenizer.encode(texts, PolicyConfig().max_text_len)
+    return {
+        "images": torch.stack(images),
+        "targets": torch.stack(targets),
+        "ids": ids,
+        "mask": mask,
+        "task": torch.tensor(task_idx),
+    }
+
+
+def _round_trip(module: nn.Module) -> nn.Module:
+    """``module`` with its floating weights rounded to float16 and back (what a release loads)."""
+    with torch.no_grad():
+        for t in module.state_dict().values():
+            if t.is_floating_point():
+                t.copy_(t.half().float())
+    return module
+
+
+def _estimate(encoder, probe, frames, mean: Tensor, std: Tensor) -> Tensor:
+    out = predict_targets(encoder, probe, frames["images"], frames["ids"], frames["mask"])
+    return out.double() * std + mean
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m examples.train.semantic_prior",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    add = ap.add_argument
+    add("--data", type=Path, required=True, help="the corpus: a collection folder (required)")
+    add("--run", type=Path, required=True, help="run folder: state, results.json (required)")
+    add("--steps", type=int, default=3000, help="training steps")
+    add("--batch-size", type=int, default=32, help="frames per step")
+    add("--lr", type=float, default=3e-4, help="peak learning rate (AdamW, cosine)")
+    add("--seed", type=int, default=0, help="initialisation and batch-order seed")
+    add("--stem", default="conv", choices=("patch", "conv"), help="the encoder's patch embedding")
+    add("--threads", type=int, default=2, help="torch threads")
+    add(
+        "--heldout-tasks",
+        nargs="+",
+        default=None,
+        help="tasks of the held-out first frames (default MT10); none may be in the corpus",
+    )
+    add("--heldout-layouts", type=int, default=10, help="validation layouts per held-out task")
+    add("--release", type=Path, default=None, help="write the encoder as a release here")
+    add("--name", default="metaworld-other40-semantic", help="the release's name")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    from examples.envs.metaworld.tasks import TASKS_MT10
+
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    for flag in ("steps", "batch_size", "heldout_layouts", "threads"):
+        if getattr(args, flag) < 1:
+            ap.error(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
+    if not (args.data / "manifest.json").is_file():
+        ap.error(f"--data {args.data}: no manifest.json (a collection folder)")
+    held_tasks = list(args.heldout_tasks or TASKS_MT10)
+    torch.set_num_threads(args.threads)
+    tok = InstructionTokenizer()
+    t0 = time.perf_counter()
+    image_size = PolicyConfig().image_size
+    corpus = load_corpus(args.data, image_size, tok)
+    overlap = sorted(set(held_tasks) & set(corpus["tasks"]))
+    if overlap:
+        ap.error(f"--heldout-tasks {overlap} are in the corpus; held-out frames must be unseen")
+    print(
+        f"[semantic] corpus {args.data}: {len(corpus['images'])} frames of {corpus['episodes']} "
+        f"episodes, {len(corpus['tasks'])} tasks ({time.perf_counter() - t0:.0f} s)",
+        flush=True,
+    )
+    mean = corpus["targets"].mean(0)
+    std = corpus["targets"].std(0).clamp_min(1e-6)
+    targets = ((corpus["targets"] - mean) / std).float()
+    torch.manual_seed(args.seed)
+    encoder, probe = build_encoder(tok.vocab_size, stem=args.stem)
+    info = train_semantic_encoder(
+        encoder,
+        probe,
+        corpus["images"],
+        corpus["ids"],
+        corpus["mask"],
+        targets,
+        max_steps=args.steps,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        resume=args.run / "state",
+        log=lambda m: print(f"[semantic] {m}", flush=True),
+    )
+    print(f"[semantic] trained: {info}", flush=True)
+    _round_trip(encoder), _round_trip(probe)
+    held = heldout_first_frames(held_tasks, corpus["rig"], args.heldout_layouts, image_size, tok)
+    est = _estimate(encoder, probe, held, mean, std)
+    per_task = {
+        task: localisation_errors(est[held["task"] == t], held["targets"][held["task"] == t])
+        for t, task in enumerate(held_tasks)
+    }
+    first = corpus["first"]
+    corpus_first = {k: v[first] for k, v in corpus.items() if k in ("images", "ids", "mask")}
+    fit = localisation_errors(
+        _estimate(encoder, probe, corpus_first, mean, std), corpus["targets"][first]
+    )
+    results = {
+        "command": ["python", "-m", "examples.train.semantic_prior", *(argv or sys.argv[1:])],
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+        "environment": environment(),
+        "corpus": {
+            "data": str(args.data),
+            "frames": len(corpus["images"]),
+            "episodes": corpus["episodes"],
+            "tasks": corpus["tasks"],
+            "frame_stride": corpus["frame_stride"],
+        },
+        "training": info,
+        "encoder_config": encoder.config,
+        "target_mean": mean.tolist(),
+        "target_std": std.tolist(),
+        "heldout_first": {
+            "tasks": held_tasks,
+            "layouts_per_task": args.heldout_layouts,
+            "layout_seeds": f"{METAWORLD_OFFSETS['validation']}+ (validation split)",
+            "mean": localisation_errors(est, held["targets"]),
+            "per_task_mean_of": {
+                k: float(np.mean([e[k] for e in per_task.values()]))
+                for k in ("object", "goal", "object_blind", "goal_blind")
+            },
+            "per_task": per_task,
+        },
+        "corpus_first": fit,
+        "seconds": time.perf_counter() - t0,
+    }
+    args.run.mkdir(parents=True, exist_ok=True)
+    write_json(args.run / "results.json", results)
+    h = results["heldout_first"]["mean"]
+    print(
+        f"[semantic] held-out first frames ({len(held_tasks)} tasks x {args.heldout_layouts}): "
+        f"object {h['object']:.1f} cm (blind {h['object_blind']:.1f}), goal {h['goal']:.1f} cm "
+        f"(blind {h['goal_blind']:.1f})",
+        flush=True,
+    )
+    if args.release is not None:
+        holder = nn.Module()
+        holder.semantic = encoder
+        card = {
+            "name": f"{args.name}: a semantic image encoder for MT10 policies",
+            "summary": (
+                "The example policy's semantic encoder (the VLM's place: main + wrist images and "
+                "the instruction -> tokens), pre-trained to locate the scene's object and goal "
+                f"on {len(corpus['tasks'])} Meta-World tasks outside MT10. The pipeline loads "
+                "it with --semantic-from (the policy's semantic_stem must be "
+                f"{args.stem!r}); the probe used in pre-training is not released."
+            ),
+            "corpus": (
+                f"{args.data}: {corpus['episodes']} scripted-expert episodes of "
+                f"{len(corpus['tasks'])} tasks ({len(corpus['images'])} frames, every "
+                f"{corpus['frame_stride']}th step, main and wrist cameras at {image_size} px); "
+                "targets obs[4:7] and obs[36:39]. No frame of a held-out task."
+            ),
+            "steps": {"semantic": info["steps"]},
+            "heldout": {
+                "frames": (
+                    f"first frames of {args.heldout_layouts} validation layouts (seeds "
+                    f"{METAWORLD_OFFSETS['validation']}+) of each of {len(held_tasks)} tasks "
+                    "never in the corpus, on the float16 weights"
+                ),
+                "object error (cm)": f"{h['object']:.2f} (blind {h['object_blind']:.2f})",
+                "goal error (cm)": f"{h['goal']:.2f} (blind {h['goal_blind']:.2f})",
+                "corpus first frames (cm)": (
+                    f"object {fit['object']:.2f}, goal {fit['goal']:.2f} (blind "
+                    f"{fit['object_blind']:.2f}, {fit['goal_blind']:.2f})"
+                ),
+            },
+            "command": shlex.join(results["command"]),
+            "training": {k: v for k, v in info.items() if k != "seconds"},
+        }
+        release_priors(holder, args.release, card=card, names=("semantic",))
+        print(f"[semantic] released {args.release}", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    main()
