@@ -306,6 +306,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{corpus['frame_stride']}th step, main and wrist cameras at {image_size} px); "
                 "targets obs[4:7] and obs[36:39]. No frame of a held-out task."
             ),
+            "for_tasks": held_tasks,
+            "corpus_tasks": corpus["tasks"],
             "steps": {"semantic": info["steps"]},
             "heldout": {
                 "frames": (

@@ -2,6 +2,7 @@
 
 import json
 from dataclasses import asdict
+from pathlib import Path
 
 import pytest
 import torch
@@ -115,22 +116,43 @@ def test_the_command_line_releases_a_policy_folders_priors(tmp_path, capsys):
     assert "card lacks" in capsys.readouterr().err
 
 
-def test_the_released_metaworld_priors_load_into_the_main_jobs_policy():
-    """releases/metaworld-other40 (what scripts/main.sh passes): its file is the one its card
-    states, and every module fits the default policy's config."""
-    from pathlib import Path
+RELEASES = Path(__file__).resolve().parents[2] / "releases"
+COMMITTED = sorted(p.name for p in RELEASES.iterdir() if is_release(p))
 
+
+def test_the_committed_releases_fit_the_weight_budget():
+    """Every committed release together stays within the 50 MB the project allows."""
+    assert COMMITTED, "no release under releases/"
+    total = sum((RELEASES / n / PRIORS_FILE).stat().st_size for n in COMMITTED)
+    assert total <= 50 * 1024 * 1024, total
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_a_committed_release_loads_into_the_main_jobs_policy(name):
+    """A release under releases/ (what scripts/main.sh passes): its file is the one its card
+    states, its corpus holds none of the tasks it is for, and every module loads into the
+    default policy (with the release's semantic stem) as the file holds it."""
+    from examples.datasets.tokenizer import InstructionTokenizer
     from examples.policies.multiview.configuration import PolicyConfig
     from examples.policies.multiview.modeling import MultiViewVLAPolicy
-    from examples.train.priors import PRIORS_JSON, load_priors, sha256_of
-    from geometry.io.atomic import read_json
+    from geometry.io.atomic import load_tensors, read_json
 
-    folder = Path(__file__).resolve().parents[2] / "releases" / "metaworld-other40"
+    folder = RELEASES / name
     meta = read_json(folder / PRIORS_JSON)
     assert sha256_of(folder / meta["file"]) == meta["sha256"]
-    assert meta["bytes"] <= 50 * 1024 * 1024 and meta["dtype"] == "float16"
+    assert meta["bytes"] == (folder / meta["file"]).stat().st_size and meta["dtype"] == "float16"
     assert {"name", "corpus", "steps", "heldout", "command"} <= set(meta["card"])
     assert not set(meta["card"]["for_tasks"]) & set(meta["card"].get("corpus_tasks", []))
-    policy = MultiViewVLAPolicy(**asdict(PolicyConfig()))
-    load_priors(policy, folder)
-    assert all(not p.requires_grad for m in policy.frozen_modules() for p in m.parameters())
+    assert (folder / "README.md").is_file()
+    names = tuple(meta["modules"])
+    stem = meta["modules"].get("semantic", {}).get("config", {}).get("stem", "patch")
+    vocab = InstructionTokenizer().vocab_size  # what prepare gives a Meta-World policy
+    cfg = PolicyConfig(semantic_stem=stem, vocab_size=vocab)
+    policy = MultiViewVLAPolicy(**asdict(cfg))
+    load_priors(policy, folder, names=names)
+    tensors = load_tensors(folder / meta["file"])
+    for module in names:
+        for key, value in getattr(policy, module).state_dict().items():
+            assert torch.equal(value, tensors[f"{module}.{key}"].to(value.dtype)), (module, key)
+            assert value.dtype == torch.float32 or not value.is_floating_point()
+        assert all(not p.requires_grad for p in getattr(policy, module).parameters())
