@@ -535,8 +535,8 @@ def localisation_errors(pred: Tensor, truth: Tensor) -> dict[str, float]:
 
     Returns:
         ``object``, ``goal`` (the estimates' errors) and ``object_blind``, ``goal_blind``: the
-        errors of the best constant guess, the mean of ``truth`` itself (so the blind figure is
-        a lower bound for any estimate that ignores its input).
+        errors of a constant guess, the mean of ``truth`` itself (the best constant in squared
+        error: what an estimate that ignores its input learns).
     """
     check_shape("pred", pred, ("N", 6))
     check_shape("truth", truth, (pred.shape[0], 6))

@@ -19,7 +19,13 @@ centimetres against the blind guess (the best constant), on
 * ``heldout_first``: the first frame of ``--heldout-layouts`` validation layouts of each task of
   ``--heldout-tasks`` (MT10 by default: tasks the corpus never held, layouts no split trains
   on), rendered with the corpus's camera rig;
-* ``corpus_first``: the corpus episodes' own first frames (how well it fits what it saw).
+* ``corpus_first``: the corpus episodes' own first frames (how well it fits what it saw);
+* ``corpus_tasks_new_layouts``: first frames of ``--corpus-layouts`` validation layouts of each
+  corpus task (seen tasks, unseen layouts: whether it learnt to locate or memorised layouts).
+
+Each is given pooled (``mean``: the blind guess is the mean over all tasks) and per task
+(``per_task_mean_of``: each task's blind guess is that task's own mean, the fairer bar, since
+the instruction names the task).
 
 With ``--release DIR`` the encoder is written as a release (:mod:`examples.train.priors`,
 module ``semantic``: float16 safetensors, ``priors.json`` with its config and SHA-256, a model
@@ -127,7 +133,7 @@ def heldout_first_frames(
     """The main and wrist images, the first instruction and the targets at the reset of
     ``layouts`` layouts per task from seed ``offset`` (the validation split by default)."""
     from examples.envs.metaworld.env import MetaWorldCameras, make_env
-    from examples.envs.metaworld.tasks import INSTRUCTIONS
+    from examples.envs.metaworld.tasks import task_instructions_of
 
     images, targets, texts, task_idx = [], [], [], []
     for t, task in enumerate(tasks):
@@ -141,7 +147,7 @@ def heldout_first_frames(
                 ]
                 images.append(resize_images(torch.stack(frame), image_size))
                 targets.append(torch.as_tensor(obs[list(DIMS)], dtype=torch.float64))
-                texts.append(INSTRUCTIONS[task][0])
+                texts.append(task_instructions_of(task)[0])
                 task_idx.append(t)
     ids, mask = tokenizer.encode(texts, PolicyConfig().max_text_len)
     return {
@@ -160,6 +166,20 @@ def _round_trip(module: nn.Module) -> nn.Module:
             if t.is_floating_point():
                 t.copy_(t.half().float())
     return module
+
+
+def _per_task(est: Tensor, frames: dict[str, Any], tasks: list[str]) -> dict[str, dict]:
+    """Localisation errors of each task's frames (its blind guess: that task's own mean)."""
+    pick = frames["task"]
+    return {
+        task: localisation_errors(est[pick == t], frames["targets"][pick == t])
+        for t, task in enumerate(tasks)
+    }
+
+
+def _mean_of(per_task: dict[str, dict]) -> dict[str, float]:
+    keys = ("object", "goal", "object_blind", "goal_blind")
+    return {k: float(np.mean([e[k] for e in per_task.values()])) for k in keys}
 
 
 def _estimate(encoder, probe, frames, mean: Tensor, std: Tensor) -> Tensor:
@@ -189,6 +209,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="tasks of the held-out first frames (default MT10); none may be in the corpus",
     )
     add("--heldout-layouts", type=int, default=10, help="validation layouts per held-out task")
+    add(
+        "--corpus-layouts",
+        type=int,
+        default=5,
+        help="also score first frames of this many validation layouts of each corpus task "
+        "(seen tasks, unseen layouts; 0: skip)",
+    )
     add("--release", type=Path, default=None, help="write the encoder as a release here")
     add("--name", default="metaworld-other40-semantic", help="the release's name")
     return ap
@@ -202,6 +229,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for flag in ("steps", "batch_size", "heldout_layouts", "threads"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
+    if args.corpus_layouts < 0:
+        ap.error(f"--corpus-layouts must be >= 0; got {args.corpus_layouts}")
     if not (args.data / "manifest.json").is_file():
         ap.error(f"--data {args.data}: no manifest.json (a collection folder)")
     held_tasks = list(args.heldout_tasks or TASKS_MT10)
@@ -241,10 +270,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     _round_trip(encoder), _round_trip(probe)
     held = heldout_first_frames(held_tasks, corpus["rig"], args.heldout_layouts, image_size, tok)
     est = _estimate(encoder, probe, held, mean, std)
-    per_task = {
-        task: localisation_errors(est[held["task"] == t], held["targets"][held["task"] == t])
-        for t, task in enumerate(held_tasks)
-    }
+    per_task = _per_task(est, held, held_tasks)
+    new_layouts = None
+    if args.corpus_layouts:
+        frames = heldout_first_frames(
+            corpus["tasks"], corpus["rig"], args.corpus_layouts, image_size, tok
+        )
+        found = _estimate(encoder, probe, frames, mean, std)
+        new_layouts = {
+            "layouts_per_task": args.corpus_layouts,
+            "layout_seeds": f"{METAWORLD_OFFSETS['validation']}+ (validation split)",
+            "mean": localisation_errors(found, frames["targets"]),
+            "per_task_mean_of": _mean_of(_per_task(found, frames, corpus["tasks"])),
+        }
     first = corpus["first"]
     corpus_first = {k: v[first] for k, v in corpus.items() if k in ("images", "ids", "mask")}
     fit = localisation_errors(
@@ -270,13 +308,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "layouts_per_task": args.heldout_layouts,
             "layout_seeds": f"{METAWORLD_OFFSETS['validation']}+ (validation split)",
             "mean": localisation_errors(est, held["targets"]),
-            "per_task_mean_of": {
-                k: float(np.mean([e[k] for e in per_task.values()]))
-                for k in ("object", "goal", "object_blind", "goal_blind")
-            },
+            "per_task_mean_of": _mean_of(per_task),
             "per_task": per_task,
         },
         "corpus_first": fit,
+        "corpus_tasks_new_layouts": new_layouts,
         "seconds": time.perf_counter() - t0,
     }
     args.run.mkdir(parents=True, exist_ok=True)
@@ -288,7 +324,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"(blind {h['goal_blind']:.1f})",
         flush=True,
     )
+    if new_layouts is not None:
+        n = new_layouts["per_task_mean_of"]
+        print(
+            f"[semantic] corpus tasks, new layouts ({args.corpus_layouts} a task), per task: "
+            f"object {n['object']:.1f} cm (blind {n['object_blind']:.1f}), goal "
+            f"{n['goal']:.1f} cm (blind {n['goal_blind']:.1f})",
+            flush=True,
+        )
     if args.release is not None:
+        pt = results["heldout_first"]["per_task_mean_of"]
         holder = nn.Module()
         holder.semantic = encoder
         card = {
@@ -317,6 +362,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 ),
                 "object error (cm)": f"{h['object']:.2f} (blind {h['object_blind']:.2f})",
                 "goal error (cm)": f"{h['goal']:.2f} (blind {h['goal_blind']:.2f})",
+                "per task (cm, mean over tasks)": (
+                    f"object {pt['object']:.2f}, goal {pt['goal']:.2f} (each task's blind "
+                    f"{pt['object_blind']:.2f}, {pt['goal_blind']:.2f})"
+                ),
                 "corpus first frames (cm)": (
                     f"object {fit['object']:.2f}, goal {fit['goal']:.2f} (blind "
                     f"{fit['object_blind']:.2f}, {fit['goal_blind']:.2f})"

@@ -221,6 +221,8 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
         "reach",
         "--heldout-layouts",
         "2",
+        "--corpus-layouts",
+        "1",
         "--release",
         str(out),
     ]
@@ -228,8 +230,12 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
     held = results["heldout_first"]
     assert held["tasks"] == ["reach"] and set(held["mean"]) >= {"object", "goal_blind"}
     assert results["corpus"]["tasks"] == ["button-press-wall"]
+    assert results["corpus_tasks_new_layouts"]["layouts_per_task"] == 1
+    assert set(results["corpus_tasks_new_layouts"]["per_task_mean_of"]) >= {"object", "goal"}
     meta = json.loads((out / PRIORS_JSON).read_text())
     assert meta["card"]["steps"] == {"semantic": 2} and "--steps 2" in meta["card"]["command"]
+    assert meta["card"]["for_tasks"] == ["reach"]
+    assert meta["card"]["corpus_tasks"] == ["button-press-wall"]
     from examples.datasets.tokenizer import InstructionTokenizer
 
     vocab = InstructionTokenizer().vocab_size  # what prepare gives a Meta-World policy
