@@ -62,7 +62,14 @@ from examples.train.pretrain import localisation_errors, predict_targets, train_
 from examples.train.priors import release_priors
 from geometry.io.atomic import write_json
 
-__all__ = ["build_encoder", "build_parser", "heldout_first_frames", "load_corpus", "main"]
+__all__ = [
+    "build_encoder",
+    "build_parser",
+    "collect_command",
+    "heldout_first_frames",
+    "load_corpus",
+    "main",
+]
 
 DIMS = OBJECT_GOAL_DIMS
 
@@ -118,6 +125,7 @@ def load_corpus(data: Path, image_size: int, tokenizer: InstructionTokenizer) ->
         "episodes": len(manifest["episodes"]),
         "rig": manifest["rig"],
         "frame_stride": manifest.get("frame_stride"),
+        "layout_seeds": sorted({int(e["layout_seed"]) for e in manifest["episodes"]}),
     }
 
 
@@ -166,6 +174,24 @@ def _round_trip(module: nn.Module) -> nn.Module:
             if t.is_floating_point():
                 t.copy_(t.half().float())
     return module
+
+
+def collect_command(data: Path, corpus: dict[str, Any]) -> str:
+    """The command that collects a corpus like ``data`` (its tasks, episodes a task from layout
+    seed 0, frame stride and image size), for the model card."""
+    from examples.envs.metaworld.tasks import TASK_GROUPS
+
+    tasks = corpus["tasks"]
+    group = [g for g, members in TASK_GROUPS.items() if list(members) == list(tasks)]
+    episodes = corpus["episodes"] // max(len(tasks), 1)
+    return shlex.join(
+        [
+            *("python -m examples.pipeline collect --tasks".split()),
+            *(group[:1] or tasks),
+            *("--episodes", str(episodes), "--frame-stride", str(corpus["frame_stride"])),
+            *("--image-size", str(corpus["rig"]["image_size"]), "--data", str(data)),
+        ]
+    )
 
 
 def _per_task(est: Tensor, frames: dict[str, Any], tasks: list[str]) -> dict[str, dict]:
@@ -334,6 +360,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     if args.release is not None:
         pt = results["heldout_first"]["per_task_mean_of"]
+        seeds = corpus["layout_seeds"]
         holder = nn.Module()
         holder.semantic = encoder
         card = {
@@ -347,9 +374,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             ),
             "corpus": (
                 f"{args.data}: {corpus['episodes']} scripted-expert episodes of "
-                f"{len(corpus['tasks'])} tasks ({len(corpus['images'])} frames, every "
-                f"{corpus['frame_stride']}th step, main and wrist cameras at {image_size} px); "
-                "targets obs[4:7] and obs[36:39]. No frame of a held-out task."
+                f"{len(corpus['tasks'])} tasks on layout seeds {seeds[0]}-{seeds[-1]} "
+                f"({len(corpus['images'])} frames, one in {corpus['frame_stride']} steps, main "
+                f"and wrist cameras rendered at {corpus['rig']['image_size']} px and read at "
+                f"{image_size}); targets obs[4:7] and obs[36:39]. No frame of a held-out task."
             ),
             "for_tasks": held_tasks,
             "corpus_tasks": corpus["tasks"],
@@ -370,8 +398,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     f"object {fit['object']:.2f}, goal {fit['goal']:.2f} (blind "
                     f"{fit['object_blind']:.2f}, {fit['goal_blind']:.2f})"
                 ),
+                **(
+                    {}
+                    if new_layouts is None
+                    else {
+                        "corpus tasks, new layouts, per task (cm)": (
+                            f"object {n['object']:.2f}, goal {n['goal']:.2f} (each task's blind "
+                            f"{n['object_blind']:.2f}, {n['goal_blind']:.2f}; "
+                            f"{args.corpus_layouts} validation layouts a task)"
+                        )
+                    }
+                ),
             },
-            "command": shlex.join(results["command"]),
+            "command": f"{collect_command(args.data, corpus)} && {shlex.join(results['command'])}",
             "training": {k: v for k, v in info.items() if k != "seconds"},
         }
         release_priors(holder, args.release, card=card, names=("semantic",))

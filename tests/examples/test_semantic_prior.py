@@ -235,6 +235,11 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
     meta = json.loads((out / PRIORS_JSON).read_text())
     assert meta["card"]["steps"] == {"semantic": 2} and "--steps 2" in meta["card"]["command"]
     assert meta["card"]["for_tasks"] == ["reach"]
+    collect = "python -m examples.pipeline collect --tasks button-press-wall --episodes 1"
+    assert (
+        meta["card"]["command"].startswith(collect)
+        and "--frame-stride 8" in meta["card"]["command"]
+    )
     assert meta["card"]["corpus_tasks"] == ["button-press-wall"]
     from examples.datasets.tokenizer import InstructionTokenizer
 
