@@ -99,6 +99,16 @@ _PRIORS = "docs/results/prior_transfer/results.json"
 _PRIORS_ROW = "priors pre-trained on the 40 other Meta-World tasks"
 
 
+_SEMANTIC = "docs/results/metaworld_semantic/report.json"
+_SEMANTIC_EVAL = "docs/results/metaworld_semantic/eval.json"
+_SEMANTIC_ROW = "(beyond the paper) the semantic encoder pre-trained on the 40 other tasks"
+# the choice among the three, made on validation layouts (10 a task)
+_SEMANTIC_VALIDATION = {
+    "from scratch": "docs/results/metaworld_rerun/eval_validation/eval.json",
+    "fine-tuned": "docs/results/metaworld_semantic/eval_validation/eval.json",
+    "fixed": "docs/results/metaworld_semantic_fixed/eval_validation/eval.json",
+}
+
 _REALTIME = "docs/results/realtime/results.json"
 _REALTIME_ROW = "(beyond the paper) real-time chunking at an inference delay of 4 steps"
 
@@ -150,18 +160,40 @@ def _successes(report: dict[str, Any]) -> tuple[int, int]:
     return k, sum(len(t["successes"]) for t in report["tasks"].values())
 
 
-def _against_inrun(report: dict[str, Any]) -> tuple[float, float, float]:
-    """The main job's success (``report``, the released priors) minus the same job's with
-    priors pre-trained on MT10's own demonstrations: Newcombe's difference and interval."""
+def _against(report: dict[str, Any], other: str) -> tuple[float, float, float]:
+    """``report``'s success minus that of the evaluation in the file ``other``: Newcombe's
+    difference and interval."""
     from examples.studies.stats import difference_interval
 
-    inrun = json.loads((ROOT / _INRUN_EVAL).read_text())
-    return difference_interval(*_successes(report), *_successes(inrun))
+    return difference_interval(
+        *_successes(report), *_successes(json.loads((ROOT / other).read_text()))
+    )
 
 
-def _resolved(report: dict[str, Any]) -> str:
-    _, low, high = _against_inrun(report)
-    return "resolved" if low > 0 or high < 0 else "unresolved"
+def _against_inrun(report: dict[str, Any]) -> tuple[float, float, float]:
+    """The main job's success (``report``, the released priors) minus the same job's with
+    priors pre-trained on MT10's own demonstrations."""
+    return _against(report, _INRUN_EVAL)
+
+
+def _against_main(report: dict[str, Any]) -> tuple[float, float, float]:
+    """A variant of the main job (``report``) minus the main job, on the same test layouts."""
+    return _against(report, _MAIN_EVAL)
+
+
+def _resolved_by(difference: Callable[[dict[str, Any]], tuple[float, float, float]]):
+    def verdict(report: dict[str, Any]) -> str:
+        _, low, high = difference(report)
+        return "resolved" if low > 0 or high < 0 else "unresolved"
+
+    return verdict
+
+
+_resolved = _resolved_by(_against_inrun)
+
+
+def _signed(d: tuple[float, float, float]) -> str:
+    return f"{points(d[0])} [{points(d[1])}, {points(d[2])}]"
 
 
 def _wilson(report: dict[str, Any]) -> list[float]:
@@ -257,12 +289,24 @@ CLAIMS: tuple[Claim, ...] = (
         lambda r: r["results"]["goal"]["guided"]["cost_ratio"],
         lambda x: f"{x:.2f}x",
     ),
+    Claim(_PRIORS_ROW, _MAIN_EVAL, _against_inrun, _signed, verdict=_resolved),
+    Claim(_SEMANTIC_ROW, _SEMANTIC, lambda r: r["mean_success_rate"]),
+    Claim(_SEMANTIC_ROW, _SEMANTIC_EVAL, _wilson, interval),
     Claim(
-        _PRIORS_ROW,
-        _MAIN_EVAL,
-        _against_inrun,
-        lambda d: f"{points(d[0])} [{points(d[1])}, {points(d[2])}]",
-        verdict=_resolved,
+        _SEMANTIC_ROW,
+        _SEMANTIC_EVAL,
+        _against_main,
+        _signed,
+        verdict=_resolved_by(_against_main),
+    ),
+    *(
+        Claim(
+            _SEMANTIC_ROW,
+            file,
+            lambda r: r["mean_success_rate"],
+            lambda x, n=name: f"{n} {percent(x)}",
+        )
+        for name, file in _SEMANTIC_VALIDATION.items()
     ),
 )
 
