@@ -56,7 +56,7 @@ from examples.datasets.splits import METAWORLD_OFFSETS
 from examples.datasets.tokenizer import InstructionTokenizer
 from examples.harness import environment
 from examples.policies.multiview.configuration import IMAGE_VIEWS, OBJECT_GOAL_DIMS, PolicyConfig
-from examples.policies.multiview.modeling import StateProbe, resize_images
+from examples.policies.multiview.modeling import StateProbe, resize_images, small_semantic_encoder
 from examples.policies.multiview.semantic import SemanticEncoder
 from examples.train.pretrain import localisation_errors, predict_targets, train_semantic_encoder
 from examples.train.priors import release_priors
@@ -77,18 +77,8 @@ DIMS = OBJECT_GOAL_DIMS
 def build_encoder(vocab_size: int, *, stem: str = "conv") -> tuple[SemanticEncoder, StateProbe]:
     """The policy's semantic encoder at its default size (main + wrist images, the given
     stem) and a probe of the object and goal positions."""
-    cfg = PolicyConfig(semantic_stem=stem)
-    encoder = SemanticEncoder(
-        image_size=cfg.image_size,
-        patch_size=cfg.patch_size,
-        dim=cfg.semantic_dim,
-        depth=cfg.semantic_depth,
-        num_heads=cfg.semantic_heads,
-        num_images=len(IMAGE_VIEWS),
-        vocab_size=vocab_size,
-        max_text_len=cfg.max_text_len,
-        stem=stem,
-    )
+    cfg = PolicyConfig(semantic_stem=stem, vocab_size=vocab_size)
+    encoder = small_semantic_encoder(cfg)
     return encoder, StateProbe(cfg.semantic_dim, len(DIMS), num_heads=cfg.head_heads)
 
 

@@ -84,6 +84,7 @@ __all__ = [
     "StateProbe",
     "letterbox",
     "resize_images",
+    "small_semantic_encoder",
 ]
 
 LEROBOT_STATE, LEROBOT_TASK, LEROBOT_ACTION = "observation.state", "task", "action"
@@ -123,6 +124,24 @@ class StateProbe(nn.Module):
         return self.mlp(pooled[:, 0])
 
 
+def small_semantic_encoder(cfg: PolicyConfig) -> SemanticEncoder:
+    """The policy's own semantic encoder (``semantic_encoder="small"``) as ``cfg`` sizes it:
+    main and wrist images and the instruction's token ids to tokens. Pre-training builds it
+    here too (``examples.train.semantic_prior``), so that its weights load into the policy."""
+    return build_semantic_encoder(
+        "small",
+        image_size=cfg.image_size,
+        patch_size=cfg.patch_size,
+        dim=cfg.semantic_dim,
+        depth=cfg.semantic_depth,
+        num_heads=cfg.semantic_heads,
+        num_images=len(IMAGE_VIEWS),
+        vocab_size=cfg.vocab_size,
+        max_text_len=cfg.max_text_len,
+        stem=cfg.semantic_stem,
+    )
+
+
 class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
     """Images + instruction + proprioception -> action chunks (see the module docstring).
 
@@ -150,18 +169,7 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
             )
             cfg.semantic_dim = self.semantic.out_dim
         else:
-            self.semantic = build_semantic_encoder(
-                "small",
-                image_size=cfg.image_size,
-                patch_size=cfg.patch_size,
-                dim=cfg.semantic_dim,
-                depth=cfg.semantic_depth,
-                num_heads=cfg.semantic_heads,
-                num_images=len(IMAGE_VIEWS),
-                vocab_size=cfg.vocab_size,
-                max_text_len=cfg.max_text_len,
-                stem=cfg.semantic_stem,
-            )
+            self.semantic = small_semantic_encoder(cfg)
         names = _FEATURES[cfg.geometry]
         needs_tokens, needs_views = "vggt_tokens" in names, "view_latents" in names
         external_tokens = needs_tokens and cfg.geometry_backbone == "vggt"
