@@ -1,4 +1,5 @@
-"""The target readout: its error measures, its data loading, and a quick run."""
+"""The target readout: its data loading, a quick run and its arguments (its error measure,
+``examples.train.pretrain.localisation_errors``, is tested with the semantic prior's)."""
 
 import numpy as np
 import pytest
@@ -8,21 +9,6 @@ from examples.studies import target_readout as tr
 from tests.benchmarks._schema import check_document
 
 pytest.importorskip("metaworld")
-
-
-def test_errors_exact_cases():
-    g = torch.Generator().manual_seed(0)
-    truth = torch.rand(8, 6, generator=g, dtype=torch.float64)
-    exact = tr._errors(truth.clone(), truth)
-    assert exact["object"] == 0.0 and exact["goal"] == 0.0
-    blind = tr._errors(truth.mean(0).expand_as(truth), truth)
-    assert blind["object"] == pytest.approx(blind["object_blind"])
-    assert blind["goal"] == pytest.approx(blind["goal_blind"])
-    # a 3 cm offset of the goal alone, in metres in, centimetres out
-    off = truth.clone()
-    off[:, 3] += 0.03
-    moved = tr._errors(off, truth)
-    assert moved["goal"] == pytest.approx(3.0) and moved["object"] == 0.0
 
 
 def test_quick_run_and_its_frames(tmp_path):

@@ -54,6 +54,12 @@ def test_localisation_errors_are_distances_in_cm_against_the_mean_guess():
     assert shifted["object"] == pytest.approx(5.0) and shifted["goal"] == 0
     with pytest.raises(ValueError, match="truth"):
         localisation_errors(truth, truth[:, :3])
+    # the mean guess scores exactly the blind error
+    g = torch.Generator().manual_seed(0)
+    truth = torch.rand(8, 6, generator=g, dtype=torch.float64)
+    blind = localisation_errors(truth.mean(0).expand_as(truth), truth)
+    assert blind["object"] == pytest.approx(blind["object_blind"])
+    assert blind["goal"] == pytest.approx(blind["goal_blind"])
 
 
 def test_the_encoder_learns_to_locate_a_dot_and_resumes_bit_for_bit(tmp_path):
