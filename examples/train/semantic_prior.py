@@ -8,10 +8,14 @@ place here, and this command gives it what a policy trained from scratch lacks (
 layout, because its encoder never learns where a small target is): it is trained, with a
 :class:`examples.policies.multiview.modeling.StateProbe` on its tokens, to locate the scene's
 object and goal (``obs[4:7]``, ``obs[36:39]``, standardised) from the main and wrist images and
-the instruction, on every kept frame of a collection of *other* tasks (the release: the 40
-Meta-World tasks outside MT10), with the policy's shift augmentation. The encoder keeps the
-policy's width, depth and convolutional stem (``PolicyConfig.semantic_stem="conv"``, the stem
-that can locate a target of a few pixels), so that a policy loads it as it is.
+the instruction, on frames of *other* tasks (the releases: the 40 Meta-World tasks outside
+MT10), with the policy's shift augmentation. The corpus is every kept frame of a collection
+(``--data``: expert motion, few layouts), ``--layout-frames N`` rendered layouts of each task
+(:func:`render_layouts`: a reset, a few random arm steps and a render, no expert; many layouts
+are cheap, and with many the encoder cannot score by remembering each task's mean), or both.
+The encoder keeps the policy's width, depth and convolutional stem
+(``PolicyConfig.semantic_stem="conv"``, the stem that can locate a target of a few pixels), so
+that a policy loads it as it is.
 
 Held-out figures (after a float16 round trip: what a user loads) are mean errors in
 centimetres against the blind guess (the best constant), on
@@ -19,7 +23,8 @@ centimetres against the blind guess (the best constant), on
 * ``heldout_first``: the first frame of ``--heldout-layouts`` validation layouts of each task of
   ``--heldout-tasks`` (MT10 by default: tasks the corpus never held, layouts no split trains
   on), rendered with the corpus's camera rig;
-* ``corpus_first``: the corpus episodes' own first frames (how well it fits what it saw);
+* ``corpus_first``: the corpus episodes' own first frames and its rendered layout frames (how well
+  it fits what it saw);
 * ``corpus_tasks_new_layouts``: first frames of ``--corpus-layouts`` validation layouts of each
   corpus task (seen tasks, unseen layouts: whether it learnt to locate or memorised layouts).
 
@@ -32,8 +37,9 @@ module ``semantic``: float16 safetensors, ``priors.json`` with its config and SH
 card with the corpus, steps, held-out figures and the command that rebuilds it). The pipeline
 loads it with ``--semantic-from DIR``.
 
-Run: ``python -m examples.train.semantic_prior --data outputs/corpus40_e10 --run
-outputs/semantic/other40 --steps 3000 --release releases/metaworld-other40-semantic``;
+Run: ``python -m examples.train.semantic_prior --layout-frames 500 --tasks other40 --run
+outputs/semantic/layouts40 --steps 3000 --release releases/metaworld-other40-layouts-semantic``
+(or ``--data outputs/corpus40_e10`` for a collection's frames);
 ``--steps`` binds, so two runs with the same data, seed and thread count give the same weights,
 and a killed run resumes from ``RUN/state``.
 """
@@ -41,6 +47,7 @@ and a killed run resumes from ``RUN/state``.
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 import time
@@ -60,15 +67,18 @@ from examples.policies.multiview.modeling import StateProbe, resize_images, smal
 from examples.policies.multiview.semantic import SemanticEncoder
 from examples.train.pretrain import localisation_errors, predict_targets, train_semantic_encoder
 from examples.train.priors import release_priors
-from geometry.io.atomic import write_json
+from geometry.io.atomic import save_tensors, write_json
 
 __all__ = [
+    "build_corpus",
     "build_encoder",
     "build_parser",
     "collect_command",
-    "heldout_first_frames",
+    "corpus_card",
+    "layout_frames",
     "load_corpus",
     "main",
+    "render_layouts",
 ]
 
 DIMS = OBJECT_GOAL_DIMS
@@ -119,7 +129,138 @@ def load_corpus(data: Path, image_size: int, tokenizer: InstructionTokenizer) ->
     }
 
 
-def heldout_first_frames(
+def build_corpus(
+    args: argparse.Namespace, image_size: int, tokenizer: InstructionTokenizer
+) -> dict[str, Any]:
+    """The pre-training corpus of the command's arguments: every kept frame of the collection
+    ``--data`` (if given) and ``--layout-frames`` rendered train-split layouts of each task of
+    ``--tasks`` (cached under ``RUN/layout_frames``), in the keys of :func:`load_corpus` plus
+    ``layout_frames`` (how many rendered frames) and ``layout_tasks``."""
+    from examples.envs.metaworld.env import MetaWorldCameras
+    from examples.envs.metaworld.tasks import TASK_GROUPS, expand_tasks
+
+    if args.data is not None:
+        corpus = load_corpus(args.data, image_size, tokenizer)
+    else:
+        t = PolicyConfig().max_text_len
+        corpus = {
+            "images": torch.zeros(
+                0, len(IMAGE_VIEWS), 3, image_size, image_size, dtype=torch.uint8
+            ),
+            "targets": torch.zeros(0, len(DIMS), dtype=torch.float64),
+            "ids": torch.zeros(0, t, dtype=torch.int64),
+            "mask": torch.zeros(0, t, dtype=torch.bool),
+            "first": torch.zeros(0, dtype=torch.bool),
+            "tasks": [],
+            "episodes": 0,
+            "rig": MetaWorldCameras().to_dict(),
+            "frame_stride": None,
+            "layout_seeds": [],
+        }
+    layout_tasks = list(
+        expand_tasks(args.tasks) if args.tasks else corpus["tasks"] or TASK_GROUPS["other40"]
+    )
+    corpus["layout_frames"], corpus["layout_tasks"] = 0, layout_tasks if args.layout_frames else []
+    if args.layout_frames:
+        frames = layout_frames(
+            layout_tasks,
+            corpus["rig"],
+            args.layout_frames,
+            image_size,
+            tokenizer,
+            offset=METAWORLD_OFFSETS["train"],
+            arm_steps=args.arm_steps,
+            seed=args.seed,
+            phrasings="cycle",
+            workers=args.workers,
+            cache=args.run / "layout_frames",
+        )
+        for key in ("images", "targets", "ids", "mask"):
+            corpus[key] = torch.cat([corpus[key], frames[key].to(corpus[key].dtype)])
+        # a layout's one frame is its first (what ``corpus_first`` scores)
+        corpus["first"] = torch.cat(
+            [corpus["first"], torch.ones(len(frames["steps"]), dtype=torch.bool)]
+        )
+        corpus["tasks"] += [t for t in layout_tasks if t not in corpus["tasks"]]
+        corpus["layout_frames"] = len(frames["images"])
+    return corpus
+
+
+def render_layouts(
+    task: str,
+    rig: dict[str, Any],
+    layouts: int,
+    image_size: int,
+    *,
+    offset: int,
+    arm_steps: int = 0,
+    seed: int = 0,
+) -> dict[str, Tensor]:
+    """The main and wrist images ``[N, 2, 3, S, S]`` (uint8 at ``image_size``) and the object and
+    goal positions ``[N, 6]`` (metres) of ``layouts`` layouts of ``task`` from layout seed
+    ``offset``: a reset, then (``arm_steps > 0``) a random number of random arm steps in
+    ``[0, arm_steps]`` (a smoothed random walk of the hand and the gripper, seeded by ``seed``
+    and the layout seed; the object may move if the hand meets it, and the targets are read
+    after), then a render. ``steps [N]`` records each frame's number of arm steps."""
+    from examples.envs.metaworld.env import MetaWorldCameras, make_env
+
+    images, targets, steps = [], [], []
+    with make_env(task, rig=MetaWorldCameras.from_dict(rig)) as env:
+        for k in range(layouts):
+            obs = env.reset(offset + k)
+            rng = np.random.default_rng([seed, offset + k])
+            n = int(rng.integers(0, arm_steps + 1)) if arm_steps else 0
+            action = np.zeros(4)
+            for _ in range(n):
+                action = np.clip(0.7 * action + rng.normal(0.0, 0.6, 4), -1.0, 1.0)
+                obs = env.step(action).obs
+            views = env.render_views(IMAGE_VIEWS)
+            frame = [
+                torch.from_numpy(np.ascontiguousarray(views[v])).permute(2, 0, 1)
+                for v in IMAGE_VIEWS
+            ]
+            images.append(resize_images(torch.stack(frame), image_size))
+            targets.append(torch.as_tensor(obs[list(DIMS)], dtype=torch.float64))
+            steps.append(n)
+    return {
+        "images": torch.stack(images),
+        "targets": torch.stack(targets),
+        "steps": torch.tensor(steps),
+    }
+
+
+def _render_cached(args: tuple) -> dict[str, Tensor]:
+    """:func:`render_layouts` of one task, read from ``cache`` when it holds the same request
+    (written atomically after rendering, so a killed run renders only what it lacked)."""
+    cache, task, rig, layouts, image_size, offset, arm_steps, seed = args
+    request = json.dumps(
+        {
+            "task": task,
+            "rig": rig,
+            "layouts": layouts,
+            "image_size": image_size,
+            "offset": offset,
+            "arm_steps": arm_steps,
+            "seed": seed,
+        },
+        sort_keys=True,
+    )
+    path = None if cache is None else Path(cache) / f"{task}.safetensors"
+    if path is not None and path.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(path), "pt") as f:
+            if (f.metadata() or {}).get("request") == request:
+                return {k: f.get_tensor(k) for k in f.keys()}
+    out = render_layouts(
+        task, rig, layouts, image_size, offset=offset, arm_steps=arm_steps, seed=seed
+    )
+    if path is not None:
+        save_tensors(path, out, metadata={"request": request})
+    return out
+
+
+def layout_frames(
     tasks: list[str],
     rig: dict[str, Any],
     layouts: int,
@@ -127,30 +268,36 @@ def heldout_first_frames(
     tokenizer: InstructionTokenizer,
     *,
     offset: int = METAWORLD_OFFSETS["validation"],
+    arm_steps: int = 0,
+    seed: int = 0,
+    phrasings: str = "first",
+    workers: int = 1,
+    cache: Path | None = None,
 ) -> dict[str, Any]:
-    """The main and wrist images, the first instruction and the targets at the reset of
-    ``layouts`` layouts per task from seed ``offset`` (the validation split by default)."""
-    from examples.envs.metaworld.env import MetaWorldCameras, make_env
+    """:func:`render_layouts` of each of ``tasks`` (the validation split's layouts by default),
+    with each frame's instruction (``phrasings="first"``: the task's first phrasing; ``"cycle"``:
+    its phrasings in turn) and task index; ``workers`` processes render tasks in parallel, and
+    ``cache`` (a folder) keeps each task's frames."""
     from examples.envs.metaworld.tasks import task_instructions_of
 
-    images, targets, texts, task_idx = [], [], [], []
+    jobs = [(cache, task, rig, layouts, image_size, offset, arm_steps, seed) for task in tasks]
+    if workers > 1 and len(tasks) > 1:
+        from examples.workers import spawn_executor
+
+        with spawn_executor(min(workers, len(tasks))) as pool:
+            parts = list(pool.map(_render_cached, jobs))
+    else:
+        parts = [_render_cached(job) for job in jobs]
+    texts, task_idx = [], []
     for t, task in enumerate(tasks):
-        with make_env(task, rig=MetaWorldCameras.from_dict(rig)) as env:
-            for k in range(layouts):
-                obs = env.reset(offset + k)
-                views = env.render_views(IMAGE_VIEWS)
-                frame = [
-                    torch.from_numpy(np.ascontiguousarray(views[v])).permute(2, 0, 1)
-                    for v in IMAGE_VIEWS
-                ]
-                images.append(resize_images(torch.stack(frame), image_size))
-                targets.append(torch.as_tensor(obs[list(DIMS)], dtype=torch.float64))
-                texts.append(task_instructions_of(task)[0])
-                task_idx.append(t)
+        said = task_instructions_of(task)
+        texts += [said[k % len(said)] if phrasings == "cycle" else said[0] for k in range(layouts)]
+        task_idx += [t] * layouts
     ids, mask = tokenizer.encode(texts, PolicyConfig().max_text_len)
     return {
-        "images": torch.stack(images),
-        "targets": torch.stack(targets),
+        "images": torch.cat([p["images"] for p in parts]),
+        "targets": torch.cat([p["targets"] for p in parts]),
+        "steps": torch.cat([p["steps"] for p in parts]),
         "ids": ids,
         "mask": mask,
         "task": torch.tensor(task_idx),
@@ -184,6 +331,29 @@ def collect_command(data: Path, corpus: dict[str, Any]) -> str:
     )
 
 
+def corpus_card(args: argparse.Namespace, corpus: dict[str, Any], image_size: int) -> str:
+    """The model card's description of the corpus."""
+    parts = []
+    if args.data is not None:
+        seeds = corpus["layout_seeds"]
+        parts.append(
+            f"{args.data}: {corpus['episodes']} scripted-expert episodes on layout seeds "
+            f"{seeds[0]}-{seeds[-1]} (one frame in {corpus['frame_stride']} steps)"
+        )
+    if corpus["layout_frames"]:
+        parts.append(
+            f"{args.layout_frames} rendered layouts of each of {len(corpus['layout_tasks'])} "
+            f"tasks (train-split seeds {METAWORLD_OFFSETS['train']}-"
+            f"{METAWORLD_OFFSETS['train'] + args.layout_frames - 1}; a reset, 0-{args.arm_steps} "
+            "random arm steps, a render)"
+        )
+    return (
+        f"{'; '.join(parts)}: {len(corpus['images'])} frames of {len(corpus['tasks'])} tasks, "
+        f"main and wrist cameras rendered at {corpus['rig']['image_size']} px and read at "
+        f"{image_size}; targets obs[4:7] and obs[36:39]. No frame of a held-out task."
+    )
+
+
 def _per_task(est: Tensor, frames: dict[str, Any], tasks: list[str]) -> dict[str, dict]:
     """Localisation errors of each task's frames (its blind guess: that task's own mean)."""
     pick = frames["task"]
@@ -210,7 +380,28 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     add = ap.add_argument
-    add("--data", type=Path, required=True, help="the corpus: a collection folder (required)")
+    add(
+        "--data",
+        type=Path,
+        default=None,
+        help="a collection folder whose every kept frame joins the corpus (expert motion)",
+    )
+    add(
+        "--tasks",
+        nargs="+",
+        default=None,
+        help="tasks of the --layout-frames (default: the collection's, else other40)",
+    )
+    add(
+        "--layout-frames",
+        type=int,
+        default=0,
+        help="also render this many train-split layouts of each task (a reset, random arm "
+        "steps, a render): many layouts a task, so that the encoder cannot learn the task's "
+        "mean instead of the target",
+    )
+    add("--arm-steps", type=int, default=30, help="at most this many random arm steps a layout")
+    add("--workers", type=int, default=2, help="processes that render the layout frames")
     add("--run", type=Path, required=True, help="run folder: state, results.json (required)")
     add("--steps", type=int, default=3000, help="training steps")
     add("--batch-size", type=int, default=32, help="frames per step")
@@ -242,25 +433,29 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     ap = build_parser()
     args = ap.parse_args(argv)
-    for flag in ("steps", "batch_size", "heldout_layouts", "threads"):
+    for flag in ("steps", "batch_size", "heldout_layouts", "threads", "workers"):
         if getattr(args, flag) < 1:
             ap.error(f"--{flag.replace('_', '-')} must be >= 1; got {getattr(args, flag)}")
-    if args.corpus_layouts < 0:
-        ap.error(f"--corpus-layouts must be >= 0; got {args.corpus_layouts}")
-    if not (args.data / "manifest.json").is_file():
+    for flag in ("corpus_layouts", "layout_frames", "arm_steps"):
+        if getattr(args, flag) < 0:
+            ap.error(f"--{flag.replace('_', '-')} must be >= 0; got {getattr(args, flag)}")
+    if args.data is None and not args.layout_frames:
+        ap.error("give a corpus: --data (a collection folder), --layout-frames N, or both")
+    if args.data is not None and not (args.data / "manifest.json").is_file():
         ap.error(f"--data {args.data}: no manifest.json (a collection folder)")
     held_tasks = list(args.heldout_tasks or TASKS_MT10)
     torch.set_num_threads(args.threads)
     tok = InstructionTokenizer()
     t0 = time.perf_counter()
     image_size = PolicyConfig().image_size
-    corpus = load_corpus(args.data, image_size, tok)
+    corpus = build_corpus(args, image_size, tok)
     overlap = sorted(set(held_tasks) & set(corpus["tasks"]))
     if overlap:
         ap.error(f"--heldout-tasks {overlap} are in the corpus; held-out frames must be unseen")
     print(
-        f"[semantic] corpus {args.data}: {len(corpus['images'])} frames of {corpus['episodes']} "
-        f"episodes, {len(corpus['tasks'])} tasks ({time.perf_counter() - t0:.0f} s)",
+        f"[semantic] corpus: {len(corpus['images'])} frames ({corpus['episodes']} episodes, "
+        f"{corpus['layout_frames']} layout frames), {len(corpus['tasks'])} tasks "
+        f"({time.perf_counter() - t0:.0f} s)",
         flush=True,
     )
     mean = corpus["targets"].mean(0)
@@ -284,13 +479,20 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     print(f"[semantic] trained: {info}", flush=True)
     _round_trip(encoder), _round_trip(probe)
-    held = heldout_first_frames(held_tasks, corpus["rig"], args.heldout_layouts, image_size, tok)
+    held = layout_frames(
+        held_tasks, corpus["rig"], args.heldout_layouts, image_size, tok, workers=args.workers
+    )
     est = _estimate(encoder, probe, held, mean, std)
     per_task = _per_task(est, held, held_tasks)
     new_layouts = None
     if args.corpus_layouts:
-        frames = heldout_first_frames(
-            corpus["tasks"], corpus["rig"], args.corpus_layouts, image_size, tok
+        frames = layout_frames(
+            corpus["tasks"],
+            corpus["rig"],
+            args.corpus_layouts,
+            image_size,
+            tok,
+            workers=args.workers,
         )
         found = _estimate(encoder, probe, frames, mean, std)
         new_layouts = {
@@ -309,9 +511,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
         "environment": environment(),
         "corpus": {
-            "data": str(args.data),
+            "data": None if args.data is None else str(args.data),
             "frames": len(corpus["images"]),
             "episodes": corpus["episodes"],
+            "layout_frames": corpus["layout_frames"],
+            "layout_tasks": corpus["layout_tasks"],
             "tasks": corpus["tasks"],
             "frame_stride": corpus["frame_stride"],
         },
@@ -350,7 +554,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     if args.release is not None:
         pt = results["heldout_first"]["per_task_mean_of"]
-        seeds = corpus["layout_seeds"]
         holder = nn.Module()
         holder.semantic = encoder
         card = {
@@ -362,13 +565,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "it with --semantic-from (the policy's semantic_stem must be "
                 f"{args.stem!r}); the probe used in pre-training is not released."
             ),
-            "corpus": (
-                f"{args.data}: {corpus['episodes']} scripted-expert episodes of "
-                f"{len(corpus['tasks'])} tasks on layout seeds {seeds[0]}-{seeds[-1]} "
-                f"({len(corpus['images'])} frames, one in {corpus['frame_stride']} steps, main "
-                f"and wrist cameras rendered at {corpus['rig']['image_size']} px and read at "
-                f"{image_size}); targets obs[4:7] and obs[36:39]. No frame of a held-out task."
-            ),
+            "corpus": corpus_card(args, corpus, image_size),
             "for_tasks": held_tasks,
             "corpus_tasks": corpus["tasks"],
             "steps": {"semantic": info["steps"]},
@@ -400,7 +597,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     }
                 ),
             },
-            "command": f"{collect_command(args.data, corpus)} && {shlex.join(results['command'])}",
+            "command": " && ".join(
+                ([] if args.data is None else [collect_command(args.data, corpus)])
+                + [shlex.join(results["command"])]
+            ),
             "training": {k: v for k, v in info.items() if k != "seconds"},
         }
         release_priors(holder, args.release, card=card, names=("semantic",))

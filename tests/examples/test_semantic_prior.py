@@ -255,3 +255,52 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
     with pytest.raises(SystemExit):
         main([*argv[:-2], "--heldout-tasks", "button-press-wall"])
     assert "are in the corpus" in capsys.readouterr().err
+
+
+def test_rendered_layouts_repeat_their_seeds_and_the_cache_answers_only_its_request(
+    tmp_path, monkeypatch
+):
+    """The same layout seeds and arm seed give the same frames; no arm steps leave the hand at
+    its reset; a cached task is read back, and a different request renders again."""
+    from examples.envs.metaworld.env import MetaWorldCameras, make_env
+    from examples.train import semantic_prior as sp
+
+    rig = MetaWorldCameras(image_size=32).to_dict()
+    a = sp.render_layouts("push-wall", rig, 3, 32, offset=7, arm_steps=12, seed=1)
+    b = sp.render_layouts("push-wall", rig, 3, 32, offset=7, arm_steps=12, seed=1)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert a["images"].shape == (3, 2, 3, 32, 32) and a["images"].dtype == torch.uint8
+    assert ((a["steps"] >= 0) & (a["steps"] <= 12)).all() and (a["steps"] > 0).any()
+    still = sp.render_layouts("push-wall", rig, 2, 32, offset=7, arm_steps=0)
+    assert (still["steps"] == 0).all()
+    with make_env("push-wall", rig=MetaWorldCameras(image_size=32)) as env:
+        obs = env.reset(8)
+    assert torch.equal(still["targets"][1], torch.as_tensor(obs[[4, 5, 6, 36, 37, 38]]))
+
+    job = (tmp_path, "push-wall", rig, 2, 32, 7, 0, 0)
+    first = sp._render_cached(job)
+    monkeypatch.setattr(sp, "render_layouts", lambda *a, **k: pytest.fail("rendered again"))
+    again = sp._render_cached(job)
+    assert all(torch.equal(first[k], again[k]) for k in first)
+    monkeypatch.setattr(sp, "render_layouts", lambda *a, **k: {"steps": torch.ones(1)})
+    assert sp._render_cached((tmp_path, "push-wall", rig, 2, 32, 7, 5, 0))["steps"].tolist() == [1]
+
+
+def test_a_corpus_of_rendered_layouts_alone_pre_trains_and_releases(tmp_path, capsys):
+    """Without a collection the corpus is rendered layouts of the named tasks; the card's
+    rebuild command is the one command, and a command without any corpus is refused."""
+    from examples.train.semantic_prior import main
+
+    out = tmp_path / "release"
+    argv = ["--run", str(tmp_path / "run"), "--steps", "2", "--batch-size", "4"]
+    argv += ["--layout-frames", "2", "--tasks", "reach-wall", "--workers", "1"]
+    argv += ["--heldout-tasks", "reach", "--heldout-layouts", "1", "--corpus-layouts", "0"]
+    results = main([*argv, "--release", str(out)])
+    assert results["corpus"]["layout_frames"] == 2 and results["corpus"]["data"] is None
+    assert results["corpus"]["tasks"] == ["reach-wall"] and results["corpus"]["episodes"] == 0
+    card = json.loads((out / PRIORS_JSON).read_text())["card"]
+    assert card["command"].startswith("python -m examples.train.semantic_prior --run")
+    assert "2 rendered layouts of each of 1 tasks" in card["corpus"]
+    with pytest.raises(SystemExit):
+        main(["--run", str(tmp_path / "r2")])
+    assert "give a corpus" in capsys.readouterr().err
