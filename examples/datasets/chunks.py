@@ -45,6 +45,7 @@ __all__ = [
     "load_stats",
     "proprio_width",
     "save_stats",
+    "step_state",
     "task_instructions",
 ]
 
@@ -101,10 +102,29 @@ def _summary(x: np.ndarray) -> dict[str, list[float]]:
     }
 
 
+def step_state(state: Any, width: int, oracle_dims: Sequence[int] = ()) -> Any:
+    """One step's proprio from the privileged ``state [T, S]``: ``state[:, :width]`` followed by
+    ``state[:, oracle_dims]`` (:attr:`examples.policies.multiview.configuration.PolicyConfig.
+    oracle_state_dims`, an oracle; none by default)."""
+    bad = [i for i in oracle_dims if not 0 <= i < state.shape[-1]]
+    if bad:
+        raise ValueError(f"oracle_dims must index the {state.shape[-1]}-d state; got {bad}")
+    if not len(oracle_dims):
+        return state[:, :width]
+    parts = [state[:, :width], state[:, list(oracle_dims)]]
+    if isinstance(state, np.ndarray):
+        return np.concatenate(parts, axis=-1)
+    return torch.cat(parts, dim=-1)
+
+
 def compute_stats(
-    manifest_dir: str | os.PathLike, *, episodes: Sequence[int] | None = None
+    manifest_dir: str | os.PathLike,
+    *,
+    episodes: Sequence[int] | None = None,
+    oracle_dims: Sequence[int] = (),
 ) -> dict[str, Any]:
-    """Per-dimension statistics of ``action [A]``, proprio ``state[:, :P]`` and the whole
+    """Per-dimension statistics of ``action [A]``, proprio ``state[:, :P]`` (then
+    ``state[:, oracle_dims]``, :func:`step_state`) and the whole
     privileged ``state [S]`` over all steps (Meta-World: ``A = P = 4``, ``S = 39``; ``P`` is
     :func:`proprio_width`). The ``state`` entry standardises the targets of
     :attr:`examples.policies.multiview.configuration.PolicyConfig.aux_state_dims`.
@@ -112,6 +132,7 @@ def compute_stats(
     Args:
         manifest_dir: the collection folder.
         episodes: manifest episode indices to use (e.g. the training split); default all.
+        oracle_dims: state indices appended to the proprio (an oracle; none by default).
 
     Returns:
         ``{"action": {"q01", "q99", "mean", "std", "min", "max": [A] lists}, "proprio": {...},
@@ -129,7 +150,7 @@ def compute_stats(
     return {
         "format_version": STATS_VERSION,
         "action": _summary(action),
-        "proprio": _summary(state[:, :width]),
+        "proprio": _summary(step_state(state, width, oracle_dims)),
         "state": _summary(state),
         "num_steps": len(action),
         "num_episodes": len(actions),
@@ -235,6 +256,8 @@ class ChunkDataset(Dataset):
         image_size: resize images (bilinear, antialiased, back to uint8) and depth (nearest, so
             no foreground/background mixing) to this side; default the stored size.
         clip: clip normalised actions and proprio to ``[-1, 1]`` (see :class:`Normalizer`).
+        oracle_dims: state indices appended to each step's proprio (:func:`step_state`: an
+            oracle outside the paper's setting; none by default).
 
     Each item is a dict: ``images: {view: uint8 [3, H, W]}``, ``depth: float32 [1, H, W]`` (if
     requested), ``proprio: float32 [P | 2P]`` normalised, ``actions: float32 [L, A]``
@@ -257,6 +280,7 @@ class ChunkDataset(Dataset):
         episodes: Sequence[int] | None = None,
         image_size: int | None = None,
         clip: bool = True,
+        oracle_dims: Sequence[int] = (),
     ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1; got {horizon}")
@@ -281,8 +305,14 @@ class ChunkDataset(Dataset):
             path = self.root / STATS_NAME
             stats = (
                 load_stats(path)
-                if path.exists()
-                else compute_stats(self.root, episodes=self.episode_ids)
+                if path.exists() and not len(oracle_dims)  # stored stats: obs[:P] only
+                else compute_stats(self.root, episodes=self.episode_ids, oracle_dims=oracle_dims)
+            )
+        want = self.proprio_width + len(oracle_dims)
+        if len(stats["proprio"]["q01"]) != want:
+            raise ValueError(
+                f"stats['proprio'] has {len(stats['proprio']['q01'])} dims; the proprio has "
+                f"{want} ({self.proprio_width} + {len(oracle_dims)} oracle_dims)"
             )
         self.stats = stats
         self.normalizer = Normalizer(stats, clip=clip)
@@ -301,7 +331,7 @@ class ChunkDataset(Dataset):
                 state = f.get_tensor("state")
                 action = f.get_tensor("action")
                 frames = f.get_tensor("frame_index")
-            prop = state[:, : self.proprio_width]
+            prop = step_state(state, self.proprio_width, oracle_dims)
             if proprio_history:
                 prev = torch.cat([prop[:1], prop[:-1]])
                 prop = torch.cat([prop, prev], dim=-1)

@@ -146,7 +146,9 @@ def rollout(
                         frames.append(views["main"])
                     if policy.needs_observation:
                         calls += 1
-                        state = proprio(obs, prev if history else None)
+                        state = proprio(
+                            obs, prev if history else None, policy.cfg.oracle_state_dims
+                        )
                         batch = obs_batch(policy, views, state, normalizer, ids, mask, phrase)
                         batch = to_device(batch, device)
                         batch["generator"] = generator
@@ -394,6 +396,8 @@ def evaluate(
         "max_steps": max_steps,
         "workers": workers,
         "num_inference_steps": policy.cfg.num_inference_steps,
+        # an oracle's privileged inputs (PolicyConfig.oracle_state_dims); [] in the paper's setting
+        "oracle_state_dims": list(policy.cfg.oracle_state_dims),
         "perturbation": None
         if perturbation is None
         else {"family": perturbation.family, "severity": perturbation.severity},
@@ -466,6 +470,7 @@ def heldout_action_error(
         horizon=cfg.horizon,
         stats=cfg.stats,
         proprio_history=cfg.proprio_history,
+        oracle_dims=cfg.oracle_state_dims,
         clip=False,
     )
     tokenizer = InstructionTokenizer.from_config(cfg.tokenizer)

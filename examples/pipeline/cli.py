@@ -38,7 +38,7 @@ from examples.policies.multiview.backbones import (
     check_backbone_options,
     resolve_weights,
 )
-from examples.policies.multiview.configuration import FUSERS, OBJECT_GOAL_DIMS
+from examples.policies.multiview.configuration import FUSERS, FUSION_VARIANTS, OBJECT_GOAL_DIMS
 from examples.train.priors import is_release
 from examples.train.trainer import TrainConfig
 from geometry.io.atomic import read_json
@@ -137,11 +137,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add("--fuser", default="g3t", choices=FUSERS, help="G3T or an ablation fuser (g3t.BASELINES)")
     add(
+        "--fusion-variant",
+        default="paper",
+        choices=FUSION_VARIANTS,
+        help="the semantic-spatial fusion (PolicyConfig.fusion_variant): the paper's "
+        "cross-attention, whose output holds spatial tokens only, or beyond the paper a residual "
+        "block that passes the semantic tokens (and so the instruction) through",
+    )
+    add(
         "--aux-state",
         action="store_true",
         help="beyond the paper: also learn to predict the object's and the goal's positions "
         "from the fused context (an auxiliary training loss, PolicyConfig.aux_state_dims; "
         "acting reads the same inputs)",
+    )
+    add(
+        "--oracle-state",
+        action="store_true",
+        help="an oracle outside the paper's setting: the policy also reads the object's and the "
+        "goal's true positions as proprioception (PolicyConfig.oracle_state_dims), the upper "
+        "bound for what locating them in the images can give",
     )
     add(
         "--semantic-stem",
@@ -345,6 +360,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     overrides = {"geometry": args.geometry, "prediction": args.prediction}
     overrides |= {"view_source": args.view_source, "fuser": args.fuser, "seed": args.seed}
+    overrides["fusion_variant"] = args.fusion_variant
     overrides["freeze_semantic"] = args.freeze_semantic
     for name in ("view_path", "view_options", "geometry_backbone", "geometry_path"):
         overrides[name] = getattr(args, name)
@@ -352,6 +368,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     overrides["realtime_max_delay"] = args.realtime_max_delay
     # always passed, so that a run prepared with the option is not reused without it
     overrides["aux_state_dims"] = list(OBJECT_GOAL_DIMS) if args.aux_state else []
+    overrides["oracle_state_dims"] = list(OBJECT_GOAL_DIMS) if args.oracle_state else []
     budgets = pretrain_budgets(args)
     budgets["frozen_from"] = args.frozen_from
     budgets["semantic_from"] = args.semantic_from

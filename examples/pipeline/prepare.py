@@ -126,9 +126,10 @@ def prepare(
             f"{data}: none of its {len(manifest['episodes'])} demonstrations succeeded; "
             "behaviour cloning trains on successful ones only"
         )
-    stats = compute_stats(data, episodes=good)
-    tokenizer = InstructionTokenizer.for_collection(manifest)
     options = dict(overrides or {})
+    oracle = tuple(options.get("oracle_state_dims", ()))  # an oracle reads them as proprio
+    stats = compute_stats(data, episodes=good, oracle_dims=oracle)
+    tokenizer = InstructionTokenizer.for_collection(manifest)
     # the action and proprio widths are the data's (Meta-World: 4 and 4)
     history = bool(options.get("proprio_history", False))
     options.setdefault("action_dim", len(stats["action"]["q01"]))
@@ -171,6 +172,7 @@ def prepare(
         include_depth=needs_depth,
         stats=stats,
         proprio_history=cfg.proprio_history,
+        oracle_dims=cfg.oracle_state_dims,
         episodes=good,
         clip=False,  # q01/q99 clipping would cut real end-effector positions
     )

@@ -14,6 +14,11 @@ the simulator, renders what the policy reads and measures
   than one action for every layout (a policy blind to the layout), negative = worse;
 * ``action_spread``: the policy's spread of first actions across layouts over the expert's
   (RMS about the mean), 0 = the same action everywhere;
+* with ``--told TASK ...``, whether it reads the instruction: its first action at the same
+  layout when given each named task's instruction instead (``instruction_shift``: the RMS over
+  layouts of its change, xyz) beside how much that task's expert's first action differs from
+  the own task's expert at that layout (``expert_shift``: what the change should be where the
+  scenes are alike, as in reach, push and pick-place, which share their layouts);
 * for a policy trained with the auxiliary state probe (``PolicyConfig.aux_state_dims`` =
   Meta-World's object and goal xyz): the probe's object and goal error in metres on the first
   frame, beside ``blind``, the error of the best constant guess (the mean over these layouts).
@@ -58,12 +63,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--tasks", nargs="+", default=list(TASKS_MT10))
     ap.add_argument("--layouts", type=int, default=20, help="training and unseen layouts each")
+    ap.add_argument(
+        "--told",
+        nargs="*",
+        default=[],
+        metavar="TASK",
+        help="also give each task's scenes these tasks' instructions (MT10 tasks)",
+    )
     return ap
 
 
 #: below this RMS spread (env action units) the expert's first action does not depend on the
 #: layout (it is saturated or fixed), and the measures relative to it are not defined
 MIN_EXPERT_SPREAD = 1e-3
+
+
+def _rms(d: np.ndarray) -> float:
+    """The RMS length of the rows of ``d [N, D]``."""
+    return float(np.sqrt((d**2).sum(-1).mean()))
 
 
 def _spread(a: np.ndarray) -> float:
@@ -91,9 +108,11 @@ def action_measures(policy: np.ndarray, expert: np.ndarray) -> dict[str, float]:
 
 
 @torch.no_grad()
-def first_looks(policy, task: str, seeds: list[int]) -> dict[str, Any]:
-    """The policy's and the expert's first actions (xyz, in the env's units) and, for a
-    policy with the object-and-goal probe, its first-frame estimate and the truth."""
+def first_looks(policy, task: str, seeds: list[int], told: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The policy's and the expert's first actions (xyz, in the env's units), for each task of
+    ``told`` the policy's first action given that task's instruction and that task's expert's
+    action on the same observation, and, for a policy with the object-and-goal probe, its
+    first-frame estimate and the truth."""
     from examples.datasets.chunks import Normalizer
     from examples.datasets.tokenizer import InstructionTokenizer
     from examples.envs.metaworld.tasks import INSTRUCTIONS
@@ -102,27 +121,39 @@ def first_looks(policy, task: str, seeds: list[int]) -> dict[str, Any]:
     cfg = policy.cfg
     normalizer = Normalizer(cfg.stats, clip=False)
     tokenizer = InstructionTokenizer.from_config(cfg.tokenizer)
-    phrase = INSTRUCTIONS[task][0]
-    ids, mask = tokenizer.encode([phrase], cfg.max_text_len)
     probe = policy.aux_head is not None and tuple(cfg.aux_state_dims) == OBJECT_GOAL_DIMS
-    expert = expert_for(task)
+    phrase = INSTRUCTIONS[task][0]
+    told_acts: dict[str, list] = {t: [] for t in told}
+    told_experts: dict[str, list] = {t: [] for t in told}
+    experts_of = {t: expert_for(t) for t in {task, *told}}
     acts, experts, est, truth = [], [], [], []
+
+    def first_action(views, state, said: str) -> np.ndarray:
+        ids, mask = tokenizer.encode([said], cfg.max_text_len)
+        batch = obs_batch(policy, views, state, normalizer, ids, mask, said)
+        batch["generator"] = torch.Generator().manual_seed(0)  # as rollout's first chunk
+        policy.reset()
+        action = policy.select_action(batch)[0]
+        return normalizer.unnormalize_action(action).clamp(-1, 1).numpy()[:3], batch
+
     with make_env(task, rig=MetaWorldCameras.from_dict(cfg.rig)) as env:
         for seed in seeds:
             obs = env.reset(seed)
             views = env.render_views(policy.required_views)
-            state = proprio(obs, obs if cfg.proprio_history else None)
-            batch = obs_batch(policy, views, state, normalizer, ids, mask, phrase)
-            batch["generator"] = torch.Generator().manual_seed(0)  # as rollout's first chunk
-            policy.reset()
-            action = policy.select_action(batch)[0]
-            action = normalizer.unnormalize_action(action).clamp(-1, 1).numpy()
-            acts.append(action[:3])
-            experts.append(np.clip(expert.get_action(obs), -1, 1)[:3])
+            state = proprio(obs, obs if cfg.proprio_history else None, cfg.oracle_state_dims)
+            action, batch = first_action(views, state, phrase)
+            acts.append(action)
+            experts.append(np.clip(experts_of[task].get_action(obs), -1, 1)[:3])
+            for t in told:
+                told_acts[t].append(first_action(views, state, INSTRUCTIONS[t][0])[0])
+                told_experts[t].append(np.clip(experts_of[t].get_action(obs), -1, 1)[:3])
             if probe:
                 est.append(policy.predict_state(batch)[0].double().numpy())
                 truth.append(np.concatenate([obs[4:7], obs[36:39]]).astype(np.float64))
     out = {"seeds": seeds, "policy": np.stack(acts), "expert": np.stack(experts)}
+    out["told"] = {
+        t: {"policy": np.stack(told_acts[t]), "expert": np.stack(told_experts[t])} for t in told
+    }
     if probe:
         out["probe"], out["truth"] = np.stack(est), np.stack(truth)
     return out
@@ -136,6 +167,14 @@ def summarise(looks: dict[str, Any]) -> dict[str, Any]:
         **action_measures(pol, exp),
         "policy_first_actions": pol.tolist(),
         "expert_first_actions": exp.tolist(),
+        "told": {
+            t: {
+                "instruction_shift": _rms(r["policy"] - pol),
+                "expert_shift": _rms(r["expert"] - exp),
+                "policy_first_actions": r["policy"].tolist(),
+            }
+            for t, r in looks.get("told", {}).items()
+        },
     }
     if "probe" in looks:
         err = (looks["probe"] - looks["truth"]).reshape(-1, 2, 3)
@@ -146,12 +185,16 @@ def summarise(looks: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def measure(policy_dir: Path, task: str, layouts: int) -> dict[str, Any]:
+def measure(
+    policy_dir: Path, task: str, layouts: int, told: tuple[str, ...] = ()
+) -> dict[str, Any]:
     from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
     policy = MultiViewVLAPolicy.from_pretrained(policy_dir).eval()
     return {
-        split: summarise(first_looks(policy, task, list(range(offset, offset + layouts))))
+        split: summarise(
+            first_looks(policy, task, list(range(offset, offset + layouts)), told=told)
+        )
         for split, offset in (("train", TRAIN_OFFSET), ("unseen", UNSEEN_OFFSET))
     }
 
@@ -193,6 +236,24 @@ def format_table(results: dict[str, Any]) -> str:
         "obs[4:7] / obs[36:39]; blind: the best constant guess. Train: the demonstrations'",
         "layouts (seeds 0-), unseen: the evaluation's (seeds 100000-).",
     ]
+    told = [
+        [name, task, t, *(f"{r[s]['told'][t]['instruction_shift']:.3f} / "
+                          f"{r[s]['told'][t]['expert_shift']:.3f}" for s in ("train", "unseen"))]
+        for name, tasks in results["policies"].items()
+        for task, r in tasks.items()
+        for t in r["train"].get("told", {})
+        if t != task
+    ]  # fmt: skip
+    if told:
+        head = ["policy", "scene", "told"]
+        head += [f"policy / expert shift ({s})" for s in ("train", "unseen")]
+        lines += ["", markdown_table(head, told)]
+        lines += [
+            "",
+            "Shift: the RMS change of the first action (xyz) when the scene's instruction is",
+            "replaced by the told task's (policy), against the told task's expert's first action",
+            "minus the scene task's expert's at the same layout (expert).",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -272,6 +333,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise ValueError(f"--layouts must be >= 2 (a spread across layouts); got {args.layouts}")
     for task in args.tasks:
         check_task(task)
+    told = tuple(check_task(t) for t in args.told)
+    unknown = [t for t in told if t not in TASKS_MT10]
+    if unknown:
+        raise ValueError(f"--told takes MT10 tasks (their instructions); got {unknown}")
     policies = _parse_policies(args.policy)
     if not policies:
         raise ValueError("--policy: give at least one NAME=DIR")
@@ -282,8 +347,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             task: unit(
                 args.out,
                 f"{name}_{task}",
-                {"policy": str(folder), "weights": weights, "task": task, "layouts": args.layouts},
-                lambda folder=folder, task=task: measure(folder, task, args.layouts),
+                {"policy": str(folder), "weights": weights, "task": task, "layouts": args.layouts}
+                | ({"told": told} if told else {}),
+                lambda folder=folder, task=task: measure(folder, task, args.layouts, told),
             )
             for task in args.tasks
         }

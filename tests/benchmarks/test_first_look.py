@@ -3,6 +3,7 @@ one a rollout takes."""
 
 import numpy as np
 import pytest
+import torch
 
 from examples.studies import first_look as fl
 from tests.benchmarks._schema import check_document
@@ -90,3 +91,24 @@ def test_bad_policy_arguments(tmp_path):
         fl.main(["--policy", f"x={tmp_path}", "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="--layouts must be >= 2"):
         fl.main(["--policy", f"x={tmp_path}", "--layouts", "1", "--out", str(tmp_path)])
+
+
+def test_told_instructions_shift_the_first_action_only_when_read(tmp_path):
+    """Its own instruction shifts nothing; a residual-fusion policy moves with another task's
+    instruction; the told expert's shift is that expert's first action minus the scene's."""
+    from examples.policies.multiview.modeling import MultiViewVLAPolicy
+
+    path = fl.quick_policy(tmp_path, fusion_variant="residual")
+    policy = MultiViewVLAPolicy.from_pretrained(path).eval()
+    torch.manual_seed(0)
+    with torch.no_grad():  # away from the zero-initialised output layers
+        for p in policy.parameters():
+            p.add_(torch.randn_like(p) * 0.2)
+    looks = fl.first_looks(policy, "reach", [3, 4], told=("reach", "pick-place"))
+    r = fl.summarise(looks)["told"]
+    assert r["reach"]["instruction_shift"] == 0.0 and r["reach"]["expert_shift"] == 0.0
+    assert r["pick-place"]["instruction_shift"] > 0
+    want = np.sqrt(((looks["told"]["pick-place"]["expert"] - looks["expert"]) ** 2).sum(-1).mean())
+    assert r["pick-place"]["expert_shift"] == pytest.approx(want) and want > 0
+    with pytest.raises(ValueError, match="--told takes MT10 tasks"):
+        fl.main(["--policy", f"x={path}", "--told", "reach-wall", "--out", str(tmp_path)])

@@ -300,6 +300,27 @@ def test_proprio_is_the_robot_state_only():
         proprio(obs[:18])
 
 
+def test_an_oracle_reads_the_named_state_after_each_steps_robot_state(collection):
+    """``oracle_dims`` appends ``obs[dims]`` to each step's ``obs[:4]``, in the dataset as in
+    the environment's ``proprio``; its statistics cover the wider proprio."""
+    obs = np.arange(39, dtype=np.float32)
+    dims = (4, 5, 6, 36, 37, 38)
+    np.testing.assert_array_equal(proprio(obs, oracle_dims=dims), obs[[0, 1, 2, 3, *dims]])
+    both = proprio(torch.from_numpy(obs), torch.from_numpy(obs + 100), dims)
+    assert both.tolist() == [*obs[[0, 1, 2, 3, *dims]], *(obs + 100)[[0, 1, 2, 3, *dims]]]
+    with pytest.raises(ValueError, match="oracle_dims must index the 39-d"):
+        proprio(obs, oracle_dims=(39,))
+    root, _ = collection
+    ds = ChunkDataset(root, horizon=2, oracle_dims=dims, clip=False)
+    assert len(ds.stats["proprio"]["q01"]) == 10
+    item = ds[3]
+    raw = ds.normalizer.unnormalize_proprio(item["proprio"])
+    want = proprio(item["state"].double().numpy(), oracle_dims=dims)
+    np.testing.assert_allclose(raw.numpy(), want, atol=1e-5)
+    with pytest.raises(ValueError, match=r"stats\['proprio'\] has 4 dims; the proprio has 10"):
+        ChunkDataset(root, horizon=2, oracle_dims=dims, stats=compute_stats(root))
+
+
 def test_tokenizer_round_trip_padding_and_config():
     tok = InstructionTokenizer()
     texts = [p for ps in INSTRUCTIONS.values() for p in ps]

@@ -6,7 +6,7 @@ from dataclasses import asdict
 import pytest
 import torch
 
-from examples.policies.multiview.configuration import PolicyConfig
+from examples.policies.multiview.configuration import FUSION_VARIANTS, PolicyConfig
 from examples.policies.multiview.modeling import MultiViewVLAPolicy
 
 from ._tiny import TINY, dataset_items, tiny_batch, tiny_policy
@@ -175,6 +175,44 @@ def test_proprio_history_is_an_explicit_validated_field():
         PolicyConfig(proprio_dim=8, proprio_history=1)
 
 
+def test_the_residual_fusion_passes_the_semantic_tokens_and_so_the_instruction_through():
+    """With the fusion's output projection at zero, the paper's fusion gives zero context (the
+    head would read nothing of the instruction) and the residual one the semantic tokens
+    exactly; with its trained weights, another instruction moves the residual context by the
+    semantic tokens' change."""
+    batch = tiny_batch(tiny_policy())
+    other = dict(batch, instruction_ids=batch["instruction_ids"].flip(1))
+    for variant in FUSION_VARIANTS:
+        policy = tiny_policy(fusion_variant=variant).eval()
+        assert policy.config["fusion_variant"] == variant
+        with torch.no_grad():
+            out = policy.fusion.attn.to_out
+            out.weight.zero_(), out.bias.zero_()
+            context, mask = policy.fused_context(batch)
+            stacked = torch.stack([batch["images"][n] for n in ("main", "wrist")], dim=1)
+            sem, sem_mask = policy.semantic(
+                stacked, batch["instruction_ids"], batch["instruction_mask"]
+            )
+        assert torch.equal(mask, sem_mask)
+        want = sem * sem_mask[..., None] if variant == "residual" else torch.zeros_like(sem)
+        torch.testing.assert_close(context, want, rtol=0, atol=0)
+        with torch.no_grad():
+            moved = (policy.fused_context(other)[0] - context).abs().amax()
+        assert (moved > 0) == (variant == "residual")
+    with pytest.raises(ValueError, match=r"fusion_variant must be one of.*'gated'"):
+        PolicyConfig(fusion_variant="gated")
+
+
+def test_oracle_state_dims_are_validated_and_survive_json():
+    cfg = PolicyConfig(proprio_dim=10, oracle_state_dims=[4, 5, 6, 36, 37, 38])
+    assert cfg.oracle_state_dims == (4, 5, 6, 36, 37, 38)
+    assert PolicyConfig.from_dict(json.loads(json.dumps(asdict(cfg)))) == cfg
+    assert PolicyConfig().oracle_state_dims == ()  # the paper's inputs by default
+    for bad, why in (((4, 4), "distinct"), ((-1,), "non-negative"), ((True,), "non-negative")):
+        with pytest.raises(ValueError, match=f"oracle_state_dims must be.*{why}"):
+            PolicyConfig(proprio_dim=10, oracle_state_dims=bad)
+
+
 def _rewrite_saved_config(directory, edit):
     path = directory / "config.json"
     meta = json.loads(path.read_text())
@@ -207,7 +245,7 @@ def test_configs_saved_before_the_explicit_fields_still_load(tmp_path, proprio_d
 
 @pytest.mark.parametrize(
     ("name", "value"),
-    [("use_wrist", False), ("fusion_variant", "residual"), ("num_views", 3)],
+    [("use_wrist", False), ("num_views", 3)],
 )
 def test_old_configs_with_a_removed_option_set_raise(tmp_path, name, value):
     tiny_policy().save_pretrained(tmp_path)

@@ -335,31 +335,41 @@ def make_env(
     return MetaWorldEnv(task, seed=seed, rig=rig)
 
 
-def proprio(obs: Any, prev_obs: Any = None) -> Any:
+def proprio(obs: Any, prev_obs: Any = None, oracle_dims: tuple[int, ...] = ()) -> Any:
     """The policy's view of the robot state: ``obs[..., :4]`` (end-effector xyz, gripper).
 
     Args:
         obs: ``[..., 39]`` observations (numpy or torch).
-        prev_obs: the previous step's ``[..., 39]``; when given, its first 4 entries are
-            appended. At an episode's first step pass ``obs`` itself, which is Meta-World's own
+        prev_obs: the previous step's ``[..., 39]``; when given, its step state is appended.
+            At an episode's first step pass ``obs`` itself, which is Meta-World's own
             convention (its frame-stacked ``obs[18:22]`` equals the previous ``obs[:4]``, and
             equals ``obs[:4]`` right after a reset).
+        oracle_dims: indices of the simulator's state appended to each step's ``obs[:4]``
+            (:attr:`examples.policies.multiview.configuration.PolicyConfig.oracle_state_dims`:
+            an oracle outside the paper's setting; ``()``: none).
 
     Returns:
-        ``[..., 4]``, or ``[..., 8]`` with ``prev_obs``; the same array type as ``obs``.
+        ``[..., 4 + K]``, or ``[..., 2 (4 + K)]`` with ``prev_obs`` (``K = len(oracle_dims)``);
+        the same array type as ``obs``.
     """
     if obs.shape[-1] != OBS_DIM:
         raise ValueError(f"obs must be [..., {OBS_DIM}]; got {tuple(obs.shape)}")
-    cur = obs[..., :PROPRIO_DIM]
-    if prev_obs is None:
-        return cur
-    if prev_obs.shape != obs.shape:
+    bad = [i for i in oracle_dims if not 0 <= i < OBS_DIM]
+    if bad:
+        raise ValueError(f"oracle_dims must index the {OBS_DIM}-d observation; got {bad}")
+    if prev_obs is not None and prev_obs.shape != obs.shape:
         raise ValueError(
             f"prev_obs must have obs's shape {tuple(obs.shape)}; got {tuple(prev_obs.shape)}"
         )
-    prev = prev_obs[..., :PROPRIO_DIM]
     if isinstance(obs, np.ndarray):
-        return np.concatenate([cur, prev], axis=-1)
-    import torch
+        cat = lambda parts: np.concatenate(parts, axis=-1)
+    else:
+        import torch
 
-    return torch.cat([cur, prev], dim=-1)
+        cat = lambda parts: torch.cat(parts, dim=-1)
+    dims = list(oracle_dims)
+
+    def step(o: Any) -> Any:
+        return cat([o[..., :PROPRIO_DIM], o[..., dims]]) if dims else o[..., :PROPRIO_DIM]
+
+    return step(obs) if prev_obs is None else cat([step(obs), step(prev_obs)])

@@ -54,7 +54,10 @@ FEATURE_NAMES = ("vggt_tokens", "view_latents")  # the frozen features, cacheabl
 
 # Options that were removed from PolicyConfig, with the one value the policy now builds. A config
 # saved before then still loads when it holds that value.
-_REMOVED = {"use_wrist": True, "fusion_variant": "paper", "num_views": 2}
+_REMOVED = {"use_wrist": True, "num_views": 2}
+
+#: PolicyConfig.fusion_variant: the paper's cross-attention, or a residual block (beyond it)
+FUSION_VARIANTS = ("paper", "residual")
 
 
 #: The smallest policy that exercises every part (tests, the GPU check): seconds on one core.
@@ -98,6 +101,12 @@ class PolicyConfig:
     during training, an auxiliary loss weighted by ``aux_weight`` and added to the action
     head's. The state is a training target only: the policy never reads it, and acting needs
     nothing beyond the paper's inputs. The targets are standardised with ``stats["state"]``.
+
+    ``oracle_state_dims`` (an oracle outside the paper's setting, off by default): indices of
+    the same privileged state appended to each step's proprioception, so that the policy *reads*
+    them (:data:`OBJECT_GOAL_DIMS`: the object's and the goal's true positions). It measures
+    what the policy reaches when it need not find the targets in the images, an upper bound
+    for what a perception prior can give; never a reported default.
     """
 
     action_dim: int = 4
@@ -129,6 +138,10 @@ class PolicyConfig:
     g3t_dim: int = 128
     g3t_heads: int = 4
     fusion_heads: int = 4
+    # "paper": phi = W_O attn(phi_sem, phi_geo), so the action head reads spatial tokens only
+    # and the instruction and the semantic tokens reach it only through the attention weights;
+    # "residual" (beyond the paper): phi = phi_sem + W_O attn(LN(phi_sem), LN(phi_geo))
+    fusion_variant: str = "paper"
     # what computes the geometry tokens: "depthvit" (the small DepthViT stand-in, configured by
     # geometry_encoder and pre-trained by the pipeline) or "vggt" (VGGT's aggregator from the
     # checkpoint at geometry_path, options in geometry_options; examples.policies.multiview.
@@ -162,6 +175,8 @@ class PolicyConfig:
     # auxiliary privileged-state prediction (training only; () = off, the paper's objective)
     aux_state_dims: tuple = ()
     aux_weight: float = 0.25
+    # oracle: privileged state read as proprioception (() = off, the paper's inputs)
+    oracle_state_dims: tuple = ()
     head_hidden_dim: int = 128
     head_depth: int = 4
     head_heads: int = 4
@@ -201,6 +216,10 @@ class PolicyConfig:
             )
         if self.geometry not in GEOMETRY_MODES:
             raise ValueError(f"geometry must be one of {GEOMETRY_MODES}; got {self.geometry!r}")
+        if self.fusion_variant not in FUSION_VARIANTS:
+            raise ValueError(
+                f"fusion_variant must be one of {FUSION_VARIANTS}; got {self.fusion_variant!r}"
+            )
         if self.fuser not in FUSERS:
             raise ValueError(f"fuser must be one of {FUSERS}; got {self.fuser!r}")
         check_backbone_options(
@@ -311,6 +330,11 @@ class PolicyConfig:
             width = len(self.stats["state"]["mean"])
             if max(dims) >= width:
                 raise ValueError(f"aux_state_dims must index the {width}-d state; got {dims}")
+        oracle = self.oracle_state_dims = tuple(self.oracle_state_dims)
+        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in oracle):
+            raise ValueError(f"oracle_state_dims must be non-negative ints; got {oracle}")
+        if len(set(oracle)) != len(oracle):
+            raise ValueError(f"oracle_state_dims must be distinct; got {oracle}")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:

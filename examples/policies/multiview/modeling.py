@@ -236,7 +236,12 @@ class MultiViewVLAPolicy(PretrainedMixin, nn.Module):
         self.token_proj = nn.Linear(vggt_dim, cfg.g3t_dim) if cfg.geometry == "tokens" else None
         self.view_proj = nn.Linear(latent_dim, cfg.g3t_dim) if cfg.geometry == "views" else None
         self.fusion = (
-            CrossAttentionFusion(cfg.semantic_dim, cfg.g3t_dim, num_heads=cfg.fusion_heads)
+            CrossAttentionFusion(
+                cfg.semantic_dim,
+                cfg.g3t_dim,
+                num_heads=cfg.fusion_heads,
+                variant=cfg.fusion_variant,
+            )
             if cfg.geometry != "none"
             else None
         )
