@@ -109,6 +109,11 @@ _SEMANTIC_VALIDATION = {
     "fixed": "docs/results/metaworld_semantic_fixed/eval_validation/eval.json",
 }
 
+_ORACLE_EVAL = "docs/results/metaworld_oracle_state/eval.json"
+_ORACLE_ROW = "(an upper bound outside the paper's setting) the policy told where the object"
+_RESIDUAL = "docs/results/metaworld_residual"
+_RESIDUAL_ROW = "(beyond the paper) a residual fusion that hands the semantic tokens on"
+
 _REALTIME = "docs/results/realtime/results.json"
 _REALTIME_ROW = "(beyond the paper) real-time chunking at an inference delay of 4 steps"
 
@@ -298,6 +303,46 @@ CLAIMS: tuple[Claim, ...] = (
         _against_main,
         _signed,
         verdict=_resolved_by(_against_main),
+    ),
+    Claim(_ORACLE_ROW, _ORACLE_EVAL, lambda r: r["mean_success_rate"]),
+    Claim(_ORACLE_ROW, _ORACLE_EVAL, _wilson, interval),
+    Claim(_ORACLE_ROW, _ORACLE_EVAL, _against_main, _signed, verdict=_resolved_by(_against_main)),
+    *(
+        Claim(
+            _ORACLE_ROW,
+            _ORACLE_EVAL,
+            lambda r, t=t: r["tasks"][t]["success_rate"],
+            lambda x, t=t: f"{t} {100 * x:.0f}%",
+        )
+        for t in ("reach", "pick-place")
+    ),
+    Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", lambda r: r["mean_success_rate"]),
+    Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", _wilson, interval),
+    Claim(
+        _RESIDUAL_ROW,
+        f"{_RESIDUAL}/eval.json",
+        _against_main,
+        _signed,
+        verdict=_resolved_by(_against_main),
+    ),
+    Claim(
+        _RESIDUAL_ROW,
+        f"{_RESIDUAL}/eval_validation/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"validation {percent(x)}",
+    ),
+    Claim(
+        _RESIDUAL_ROW,
+        f"{_RESIDUAL}_aux_conv/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"with --aux-state and the conv stem {percent(x)}",
+    ),
+    Claim(_RESIDUAL_ROW, f"{_RESIDUAL}_aux_conv/eval.json", _against_main, _signed),
+    Claim(
+        _RESIDUAL_ROW,
+        f"{_RESIDUAL}_aux_conv/eval_validation/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"validation {percent(x)}",
     ),
     *(
         Claim(
