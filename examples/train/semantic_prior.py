@@ -38,7 +38,7 @@ card with the corpus, steps, held-out figures and the command that rebuilds it).
 loads it with ``--semantic-from DIR``.
 
 Run: ``python -m examples.train.semantic_prior --layout-frames 500 --tasks other40 --run
-outputs/semantic/layouts40 --steps 3000 --release releases/metaworld-other40-layouts-semantic``
+outputs/semantic/layouts40 --steps 3000 --release outputs/semantic/layouts40_release``
 (or ``--data outputs/corpus40_e10`` for a collection's frames);
 ``--steps`` binds, so two runs with the same data, seed and thread count give the same weights,
 and a killed run resumes from ``RUN/state``.

@@ -312,12 +312,18 @@ class PolicyConfig:
                     f"{self.proprio_history})"
                 )
 
-    def _check_aux(self) -> None:
-        dims = self.aux_state_dims = tuple(self.aux_state_dims)
+    def _state_dims(self, name: str) -> tuple:
+        """The field ``name`` as a tuple of distinct non-negative ints (indices of the state)."""
+        dims = tuple(getattr(self, name))
+        setattr(self, name, dims)
         if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in dims):
-            raise ValueError(f"aux_state_dims must be non-negative ints; got {dims}")
+            raise ValueError(f"{name} must be non-negative ints; got {dims}")
         if len(set(dims)) != len(dims):
-            raise ValueError(f"aux_state_dims must be distinct; got {dims}")
+            raise ValueError(f"{name} must be distinct; got {dims}")
+        return dims
+
+    def _check_aux(self) -> None:
+        dims = self._state_dims("aux_state_dims")
         if not self.aux_weight > 0:
             raise ValueError(f"aux_weight must be > 0; got {self.aux_weight}")
         if dims:
@@ -330,11 +336,7 @@ class PolicyConfig:
             width = len(self.stats["state"]["mean"])
             if max(dims) >= width:
                 raise ValueError(f"aux_state_dims must index the {width}-d state; got {dims}")
-        oracle = self.oracle_state_dims = tuple(self.oracle_state_dims)
-        if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in oracle):
-            raise ValueError(f"oracle_state_dims must be non-negative ints; got {oracle}")
-        if len(set(oracle)) != len(oracle):
-            raise ValueError(f"oracle_state_dims must be distinct; got {oracle}")
+        self._state_dims("oracle_state_dims")
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PolicyConfig:
