@@ -111,6 +111,7 @@ _SEMANTIC_VALIDATION = {
 
 _ORACLE_EVAL = "docs/results/metaworld_oracle_state/eval.json"
 _ORACLE_ROW = "(an upper bound outside the paper's setting) the policy told where the object"
+_ORACLE_RESIDUAL_EVAL = "docs/results/metaworld_oracle_residual/eval.json"
 _RESIDUAL = "docs/results/metaworld_residual"
 _RESIDUAL_ROW = "(beyond the paper) a residual fusion that hands the semantic tokens on"
 
@@ -315,6 +316,23 @@ CLAIMS: tuple[Claim, ...] = (
             lambda x, t=t: f"{t} {100 * x:.0f}%",
         )
         for t in ("reach", "pick-place")
+    ),
+    Claim(
+        _ORACLE_ROW,
+        _ORACLE_RESIDUAL_EVAL,
+        lambda r: r["mean_success_rate"],
+        lambda x: f"with the residual fusion {percent(x)}",
+    ),
+    Claim(_ORACLE_ROW, _ORACLE_RESIDUAL_EVAL, _wilson, interval),
+    Claim(_ORACLE_ROW, _ORACLE_RESIDUAL_EVAL, _against_main, _signed),
+    *(
+        Claim(
+            _ORACLE_ROW,
+            _ORACLE_RESIDUAL_EVAL,
+            lambda r, t=t: r["tasks"][t]["success_rate"],
+            lambda x, t=t: f"{t} {100 * x:.0f}%",
+        )
+        for t in ("reach", "push", "pick-place", "peg-insert-side")
     ),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", lambda r: r["mean_success_rate"]),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", _wilson, interval),

@@ -354,6 +354,21 @@ def corpus_card(args: argparse.Namespace, corpus: dict[str, Any], image_size: in
     )
 
 
+def _corpus_tasks_phrase(tasks: list[str]) -> str:
+    """How a model card names the corpus tasks: whether MT10's own tasks are among them (their
+    train-split layouts only; the corpus never holds a validation or test layout)."""
+    from examples.envs.metaworld.tasks import TASKS_MT10
+
+    inside = [t for t in tasks if t in TASKS_MT10]
+    tasks_ = f"{len(tasks)} Meta-World task{'' if len(tasks) == 1 else 's'}"
+    if not inside:
+        return f"{tasks_} outside MT10"
+    return (
+        f"{tasks_}, {len(inside)} of them MT10's (train-split layouts "
+        "only: no validation or test layout)"
+    )
+
+
 def _per_task(est: Tensor, frames: dict[str, Any], tasks: list[str]) -> dict[str, dict]:
     """Localisation errors of each task's frames (its blind guess: that task's own mean)."""
     pick = frames["task"]
@@ -561,7 +576,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "summary": (
                 "The example policy's semantic encoder (the VLM's place: main + wrist images and "
                 "the instruction -> tokens), pre-trained to locate the scene's object and goal "
-                f"on {len(corpus['tasks'])} Meta-World tasks outside MT10. The pipeline loads "
+                f"on {_corpus_tasks_phrase(corpus['tasks'])}. The pipeline loads "
                 "it with --semantic-from (the policy's semantic_stem must be "
                 f"{args.stem!r}); the probe used in pre-training is not released."
             ),

@@ -247,6 +247,7 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
         and "--frame-stride 8" in meta["card"]["command"]
     )
     assert meta["card"]["corpus_tasks"] == ["button-press-wall"]
+    assert "1 Meta-World task outside MT10" in meta["card"]["summary"]
     from examples.datasets.tokenizer import InstructionTokenizer
 
     vocab = InstructionTokenizer().vocab_size  # what prepare gives a Meta-World policy
@@ -304,3 +305,11 @@ def test_a_corpus_of_rendered_layouts_alone_pre_trains_and_releases(tmp_path, ca
     with pytest.raises(SystemExit):
         main(["--run", str(tmp_path / "r2")])
     assert "give a corpus" in capsys.readouterr().err
+
+
+def test_the_card_says_when_the_corpus_holds_mt10_tasks():
+    from examples.train.semantic_prior import _corpus_tasks_phrase
+
+    assert _corpus_tasks_phrase(["reach-wall", "push-wall"]) == ("2 Meta-World tasks outside MT10")
+    phrase = _corpus_tasks_phrase(["reach", "push-wall", "drawer-open"])
+    assert phrase.startswith("3 Meta-World tasks, 2 of them MT10's") and "no validation" in phrase
