@@ -334,6 +334,13 @@ CLAIMS: tuple[Claim, ...] = (
         )
         for t in ("reach", "push", "pick-place", "peg-insert-side")
     ),
+    Claim(
+        _ORACLE_ROW,
+        _ORACLE_RESIDUAL_EVAL.replace("eval.json", "eval_train_layouts/eval.json"),
+        lambda r: (r["tasks"]["reach"]["success_rate"], r["tasks"]["pick-place"]["success_rate"]),
+        lambda x: f"on its own training layouts reach {100 * x[0]:.0f}% and pick-place "
+        f"{100 * x[1]:.0f}%",
+    ),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", lambda r: r["mean_success_rate"]),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", _wilson, interval),
     Claim(
