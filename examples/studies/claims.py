@@ -115,6 +115,9 @@ _ORACLE_RESIDUAL_EVAL = "docs/results/metaworld_oracle_residual/eval.json"
 _RESIDUAL = "docs/results/metaworld_residual"
 _RESIDUAL_ROW = "(beyond the paper) a residual fusion that hands the semantic tokens on"
 
+_LAYOUTS = "docs/results/metaworld_mt10layouts_residual_aux"
+_LAYOUTS_ROW = "(beyond the paper) the semantic encoder pre-trained on MT10's own rendered layouts"
+
 _REALTIME = "docs/results/realtime/results.json"
 _REALTIME_ROW = "(beyond the paper) real-time chunking at an inference delay of 4 steps"
 
@@ -338,8 +341,9 @@ CLAIMS: tuple[Claim, ...] = (
         _ORACLE_ROW,
         _ORACLE_RESIDUAL_EVAL.replace("eval.json", "eval_train_layouts/eval.json"),
         lambda r: (r["tasks"]["reach"]["success_rate"], r["tasks"]["pick-place"]["success_rate"]),
-        lambda x: f"on its own training layouts reach {100 * x[0]:.0f}% and pick-place "
-        f"{100 * x[1]:.0f}%",
+        lambda x: (
+            f"on its own training layouts reach {100 * x[0]:.0f}% and pick-place {100 * x[1]:.0f}%"
+        ),
     ),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", lambda r: r["mean_success_rate"]),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", _wilson, interval),
@@ -368,6 +372,43 @@ CLAIMS: tuple[Claim, ...] = (
         f"{_RESIDUAL}_aux_conv/eval_validation/eval.json",
         lambda r: r["mean_success_rate"],
         lambda x: f"validation {percent(x)}",
+    ),
+    Claim(_LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", lambda r: r["mean_success_rate"]),
+    Claim(_LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", _wilson, interval),
+    Claim(
+        _LAYOUTS_ROW,
+        f"{_LAYOUTS}/eval.json",
+        _against_main,
+        _signed,
+        verdict=_resolved_by(_against_main),
+    ),
+    Claim(
+        _LAYOUTS_ROW,
+        f"{_LAYOUTS}/eval.json",
+        lambda r: _against(r, f"{_RESIDUAL}_aux_conv/eval.json"),
+        lambda d: f"{_signed(d)} against the same options from scratch",
+    ),
+    Claim(
+        _LAYOUTS_ROW,
+        f"{_LAYOUTS}/eval_validation/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"validation {percent(x)}",
+    ),
+    *(
+        Claim(
+            _LAYOUTS_ROW,
+            f"{_LAYOUTS}/eval.json",
+            lambda r, t=t: r["tasks"][t]["success_rate"],
+            lambda x, t=t: f"{t} {100 * x:.0f}%",
+        )
+        for t in ("reach", "push", "pick-place", "peg-insert-side")
+    ),
+    Claim(
+        _LAYOUTS_ROW,
+        "docs/results/semantic_prior_mt10_layouts/results.json",
+        lambda r: r["corpus_tasks_new_layouts"]["per_task_mean_of"],
+        lambda e: f"object {e['object']:.1f} cm and goal {e['goal']:.1f} cm (each task's mean: "
+        f"{e['object_blind']:.1f} and {e['goal_blind']:.1f})",
     ),
     *(
         Claim(

@@ -350,8 +350,19 @@ def corpus_card(args: argparse.Namespace, corpus: dict[str, Any], image_size: in
     return (
         f"{'; '.join(parts)}: {len(corpus['images'])} frames of {len(corpus['tasks'])} tasks, "
         f"main and wrist cameras rendered at {corpus['rig']['image_size']} px and read at "
-        f"{image_size}; targets obs[4:7] and obs[36:39]. No frame of a held-out task."
+        f"{image_size}; targets obs[4:7] and obs[36:39]. No frame of a held-out task, and no "
+        "validation or test layout."
     )
+
+
+def _corpus_split(args: argparse.Namespace, corpus: dict[str, Any]) -> str:
+    """``"train"`` when every layout the corpus holds is a train-split seed (rendered layouts
+    always are; a collection's are when its seeds lie below the validation split's), else
+    ``"mixed"``: a release whose corpus holds the tasks it is for must be ``"train"``."""
+    seeds = list(corpus["layout_seeds"]) + (
+        [METAWORLD_OFFSETS["train"] + args.layout_frames - 1] if corpus["layout_frames"] else []
+    )
+    return "train" if all(s < METAWORLD_OFFSETS["validation"] for s in seeds) else "mixed"
 
 
 def _corpus_tasks_phrase(tasks: list[str]) -> str:
@@ -581,8 +592,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 f"{args.stem!r}); the probe used in pre-training is not released."
             ),
             "corpus": corpus_card(args, corpus, image_size),
-            "for_tasks": held_tasks,
+            "for_tasks": list(TASKS_MT10),
+            "heldout_tasks": held_tasks,
             "corpus_tasks": corpus["tasks"],
+            "corpus_split": _corpus_split(args, corpus),
             "steps": {"semantic": info["steps"]},
             "heldout": {
                 "frames": (

@@ -130,8 +130,8 @@ def test_the_committed_releases_fit_the_weight_budget():
 @pytest.mark.parametrize("name", COMMITTED)
 def test_a_committed_release_loads_into_the_main_jobs_policy(name):
     """A release under releases/ (what scripts/main.sh passes): its file is the one its card
-    states, its corpus holds none of the tasks it is for, and every module loads into the
-    default policy (with the release's semantic stem) as the file holds it."""
+    states, its corpus holds the tasks it is for only on train-split layouts, and every module
+    loads into the default policy (with the release's semantic stem) as the file holds it."""
     from examples.datasets.tokenizer import InstructionTokenizer
     from examples.policies.multiview.configuration import PolicyConfig
     from examples.policies.multiview.modeling import MultiViewVLAPolicy
@@ -142,7 +142,9 @@ def test_a_committed_release_loads_into_the_main_jobs_policy(name):
     assert sha256_of(folder / meta["file"]) == meta["sha256"]
     assert meta["bytes"] == (folder / meta["file"]).stat().st_size and meta["dtype"] == "float16"
     assert {"name", "corpus", "steps", "heldout", "command"} <= set(meta["card"])
-    assert not set(meta["card"]["for_tasks"]) & set(meta["card"].get("corpus_tasks", []))
+    # a corpus may hold the tasks the release is for only on train-split layouts
+    if set(meta["card"]["for_tasks"]) & set(meta["card"].get("corpus_tasks", [])):
+        assert meta["card"].get("corpus_split") == "train", name
     assert (folder / "README.md").is_file()
     names = tuple(meta["modules"])
     stem = meta["modules"].get("semantic", {}).get("config", {}).get("stem", "patch")

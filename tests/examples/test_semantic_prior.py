@@ -240,7 +240,10 @@ def test_the_command_pre_trains_scores_and_releases_an_encoder(tmp_path, capsys)
     assert set(results["corpus_tasks_new_layouts"]["per_task_mean_of"]) >= {"object", "goal"}
     meta = json.loads((out / PRIORS_JSON).read_text())
     assert meta["card"]["steps"] == {"semantic": 2} and "--steps 2" in meta["card"]["command"]
-    assert meta["card"]["for_tasks"] == ["reach"]
+    assert meta["card"]["heldout_tasks"] == ["reach"] and meta["card"]["corpus_split"] == "train"
+    from examples.envs.metaworld.tasks import TASKS_MT10
+
+    assert meta["card"]["for_tasks"] == list(TASKS_MT10)
     collect = "python -m examples.pipeline collect --tasks button-press-wall --episodes 1"
     assert (
         meta["card"]["command"].startswith(collect)
