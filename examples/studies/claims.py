@@ -405,10 +405,24 @@ CLAIMS: tuple[Claim, ...] = (
     ),
     Claim(
         _LAYOUTS_ROW,
+        "docs/results/metaworld_mt10layouts/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"the same release with the paper's fusion {percent(x)}",
+    ),
+    Claim(
+        _LAYOUTS_ROW,
+        "docs/results/metaworld_mt10layouts/eval_validation/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"validation {percent(x)}",
+    ),
+    Claim(
+        _LAYOUTS_ROW,
         "docs/results/semantic_prior_mt10_layouts/results.json",
         lambda r: r["corpus_tasks_new_layouts"]["per_task_mean_of"],
-        lambda e: f"object {e['object']:.1f} cm and goal {e['goal']:.1f} cm (each task's mean: "
-        f"{e['object_blind']:.1f} and {e['goal_blind']:.1f})",
+        lambda e: (
+            f"object {e['object']:.1f} cm and goal {e['goal']:.1f} cm (each task's mean: "
+            f"{e['object_blind']:.1f} and {e['goal_blind']:.1f})"
+        ),
     ),
     *(
         Claim(
