@@ -213,6 +213,39 @@ def _wilson(report: dict[str, Any]) -> list[float]:
     return list(wilson_interval(k, n))
 
 
+def _variant(row: str, file: str) -> tuple[Claim, ...]:
+    """A main-job variant's test figure, its interval, and its difference from the main job
+    (with the resolved / unresolved verdict)."""
+    return (
+        Claim(row, file, lambda r: r["mean_success_rate"]),
+        Claim(row, file, _wilson, interval),
+        Claim(row, file, _against_main, _signed, verdict=_resolved_by(_against_main)),
+    )
+
+
+def _validation(row: str, folder: str) -> Claim:
+    """The validation figure of the run whose results are in ``folder``."""
+    return Claim(
+        row,
+        f"{folder}/eval_validation/eval.json",
+        lambda r: r["mean_success_rate"],
+        lambda x: f"validation {percent(x)}",
+    )
+
+
+def _tasks(row: str, file: str, tasks: tuple[str, ...]) -> tuple[Claim, ...]:
+    """Per-task success rates of one evaluation, as ``"reach 25%"``."""
+    return tuple(
+        Claim(
+            row,
+            file,
+            lambda r, t=t: r["tasks"][t]["success_rate"],
+            lambda x, t=t: f"{t} {100 * x:.0f}%",
+        )
+        for t in tasks
+    )
+
+
 CLAIMS: tuple[Claim, ...] = (
     Claim("the full model on all of MT10", _MAIN, lambda r: r["mean_success_rate"]),
     Claim("the full model on all of MT10", _MAIN_EVAL, _wilson, interval),
@@ -308,18 +341,8 @@ CLAIMS: tuple[Claim, ...] = (
         _signed,
         verdict=_resolved_by(_against_main),
     ),
-    Claim(_ORACLE_ROW, _ORACLE_EVAL, lambda r: r["mean_success_rate"]),
-    Claim(_ORACLE_ROW, _ORACLE_EVAL, _wilson, interval),
-    Claim(_ORACLE_ROW, _ORACLE_EVAL, _against_main, _signed, verdict=_resolved_by(_against_main)),
-    *(
-        Claim(
-            _ORACLE_ROW,
-            _ORACLE_EVAL,
-            lambda r, t=t: r["tasks"][t]["success_rate"],
-            lambda x, t=t: f"{t} {100 * x:.0f}%",
-        )
-        for t in ("reach", "pick-place")
-    ),
+    *_variant(_ORACLE_ROW, _ORACLE_EVAL),
+    *_tasks(_ORACLE_ROW, _ORACLE_EVAL, ("reach", "pick-place")),
     Claim(
         _ORACLE_ROW,
         _ORACLE_RESIDUAL_EVAL,
@@ -328,15 +351,7 @@ CLAIMS: tuple[Claim, ...] = (
     ),
     Claim(_ORACLE_ROW, _ORACLE_RESIDUAL_EVAL, _wilson, interval),
     Claim(_ORACLE_ROW, _ORACLE_RESIDUAL_EVAL, _against_main, _signed),
-    *(
-        Claim(
-            _ORACLE_ROW,
-            _ORACLE_RESIDUAL_EVAL,
-            lambda r, t=t: r["tasks"][t]["success_rate"],
-            lambda x, t=t: f"{t} {100 * x:.0f}%",
-        )
-        for t in ("reach", "push", "pick-place", "peg-insert-side")
-    ),
+    *_tasks(_ORACLE_ROW, _ORACLE_RESIDUAL_EVAL, ("reach", "push", "pick-place", "peg-insert-side")),
     Claim(
         _ORACLE_ROW,
         _ORACLE_RESIDUAL_EVAL.replace("eval.json", "eval_train_layouts/eval.json"),
@@ -345,21 +360,8 @@ CLAIMS: tuple[Claim, ...] = (
             f"on its own training layouts reach {100 * x[0]:.0f}% and pick-place {100 * x[1]:.0f}%"
         ),
     ),
-    Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", lambda r: r["mean_success_rate"]),
-    Claim(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json", _wilson, interval),
-    Claim(
-        _RESIDUAL_ROW,
-        f"{_RESIDUAL}/eval.json",
-        _against_main,
-        _signed,
-        verdict=_resolved_by(_against_main),
-    ),
-    Claim(
-        _RESIDUAL_ROW,
-        f"{_RESIDUAL}/eval_validation/eval.json",
-        lambda r: r["mean_success_rate"],
-        lambda x: f"validation {percent(x)}",
-    ),
+    *_variant(_RESIDUAL_ROW, f"{_RESIDUAL}/eval.json"),
+    _validation(_RESIDUAL_ROW, _RESIDUAL),
     Claim(
         _RESIDUAL_ROW,
         f"{_RESIDUAL}_aux_conv/eval.json",
@@ -367,41 +369,17 @@ CLAIMS: tuple[Claim, ...] = (
         lambda x: f"with --aux-state and the conv stem {percent(x)}",
     ),
     Claim(_RESIDUAL_ROW, f"{_RESIDUAL}_aux_conv/eval.json", _against_main, _signed),
-    Claim(
-        _RESIDUAL_ROW,
-        f"{_RESIDUAL}_aux_conv/eval_validation/eval.json",
-        lambda r: r["mean_success_rate"],
-        lambda x: f"validation {percent(x)}",
-    ),
-    Claim(_LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", lambda r: r["mean_success_rate"]),
-    Claim(_LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", _wilson, interval),
-    Claim(
-        _LAYOUTS_ROW,
-        f"{_LAYOUTS}/eval.json",
-        _against_main,
-        _signed,
-        verdict=_resolved_by(_against_main),
-    ),
+    _validation(_RESIDUAL_ROW, f"{_RESIDUAL}_aux_conv"),
+    *_variant(_LAYOUTS_ROW, f"{_LAYOUTS}/eval.json"),
     Claim(
         _LAYOUTS_ROW,
         f"{_LAYOUTS}/eval.json",
         lambda r: _against(r, f"{_RESIDUAL}_aux_conv/eval.json"),
         lambda d: f"{_signed(d)} against the same options from scratch",
     ),
-    Claim(
-        _LAYOUTS_ROW,
-        f"{_LAYOUTS}/eval_validation/eval.json",
-        lambda r: r["mean_success_rate"],
-        lambda x: f"validation {percent(x)}",
-    ),
-    *(
-        Claim(
-            _LAYOUTS_ROW,
-            f"{_LAYOUTS}/eval.json",
-            lambda r, t=t: r["tasks"][t]["success_rate"],
-            lambda x, t=t: f"{t} {100 * x:.0f}%",
-        )
-        for t in ("reach", "push", "pick-place", "peg-insert-side")
+    _validation(_LAYOUTS_ROW, _LAYOUTS),
+    *_tasks(
+        _LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", ("reach", "push", "pick-place", "peg-insert-side")
     ),
     Claim(
         _LAYOUTS_ROW,
@@ -409,12 +387,7 @@ CLAIMS: tuple[Claim, ...] = (
         lambda r: r["mean_success_rate"],
         lambda x: f"the same release with the paper's fusion {percent(x)}",
     ),
-    Claim(
-        _LAYOUTS_ROW,
-        "docs/results/metaworld_mt10layouts/eval_validation/eval.json",
-        lambda r: r["mean_success_rate"],
-        lambda x: f"validation {percent(x)}",
-    ),
+    _validation(_LAYOUTS_ROW, "docs/results/metaworld_mt10layouts"),
     Claim(
         _LAYOUTS_ROW,
         "docs/results/semantic_prior_mt10_layouts/results.json",
