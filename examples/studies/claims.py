@@ -378,6 +378,21 @@ CLAIMS: tuple[Claim, ...] = (
         lambda d: f"{_signed(d)} against the same options from scratch",
     ),
     _validation(_LAYOUTS_ROW, _LAYOUTS),
+    Claim(
+        _LAYOUTS_ROW,
+        f"{_LAYOUTS}/seeds.json",
+        lambda r: [s["rate"] for s in r["seeds"]],
+        lambda x: "seeds " + " and ".join(percent(v) for v in x),
+    ),
+    Claim(
+        _LAYOUTS_ROW,
+        f"{_LAYOUTS}/seeds.json",
+        lambda r: r["pooled"],
+        lambda p: (
+            f"pooled {percent(p['rate'])} of {p['episodes']} {interval(p['wilson95'])}, "
+            f"seed-and-layout bootstrap {interval(p['seed_layout_bootstrap95'])}"
+        ),
+    ),
     *_tasks(
         _LAYOUTS_ROW, f"{_LAYOUTS}/eval.json", ("reach", "push", "pick-place", "peg-insert-side")
     ),
