@@ -59,7 +59,7 @@ import torch
 from torch import Tensor, nn
 
 from examples.datasets.chunks import load_manifest, task_instructions
-from examples.datasets.splits import METAWORLD_OFFSETS
+from examples.datasets.splits import METAWORLD_OFFSETS, layout_split
 from examples.datasets.tokenizer import InstructionTokenizer
 from examples.harness import environment
 from examples.policies.multiview.configuration import IMAGE_VIEWS, OBJECT_GOAL_DIMS, PolicyConfig
@@ -350,8 +350,8 @@ def corpus_card(args: argparse.Namespace, corpus: dict[str, Any], image_size: in
     return (
         f"{'; '.join(parts)}: {len(corpus['images'])} frames of {len(corpus['tasks'])} tasks, "
         f"main and wrist cameras rendered at {corpus['rig']['image_size']} px and read at "
-        f"{image_size}; targets obs[4:7] and obs[36:39]. No frame of a held-out task, and no "
-        "validation or test layout."
+        f"{image_size}; targets obs[4:7] and obs[36:39]. No frame of a held-out task"
+        + (", and no validation or test layout." if _corpus_split(args, corpus) == "train" else ".")
     )
 
 
@@ -362,18 +362,20 @@ def _corpus_split(args: argparse.Namespace, corpus: dict[str, Any]) -> str:
     seeds = list(corpus["layout_seeds"]) + (
         [METAWORLD_OFFSETS["train"] + args.layout_frames - 1] if corpus["layout_frames"] else []
     )
-    return "train" if all(s < METAWORLD_OFFSETS["validation"] for s in seeds) else "mixed"
+    return "train" if all(layout_split(s) == "train" for s in seeds) else "mixed"
 
 
-def _corpus_tasks_phrase(tasks: list[str]) -> str:
-    """How a model card names the corpus tasks: whether MT10's own tasks are among them (their
-    train-split layouts only; the corpus never holds a validation or test layout)."""
+def _corpus_tasks_phrase(tasks: list[str], split: str = "train") -> str:
+    """How a model card names the corpus tasks: whether MT10's own tasks are among them, and
+    (``split``, :func:`_corpus_split`) whether on train-split layouts only."""
     from examples.envs.metaworld.tasks import TASKS_MT10
 
     inside = [t for t in tasks if t in TASKS_MT10]
     tasks_ = f"{len(tasks)} Meta-World task{'' if len(tasks) == 1 else 's'}"
     if not inside:
         return f"{tasks_} outside MT10"
+    if split != "train":
+        return f"{tasks_}, {len(inside)} of them MT10's (some layouts outside the train split)"
     return (
         f"{tasks_}, {len(inside)} of them MT10's (train-split layouts "
         "only: no validation or test layout)"
@@ -587,7 +589,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "summary": (
                 "The example policy's semantic encoder (the VLM's place: main + wrist images and "
                 "the instruction -> tokens), pre-trained to locate the scene's object and goal "
-                f"on {_corpus_tasks_phrase(corpus['tasks'])}. The pipeline loads "
+                f"on {_corpus_tasks_phrase(corpus['tasks'], _corpus_split(args, corpus))}. "
+                "The pipeline loads "
                 "it with --semantic-from (the policy's semantic_stem must be "
                 f"{args.stem!r}); the probe used in pre-training is not released."
             ),

@@ -316,3 +316,5 @@ def test_the_card_says_when_the_corpus_holds_mt10_tasks():
     assert _corpus_tasks_phrase(["reach-wall", "push-wall"]) == ("2 Meta-World tasks outside MT10")
     phrase = _corpus_tasks_phrase(["reach", "push-wall", "drawer-open"])
     assert phrase.startswith("3 Meta-World tasks, 2 of them MT10's") and "no validation" in phrase
+    mixed = _corpus_tasks_phrase(["reach", "push-wall"], "mixed")
+    assert "outside the train split" in mixed and "no validation" not in mixed
